@@ -1,0 +1,47 @@
+# pbhw: the two README commands are `make demo` (set up + run the main job on the sim rig)
+# and `make test` (set up + lint + type check + the whole test suite).
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+
+.PHONY: setup demo test lint typecheck pytest bench clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	# The CPU build of torch first (a local wheel on this machine kind); the project's own
+	# torch requirement is then already satisfied and no multi-GB CUDA build is downloaded.
+	$(PY) -m pip install --quiet torch==2.13.0
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup
+	$(VENV)/bin/pbhw demo
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+# The build maps sim/, drivers/ and calibration/ under pbhw.*; mypy checks a link tree with
+# that layout so it sees the same module names as the installed package.
+typecheck: setup
+	rm -rf build/typecheck && mkdir -p build/typecheck/pbhw
+	cp -rs "$(CURDIR)/pbhw/." build/typecheck/pbhw/
+	ln -s "$(CURDIR)/sim" build/typecheck/pbhw/sim
+	ln -s "$(CURDIR)/drivers" build/typecheck/pbhw/drivers
+	ln -s "$(CURDIR)/calibration" build/typecheck/pbhw/calibration
+	cd build/typecheck && "$(CURDIR)/$(VENV)/bin/mypy" --config-file "$(CURDIR)/pyproject.toml" -p pbhw
+
+pytest: setup
+	$(VENV)/bin/pytest
+
+test: lint typecheck pytest
+
+bench: setup
+	$(VENV)/bin/pbhw bench control --json out/bench/control.json
+	$(VENV)/bin/pbhw bench sim --json out/bench/sim.json
+	$(VENV)/bin/pbhw bench render --json out/bench/render.json
+
+clean:
+	rm -rf build out .mypy_cache .ruff_cache .pytest_cache
