@@ -1,0 +1,1 @@
+"""Calibration procedures and the calibration file format (imported as ``pbhw.calibration``)."""

@@ -1,0 +1,149 @@
+"""The rig configuration: what a sim or bench rig is made of, validated on load.
+
+Defaults are the paper's rates and Franka's limits. Units are part of every field name.
+``pbhw/configs/sim.toml`` is the shipped sim rig; a bench rig file uses the same schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pbhw.config import check, from_dict, load_toml, param
+from pbhw.errors import ConfigError
+from pbhw.franka_constants import TAU_MAX_NM
+
+TASKS = ("open_cap", "turn_dial", "turn_breaker")
+RIG_KINDS = ("sim", "bench")
+FAULT_DEVICES = ("arm", "finger_camera", "fixed_camera", "board")
+FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex")
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    control_period_s: float = param(1e-3, bounds=(1e-4, 1e-2), doc="torque loop period")
+    # libfranka's setCollisionBehavior thresholds: beyond these the robot's reflex stops it.
+    collision_torque_threshold_Nm: tuple[float, ...] = param(
+        (40.0, 40.0, 36.0, 36.0, 16.0, 14.0, 12.0), bounds=(0.1, 200.0), length=7, doc="per joint"
+    )
+    collision_force_threshold_N: float = param(60.0, bounds=(1.0, 500.0), doc="EE force reflex")
+    tau_J_noise_std_Nm: float = param(0.05, bounds=(0.0, 5.0), doc="joint torque sensor noise")
+    tau_ext_noise_std_Nm: float = param(0.05, bounds=(0.0, 5.0), doc="external torque estimate noise")
+    tau_ext_filter_cutoff_Hz: float = param(30.0, bounds=(0.1, 500.0), doc="estimate low-pass")
+    q_noise_std_rad: float = param(1e-5, bounds=(0.0, 1e-2), doc="encoder noise")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    width_px: int = param(320, bounds=(16, 4096))
+    height_px: int = param(240, bounds=(16, 4096))
+    rate_Hz: float = param(33.0, bounds=(0.1, 240.0), doc="frame rate")
+    exposure_s: float = param(0.005, bounds=(1e-5, 0.5), doc="exposure time")
+    depth: bool = param(False, doc="also render registered depth")
+    noise_std: float = param(2.0, bounds=(0.0, 50.0), doc="pixel noise in 8-bit counts")
+
+
+@dataclass(frozen=True)
+class BoardConfig:
+    sample_rate_Hz: float = param(100.0, bounds=(1.0, 1000.0), doc="reward-sensor rate")
+    led_period_s: float = param(0.06, bounds=(0.002, 10.0), doc="LED blink period (on+off)")
+    led_duty: float = param(0.5, bounds=(0.05, 0.95), doc="LED on fraction")
+    led_pseudo_random: bool = param(False, doc="pseudo-random half periods")
+    clock_offset_s: float = param(12.5, bounds=(-1e6, 1e6), doc="board clock minus host clock")
+    clock_drift_ppm: float = param(30.0, bounds=(-1000.0, 1000.0), doc="board clock drift")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    torque_limit_Nm: tuple[float, ...] = param(tuple(TAU_MAX_NM), bounds=(0.0, 87.0), length=7)
+    rate_limit_Nm_per_tick: float = param(0.99, bounds=(0.01, 1.0), doc="< Franka's 1 Nm/ms")
+    joint_margin_rad: float = param(0.15, bounds=(0.0, 0.5), doc="soft zone inside joint limits")
+    joint_limit_stiffness_Nm_per_rad: float = param(60.0, bounds=(0.0, 1000.0))
+    joint_limit_damping_Nm_s_per_rad: float = param(4.0, bounds=(0.0, 100.0))
+    workspace_min_m: tuple[float, ...] = param((0.15, -0.45, 0.02), bounds=(-2.0, 2.0), length=3)
+    workspace_max_m: tuple[float, ...] = param((0.80, 0.45, 0.75), bounds=(-2.0, 2.0), length=3)
+    workspace_stiffness_N_per_m: float = param(1500.0, bounds=(0.0, 1e5))
+    workspace_damping_N_s_per_m: float = param(60.0, bounds=(0.0, 1e4))
+    contact_force_limit_N: float = param(35.0, bounds=(0.5, 200.0), doc="stop above this")
+    watchdog_timeout_s: float = param(0.02, bounds=(0.001, 1.0), doc="max command age")
+    stop_damping_Nm_s_per_rad: float = param(8.0, bounds=(0.0, 100.0), doc="braking when stopped")
+
+    def __post_init__(self) -> None:
+        for i, (lo, hi) in enumerate(zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+            if lo >= hi:
+                raise ConfigError(f"safety.workspace_min_m[{i}]", f"{lo} must be < workspace_max_m[{i}] = {hi}")
+        for i, (lim, franka) in enumerate(zip(self.torque_limit_Nm, TAU_MAX_NM, strict=True)):
+            if lim > franka:
+                raise ConfigError(f"safety.torque_limit_Nm[{i}]", f"{lim} exceeds Franka's {franka} Nm")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Operational-space control gains (see pbhw.osc)."""
+
+    orientation_kp_per_s2: float = param(400.0, bounds=(0.0, 1e4), doc="orientation stiffness")
+    orientation_kd_per_s: float = param(40.0, bounds=(0.0, 1e3))
+    nullspace_kp_per_s2: float = param(25.0, bounds=(0.0, 1e3), doc="posture stiffness")
+    nullspace_kd_per_s: float = param(10.0, bounds=(0.0, 1e3))
+    damping_lambda: float = param(1e-3, bounds=(0.0, 1.0), doc="damped inverse regulariser")
+    max_accel_m_s2: float = param(20.0, bounds=(0.1, 200.0), doc="clip of the commanded accel")
+    reach_kp_per_s2: float = param(400.0, bounds=(1.0, 1e4), doc="demo target stiffness")
+    reach_kd_per_s: float = param(40.0, bounds=(0.1, 1e3))
+    force_filter_cutoff_Hz: float = param(20.0, bounds=(0.1, 500.0), doc="f_c low-pass")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One injected fault (for tests): on ``device``, of ``kind``, from ``start_s``.
+
+    kinds: drop (samples lost with ``probability``), late (samples delayed by ``delay_s``),
+    freeze (a camera repeats its last frame), disconnect (the device goes away), reflex (the
+    arm's reflex fires).
+    """
+
+    device: str = param(choices=FAULT_DEVICES)
+    kind: str = param(choices=FAULT_KINDS)
+    start_s: float = param(0.0, bounds=(0.0, 1e6))
+    duration_s: float = param(1e9, bounds=(0.0, 1e9))
+    probability: float = param(1.0, bounds=(0.0, 1.0))
+    delay_s: float = param(0.0, bounds=(0.0, 10.0))
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    kind: str = param(choices=RIG_KINDS)
+    task: str = param("open_cap", choices=TASKS)
+    seed: int = param(0, bounds=(0, 2**63 - 1))
+    start_cube_center_m: tuple[float, ...] = param((0.50, 0.0, 0.35), bounds=(-2.0, 2.0), length=3)
+    start_cube_size_m: float = param(0.20, bounds=(0.0, 1.0), doc="edge of the start cube")
+    arm: ArmConfig = param(ArmConfig())
+    finger_camera: CameraConfig = param(CameraConfig())
+    fixed_camera: CameraConfig = param(CameraConfig(rate_Hz=33.0, depth=True))
+    board: BoardConfig = param(BoardConfig())
+    safety: SafetyConfig = param(SafetyConfig())
+    control: ControlConfig = param(ControlConfig())
+    faults: tuple[FaultConfig, ...] = param(())
+
+    def replace(self, **changes: Any) -> RigConfig:
+        """A copy with top-level fields changed, validated again."""
+        new = dataclasses.replace(self, **changes)
+        check(new)
+        return new
+
+
+def default_config_path(kind: str) -> Path:
+    """Path of the shipped config of a rig kind."""
+    return Path(str(resources.files("pbhw") / "configs" / f"{kind}.toml"))
+
+
+def load_rig_config(path: str | Path) -> RigConfig:
+    """Load and validate a rig config file."""
+    return load_toml(RigConfig, path)
+
+
+def rig_config_from_dict(data: dict[str, Any]) -> RigConfig:
+    """Validate a rig config given as a mapping (as parsed from TOML)."""
+    return from_dict(RigConfig, data)
