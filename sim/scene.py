@@ -1,0 +1,133 @@
+"""Compose the task scenes from the MJCF assets, and export them as standalone files.
+
+A scene is ``scene_base.xml`` (table, lights, fixed camera) + ``panda_finger.xml`` (the arm,
+attached at the world origin with its own names) + one task object (attached at the
+``object_mount`` frame).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import mujoco
+
+from pbhw.errors import ConfigError
+from pbhw.rig_config import TASKS
+
+
+@dataclass(frozen=True)
+class TaskObject:
+    """What a task scene adds: the object file, its reward joint, and the success rule.
+
+    Attributes:
+        asset: File name under ``sim/assets/objects``.
+        joint: The object joint the reward sensor measures.
+        target_site: Site the far-plane detector should find (object centre).
+        contact_site: Site where the finger acts on the object.
+        success_angle_rad: Joint angle beyond which the task counts as done.
+    """
+
+    asset: str
+    joint: str
+    target_site: str
+    contact_site: str
+    success_angle_rad: float
+
+
+TASK_OBJECTS: dict[str, TaskObject] = {
+    "open_cap": TaskObject("ketchup_bottle.xml", "cap_hinge", "target_far", "cap_tab_site", 1.5708),
+    "turn_dial": TaskObject("dial.xml", "dial_joint", "target_far", "dial_fin_end", 1.0472),
+    # The breaker is on once its rocker is past centre; success needs it latched at the on stop.
+    "turn_breaker": TaskObject("breaker.xml", "breaker_lever", "target_far", "breaker_front", 0.2),
+}
+
+
+def assets_dir() -> Path:
+    """Folder of the MJCF assets."""
+    return Path(str(resources.files("pbhw.sim") / "assets"))
+
+
+def arm_xml_path() -> Path:
+    """The arm model: the one file both MuJoCo and Pinocchio load."""
+    return assets_dir() / "panda_finger.xml"
+
+
+def task_object(task: str) -> TaskObject:
+    """The object of ``task``; a clear error for an unknown task."""
+    try:
+        return TASK_OBJECTS[task]
+    except KeyError:
+        raise ConfigError("task", f"unknown task {task!r}; valid tasks: {list(TASKS)}") from None
+
+
+@contextlib.contextmanager
+def _quiet_empty_prefix() -> Iterator[None]:
+    """Silence MuJoCo's warning about attaching with an empty prefix (our asset names are
+    unique, so no prefix is needed); every other MuJoCo warning still goes through."""
+    previous = mujoco.get_mju_user_warning()
+
+    def forward(message: str) -> None:
+        if "empty prefix" in message:
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+    mujoco.set_mju_user_warning(forward)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*empty prefix.*", category=UserWarning)
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def build_scene_spec(task: str) -> mujoco.MjSpec:
+    """The composed (uncompiled) scene of ``task``."""
+    obj = task_object(task)
+    root = assets_dir()
+    scene = mujoco.MjSpec.from_file(str(root / "scene_base.xml"))
+    arm = mujoco.MjSpec.from_file(str(root / "panda_finger.xml"))
+    item = mujoco.MjSpec.from_file(str(root / "objects" / obj.asset))
+    mounts = [f for f in scene.frames if f.name == "object_mount"]
+    with _quiet_empty_prefix():
+        scene.attach(arm, frame=scene.worldbody.add_frame(), prefix="")
+        scene.attach(item, frame=mounts[0], prefix="")
+    scene.modelname = f"pbhw_{task}"
+    return scene
+
+
+def build_scene(task: str) -> mujoco.MjModel:
+    """The compiled scene of ``task``."""
+    spec = build_scene_spec(task)
+    with _quiet_empty_prefix():
+        return spec.compile()
+
+
+def export_scene(task: str, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``scene.xml`` (the composed task scene) and ``arm.xml`` (the arm alone).
+
+    Both are standalone and load with plain MuJoCo; ``arm.xml`` is what Pinocchio loads.
+    Returns (scene path, arm path).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    spec = build_scene_spec(task)
+    with _quiet_empty_prefix():
+        spec.compile()
+        xml = spec.to_xml()
+    scene_path = out / "scene.xml"
+    scene_path.write_text(xml)
+    arm_path = out / "arm.xml"
+    shutil.copyfile(arm_xml_path(), arm_path)
+    # Both must load on their own.
+    mujoco.MjModel.from_xml_path(str(scene_path))
+    mujoco.MjModel.from_xml_path(str(arm_path))
+    return scene_path, arm_path
