@@ -1,0 +1,215 @@
+"""The one safety layer between every controller and every arm, in sim as on the bench.
+
+Every torque command passes :meth:`SafetyLayer.filter` before ``Arm.write_torque``. In order:
+
+1. **invalid**: a wrong-length or NaN/Inf command raises InvalidCommandError and is not sent;
+2. **stop / watchdog**: after a latched stop (contact force), or when the command is older
+   than the watchdog timeout (or missing), the command is replaced by joint damping
+   (braking) until ``reset()`` / a fresh command;
+3. **contact_force**: the contact force estimated from ``tau_ext_hat_filtered`` above its
+   limit latches a stop (the motion stops; the arm is held by braking);
+4. **joint_limit**: inside the soft zone near a joint limit a spring-damper pushes back;
+5. **workspace**: outside the Cartesian box a spring-damper force (through J^T) pushes back;
+6. **torque_limit**: per-joint clamp;
+7. **rate_limit**: at most ``rate_limit_Nm_per_tick`` change from the previous command
+   (``tau_J_d``), so the arm never sees a torque discontinuity.
+
+Every intervention is counted per tick in :attr:`SafetyLayer.counts`, logged when it starts,
+and reported in the returned :class:`SafetyResult`, which carries the torque actually sent.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from pbhw.errors import InvalidCommandError
+from pbhw.force_estimation import wrench_from_joint_torques
+from pbhw.franka_constants import DOF, Q_MAX_RAD, Q_MIN_RAD
+from pbhw.interfaces.arm import validate_torque
+from pbhw.kinematics import ArmDynamics, ArmKinematics
+from pbhw.rig_config import SafetyConfig
+from pbhw.samples import FloatArray, RobotState
+
+log = logging.getLogger(__name__)
+
+INTERVENTIONS = (
+    "invalid",
+    "stopped",
+    "watchdog",
+    "contact_force",
+    "joint_limit",
+    "workspace",
+    "torque_limit",
+    "rate_limit",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyResult:
+    """What the safety layer did to one command.
+
+    Attributes:
+        tau_Nm: The torque to send (7,).
+        tau_requested_Nm: The controller's command (7,) (zeros when there was none).
+        interventions: Names of the interventions applied this tick (see INTERVENTIONS).
+        stopped: Whether a stop is latched.
+        contact_force_N: The contact-force estimate used for the check (3,).
+    """
+
+    tau_Nm: FloatArray
+    tau_requested_Nm: FloatArray
+    interventions: tuple[str, ...]
+    stopped: bool
+    contact_force_N: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """The start of an intervention: when, which, and why."""
+
+    time_s: float
+    kind: str
+    detail: str
+
+
+class SafetyLayer:
+    """Keeps torque commands inside the arm's contract and the rig's safety limits."""
+
+    def __init__(self, config: SafetyConfig, kinematics: ArmKinematics) -> None:
+        self.config = config
+        self.kin = kinematics
+        self.tau_limit = np.array(config.torque_limit_Nm)
+        self.ws_min = np.array(config.workspace_min_m)
+        self.ws_max = np.array(config.workspace_max_m)
+        self.soft_min = Q_MIN_RAD + config.joint_margin_rad
+        self.soft_max = Q_MAX_RAD - config.joint_margin_rad
+        self.counts: dict[str, int] = dict.fromkeys(INTERVENTIONS, 0)
+        self.events: list[SafetyEvent] = []
+        self.stop_cause = ""
+        self._active: frozenset[str] = frozenset()
+
+    @property
+    def stopped(self) -> bool:
+        return bool(self.stop_cause)
+
+    def reset(self) -> None:
+        """Clear a latched stop (after the cause is dealt with, e.g. the arm retracted)."""
+        if self.stop_cause:
+            log.info("safety stop cleared (was: %s)", self.stop_cause)
+        self.stop_cause = ""
+
+    def reset_counts(self) -> None:
+        self.counts = dict.fromkeys(INTERVENTIONS, 0)
+        self.events = []
+        self._active = frozenset()
+
+    def _record(self, t: float, kinds: list[str], details: dict[str, str]) -> None:
+        for k in kinds:
+            self.counts[k] += 1
+        now = frozenset(kinds)
+        for k in kinds:
+            if k in self._active:
+                continue
+            detail = details.get(k, "")
+            self.events.append(SafetyEvent(t, k, detail))
+            log.warning("safety: %s at t=%.3f s %s", k, t, detail)
+        self._active = now
+
+    def brake(self, state: RobotState) -> FloatArray:
+        """A braking command (joint damping), rate-limited from the previous command."""
+        tau = -self.config.stop_damping_Nm_s_per_rad * state.dq
+        return self._limit(tau, state.tau_J_d)[0]
+
+    def _limit(self, tau: FloatArray, tau_prev: FloatArray) -> tuple[FloatArray, bool, bool]:
+        clamped = np.minimum(np.maximum(tau, -self.tau_limit), self.tau_limit)
+        torque_hit = bool((clamped != tau).any())
+        r = self.config.rate_limit_Nm_per_tick
+        limited = np.minimum(np.maximum(clamped, tau_prev - r), tau_prev + r)
+        rate_hit = bool((limited != clamped).any())
+        return limited, torque_hit, rate_hit
+
+    def filter(
+        self,
+        state: RobotState,
+        tau_Nm: ArrayLike | None,
+        *,
+        command_time_s: float | None = None,
+        dynamics: ArmDynamics | None = None,
+    ) -> SafetyResult:
+        """The safe torque for this tick.
+
+        Args:
+            state: The arm state of this tick.
+            tau_Nm: The controller's command (7,), excluding gravity; None if it produced none.
+            command_time_s: When the controller computed it (clock of ``state.time``); the
+                watchdog brakes if it is older than ``watchdog_timeout_s``. None: fresh.
+            dynamics: Model terms at ``state`` if the controller has them (saves a Pinocchio
+                call); otherwise the Jacobian is computed here.
+        """
+        cfg = self.config
+        kinds: list[str] = []
+        details: dict[str, str] = {}
+        if tau_Nm is None:
+            requested = np.zeros(DOF)
+        else:
+            try:
+                requested = validate_torque(tau_Nm)
+            except InvalidCommandError as exc:
+                self._record(state.time, ["invalid"], {"invalid": str(exc)})
+                raise
+        J = dynamics.J if dynamics is not None else self.kin.jacobian(state.q)
+        f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
+        f_norm = float(np.sqrt(f_c @ f_c))
+        if not self.stopped and f_norm > cfg.contact_force_limit_N:
+            self.stop_cause = f"contact force {f_norm:.1f} N above the limit {cfg.contact_force_limit_N} N"
+            kinds.append("contact_force")
+            details["contact_force"] = self.stop_cause
+
+        stale = tau_Nm is None or (command_time_s is not None and state.time - command_time_s > cfg.watchdog_timeout_s)
+        if self.stopped:
+            kinds.append("stopped")
+            tau = -cfg.stop_damping_Nm_s_per_rad * state.dq
+        elif stale:
+            kinds.append("watchdog")
+            age = "none" if tau_Nm is None or command_time_s is None else f"{state.time - command_time_s:.3f} s"
+            details["watchdog"] = f"command age {age} > {cfg.watchdog_timeout_s} s"
+            tau = -cfg.stop_damping_Nm_s_per_rad * state.dq
+        else:
+            tau = requested.copy()
+
+        q, dq = state.q, state.dq
+        below, above = q < self.soft_min, q > self.soft_max
+        if below.any() or above.any():
+            k, d = cfg.joint_limit_stiffness_Nm_per_rad, cfg.joint_limit_damping_Nm_s_per_rad
+            push = np.where(below, k * (self.soft_min - q), 0.0) + np.where(above, k * (self.soft_max - q), 0.0)
+            tau += push - np.where(below | above, d * dq, 0.0)
+            kinds.append("joint_limit")
+            details["joint_limit"] = f"joints {[int(i) + 1 for i in np.flatnonzero(below | above)]} in the soft zone"
+
+        p = state.O_T_EE[:3, 3]
+        outside = (p < self.ws_min) | (p > self.ws_max)
+        if outside.any():
+            v = J[:3] @ dq
+            err = np.clip(p, self.ws_min, self.ws_max) - p
+            force = cfg.workspace_stiffness_N_per_m * err - np.where(outside, cfg.workspace_damping_N_s_per_m * v, 0.0)
+            tau += J[:3].T @ force
+            kinds.append("workspace")
+            details["workspace"] = f"end-effector at {np.round(p, 3).tolist()} outside the box"
+
+        tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
+        if torque_hit:
+            kinds.append("torque_limit")
+        if rate_hit:
+            kinds.append("rate_limit")
+        self._record(state.time, kinds, details)
+        return SafetyResult(
+            tau_Nm=tau,
+            tau_requested_Nm=requested,
+            interventions=tuple(kinds),
+            stopped=self.stopped,
+            contact_force_N=f_c,
+        )

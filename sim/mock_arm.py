@@ -1,0 +1,263 @@
+"""The mock Franka arm: the MuJoCo arm under libfranka's torque contract.
+
+What it enforces, as the real robot does (see :mod:`pbhw.interfaces.arm`):
+
+* ``read_state()`` advances the world by one control tick with the current command, then
+  returns the state; ``tau_J_d`` echoes the command the robot applied;
+* the robot adds gravity itself (MuJoCo's gravity compensation on the arm bodies);
+* a command change above 1 Nm per tick raises :class:`TorqueDiscontinuityError`, one beyond a
+  joint's torque limit :class:`TorqueLimitError`, a NaN/Inf or wrong-length command
+  :class:`InvalidCommandError` (never applied); a tick without a command reuses the previous
+  one and 20 in a row stop the arm (:class:`CommunicationError`);
+* external forces beyond the collision thresholds (per-joint external torque, or the contact
+  force norm) trigger a reflex: the brakes hold the arm and every ``write_torque`` raises
+  :class:`ReflexError` until ``recover()``; joint position or velocity limit violations stop
+  it likewise;
+* ``tau_J`` is the link-side joint torque (command + gravity) with sensor noise;
+  ``tau_ext_hat_filtered`` is the external joint torque from the contacts on the arm, with
+  estimation noise, low-pass filtered as the robot's own estimate is.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike
+from pbhw.sim.faults import FaultInjector
+from pbhw.sim.world import SimWorld
+
+from pbhw.errors import (
+    ArmError,
+    CommunicationError,
+    JointLimitError,
+    JointVelocityError,
+    ReflexError,
+    TorqueDiscontinuityError,
+    TorqueLimitError,
+)
+from pbhw.franka_constants import (
+    DOF,
+    DQ_MAX_RAD_S,
+    MAX_MISSED_COMMANDS,
+    Q_MAX_RAD,
+    Q_MIN_RAD,
+    TAU_MAX_NM,
+    TAU_RATE_MAX_NM_PER_TICK,
+)
+from pbhw.interfaces import Arm, requires_connection
+from pbhw.interfaces.arm import validate_torque
+from pbhw.rig_config import ArmConfig, FaultConfig
+from pbhw.samples import FloatArray, Health, RobotMode, RobotState
+
+# Numerical slack on the contract checks (commands computed to exactly 1 Nm must pass).
+_RATE_EPS_NM = 1e-9
+_LIMIT_EPS_RAD = 2e-3
+
+
+class MockArm(Arm):
+    """A simulated Franka arm behind the :class:`~pbhw.interfaces.Arm` interface."""
+
+    def __init__(
+        self, world: SimWorld, config: ArmConfig, faults: tuple[FaultConfig, ...] = (), name: str = "arm"
+    ) -> None:
+        super().__init__(name)
+        self.world = world
+        self.config = config
+        self._rng = world.rngs["arm"]
+        self._faults = FaultInjector(faults, name, world.rngs["faults"], allowed_kinds=("reflex",))
+        self._connected = False
+        self._tau_cmd = np.zeros(DOF)
+        self._tau_ext_filtered = np.zeros(DOF)
+        dt = config.control_period_s
+        self._ext_alpha = dt / (dt + 1.0 / (2.0 * np.pi * config.tau_ext_filter_cutoff_Hz))
+        self._torque_threshold = np.array(config.collision_torque_threshold_Nm)
+        self._missed = 0
+        self._written = True
+        self._error: ArmError | None = None
+        self._q_hold = np.zeros(DOF)
+        self._counters = {"ticks": 0, "reflexes": 0, "errors": 0, "missed_commands": 0}
+        self._f6 = np.zeros(6)
+        self._qfrc_ext = np.zeros(world.model.nv)
+        self._no_ext = np.zeros(DOF)
+        self._O_T_EE_template = np.eye(4)
+        self._noise_scale = np.repeat(
+            [config.q_noise_std_rad, config.tau_J_noise_std_Nm, config.tau_ext_noise_std_Nm], DOF
+        )
+
+    # -- lifecycle -------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self) -> None:
+        self._connected = True
+        self._tau_cmd[:] = 0.0
+        self._missed = 0
+        self._written = True
+
+    def close(self) -> None:
+        if self._connected:
+            self.world.data.ctrl[self.world.arm_actuator_ids] = 0.0
+        self._connected = False
+
+    def health(self) -> Health:
+        err = self._error
+        detail = "ok" if err is None else f"stopped: {err.franka_error}: {err}"
+        return Health(self._connected, self._connected and err is None, detail, dict(self._counters))
+
+    @property
+    def control_period_s(self) -> float:
+        return self.config.control_period_s
+
+    @property
+    def collision_thresholds(self) -> tuple[np.ndarray, float]:
+        return self._torque_threshold.copy(), self.config.collision_force_threshold_N
+
+    @property
+    def error(self) -> ArmError | None:
+        """The error that stopped the arm, or None."""
+        return self._error
+
+    # -- contract --------------------------------------------------------------------------
+    def _stop(self, error: ArmError) -> ArmError:
+        """Enter the stopped state: brakes hold the current joint positions."""
+        if self._error is None:
+            self._error = error
+            self._counters["errors"] += 1
+            if isinstance(error, ReflexError):
+                self._counters["reflexes"] += 1
+            self._q_hold = np.array(self.world.data.qpos[self.world.arm_qpos_adr])
+            self._tau_cmd[:] = 0.0
+            self.world.data.ctrl[self.world.arm_actuator_ids] = 0.0
+        return self._error
+
+    @requires_connection
+    def write_torque(self, tau_Nm: ArrayLike) -> None:
+        tau = validate_torque(tau_Nm)
+        if self._error is not None:
+            raise type(self._error)(f"arm is stopped ({self._error}); call recover() first")
+        step = np.abs(tau - self._tau_cmd)
+        if (step > TAU_RATE_MAX_NM_PER_TICK + _RATE_EPS_NM).any():
+            j = int(np.argmax(step))
+            raise self._stop(
+                TorqueDiscontinuityError(
+                    f"joint {j + 1} torque jumped {step[j]:.3f} Nm in one tick "
+                    f"(limit {TAU_RATE_MAX_NM_PER_TICK} Nm per tick)"
+                )
+            )
+        over = np.abs(tau) > TAU_MAX_NM
+        if over.any():
+            j = int(np.flatnonzero(over)[0])
+            raise self._stop(
+                TorqueLimitError(f"joint {j + 1} torque {tau[j]:.2f} Nm beyond its limit ±{TAU_MAX_NM[j]} Nm")
+            )
+        self._tau_cmd = tau
+        self.world.data.ctrl[self.world.arm_actuator_ids] = tau
+        self._written = True
+        self._missed = 0
+
+    @requires_connection
+    def recover(self) -> None:
+        self._error = None
+        self._tau_cmd = np.zeros(DOF)
+        self.world.data.ctrl[self.world.arm_actuator_ids] = 0.0
+        self._tau_ext_filtered[:] = 0.0
+        self._missed = 0
+        self._written = True
+
+    def _external_torque(self) -> tuple[FloatArray, float]:
+        """True external joint torques from the contacts on the arm, and the norm of the
+        total contact force on it in [N]."""
+        m, d, w = self.world.model, self.world.data, self.world
+        qfrc = self._qfrc_ext
+        qfrc[:] = 0.0
+        total = np.zeros(3)
+        for i in range(d.ncon):
+            con = d.contact[i]
+            b1 = int(m.geom_bodyid[con.geom1])
+            b2 = int(m.geom_bodyid[con.geom2])
+            on1, on2 = b1 in w.arm_body_ids, b2 in w.arm_body_ids
+            if on1 == on2:
+                continue
+            mujoco.mj_contactForce(m, d, i, self._f6)
+            # Contact-frame force (normal first) to world; it acts on geom2, opposite on geom1.
+            f_world = con.frame.reshape(3, 3).T @ self._f6[:3]
+            f_on_arm = -f_world if on1 else f_world
+            total += f_on_arm
+            mujoco.mj_applyFT(m, d, f_on_arm, np.zeros(3), con.pos, b1 if on1 else b2, qfrc)
+        return qfrc[w.arm_dof_adr].copy(), float(np.linalg.norm(total))
+
+    @requires_connection
+    def read_state(self) -> RobotState:
+        w, d = self.world, self.world.data
+        if not self._written:
+            self._missed += 1
+            self._counters["missed_commands"] += 1
+            if self._missed >= MAX_MISSED_COMMANDS and self._error is None:
+                self._stop(CommunicationError(f"{self._missed} control ticks in a row without a command"))
+        self._written = False
+        w.step()
+        self._counters["ticks"] += 1
+        if self._error is not None:
+            d.qpos[w.arm_qpos_adr] = self._q_hold
+            d.qvel[w.arm_dof_adr] = 0.0
+            mujoco.mj_forward(w.model, d)
+
+        q = d.qpos[w.arm_qpos_adr]
+        dq = d.qvel[w.arm_dof_adr]
+        if d.ncon:
+            tau_ext, force_N = self._external_torque()
+        else:
+            tau_ext, force_N = self._no_ext, 0.0
+        now = w.clock.now()
+        if self._error is None:
+            self._check_limits(q, dq, tau_ext, force_N, now)
+
+        # One draw for all sensor noise: q, tau_J, tau_ext (deterministic per seed).
+        noise = self._rng.standard_normal(3 * DOF) * self._noise_scale
+        self._tau_ext_filtered += self._ext_alpha * (tau_ext + noise[2 * DOF :] - self._tau_ext_filtered)
+        tau_J = self._tau_cmd + d.qfrc_gravcomp[w.arm_dof_adr] + noise[DOF : 2 * DOF]
+        O_T_EE = self._O_T_EE_template.copy()
+        O_T_EE[:3, :3] = d.site_xmat[w.ee_site_id].reshape(3, 3)
+        O_T_EE[:3, 3] = d.site_xpos[w.ee_site_id]
+        stopped = self._error is not None
+        return RobotState(
+            time=now,
+            host_time=now,
+            q=q + noise[:DOF],
+            dq=dq,
+            tau_J=tau_J,
+            tau_J_d=self._tau_cmd.copy(),
+            tau_ext_hat_filtered=self._tau_ext_filtered.copy(),
+            O_T_EE=O_T_EE,
+            robot_mode=RobotMode.REFLEX if stopped else RobotMode.MOVE,
+            last_error=self._error.franka_error if self._error is not None else "",
+        )
+
+    def _check_limits(self, q: FloatArray, dq: FloatArray, tau_ext: FloatArray, force_N: float, t: float) -> None:
+        injected = None if self._faults.empty else self._faults.onset("reflex", t)
+        if injected is not None:
+            self._stop(ReflexError(f"injected reflex fault at t={t:.3f} s"))
+            return
+        over = np.abs(tau_ext) > self._torque_threshold
+        if over.any():
+            j = int(np.flatnonzero(over)[0])
+            err: ArmError = ReflexError(
+                f"joint {j + 1} external torque {tau_ext[j]:.1f} Nm beyond the collision threshold "
+                f"{self._torque_threshold[j]:.1f} Nm"
+            )
+            err.franka_error = "joint_reflex"
+            self._stop(err)
+        elif force_N > self.config.collision_force_threshold_N:
+            self._stop(
+                ReflexError(
+                    f"contact force {force_N:.1f} N beyond the collision threshold "
+                    f"{self.config.collision_force_threshold_N:.1f} N"
+                )
+            )
+        elif ((q < Q_MIN_RAD - _LIMIT_EPS_RAD) | (q > Q_MAX_RAD + _LIMIT_EPS_RAD)).any():
+            j = int(np.flatnonzero((q < Q_MIN_RAD - _LIMIT_EPS_RAD) | (q > Q_MAX_RAD + _LIMIT_EPS_RAD))[0])
+            self._stop(JointLimitError(f"joint {j + 1} at {q[j]:.4f} rad outside [{Q_MIN_RAD[j]}, {Q_MAX_RAD[j]}]"))
+        elif (np.abs(dq) > DQ_MAX_RAD_S).any():
+            j = int(np.argmax(np.abs(dq) / DQ_MAX_RAD_S))
+            self._stop(JointVelocityError(f"joint {j + 1} velocity {dq[j]:.3f} rad/s beyond ±{DQ_MAX_RAD_S[j]}"))
