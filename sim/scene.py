@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import shutil
 import warnings
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
@@ -114,20 +115,42 @@ def build_scene(task: str) -> mujoco.MjModel:
 def export_scene(task: str, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``scene.xml`` (the composed task scene) and ``arm.xml`` (the arm alone).
 
-    Both are standalone and load with plain MuJoCo; ``arm.xml`` is what Pinocchio loads.
+    ``scene.xml`` is ``scene_base.xml`` that attaches (MJCF ``<attach>``) ``arm.xml`` and the
+    task object's file, both copied beside it, so the arm MuJoCo simulates is byte for byte the
+    file Pinocchio loads (``MjSpec.to_xml`` would round every number to 6 significant digits,
+    and reorders the bodies, scrambling the keyframe). Both load with plain MuJoCo.
     Returns (scene path, arm path).
     """
+    obj = task_object(task)  # ConfigError for an unknown task, before anything is written
+    root = assets_dir()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    spec = build_scene_spec(task)
-    with _quiet_empty_prefix():
-        spec.compile()
-        xml = spec.to_xml()
-    scene_path = out / "scene.xml"
-    scene_path.write_text(xml)
     arm_path = out / "arm.xml"
     shutil.copyfile(arm_xml_path(), arm_path)
-    # Both must load on their own.
-    mujoco.MjModel.from_xml_path(str(scene_path))
-    mujoco.MjModel.from_xml_path(str(arm_path))
+    object_src = root / "objects" / obj.asset
+    shutil.copyfile(object_src, out / obj.asset)
+    object_body = mujoco.MjSpec.from_file(str(object_src)).worldbody.first_body().name
+
+    xml = ET.parse(root / "scene_base.xml").getroot()
+    xml.set("model", f"pbhw_{task}")
+    asset = xml.find("asset")
+    if asset is None:
+        asset = ET.SubElement(xml, "asset")
+    ET.SubElement(asset, "model", name="arm", file=arm_path.name)
+    ET.SubElement(asset, "model", name="object", file=obj.asset)
+    world = xml.find("worldbody")
+    assert world is not None
+    # Same order as build_scene_spec: the arm first, then the object at its mount.
+    ET.SubElement(world, "attach", model="arm", body="link0", prefix="")
+    mount = world.find("frame[@name='object_mount']")
+    assert mount is not None, "scene_base.xml lost its object_mount frame"
+    world.remove(mount)
+    world.append(mount)
+    ET.SubElement(mount, "attach", model="object", body=object_body, prefix="")
+    scene_path = out / "scene.xml"
+    ET.indent(xml)
+    scene_path.write_text(ET.tostring(xml, encoding="unicode") + "\n")
+    with _quiet_empty_prefix():
+        mujoco.MjModel.from_xml_path(str(scene_path))
+        mujoco.MjModel.from_xml_path(str(arm_path))
     return scene_path, arm_path

@@ -16,7 +16,8 @@
       <geom name="dial_panel" type="box" pos="0.03 0 0.1" size="0.03 0.07 0.1" rgba="0.2 0.3 0.6 1" mass="0.8"/>
       <body name="dial_knob" pos="0 0 0.15">
         <joint name="dial_joint" type="hinge" axis="1 0 0" range="0 4.712" damping="0.005"
-               frictionloss="0.02" armature="1e-4" limited="true" solreflimit="0.004 1"/>
+               frictionloss="0.02" armature="1e-4" limited="true"
+               solreffriction="0.002 1" solimpfriction="0.999 0.999 0.001" solreflimit="0.004 1"/>
         <geom name="dial_knob" type="cylinder" fromto="0 0 0 -0.02 0 0" size="0.02" rgba="0.1 0.1 0.1 1" mass="0.02"/>
         <geom name="dial_fin" type="box" pos="-0.014 -0.03 0" size="0.006 0.03 0.006" rgba="0.95 0.6 0.1 1" mass="0.008"/>
         <site name="dial_fin_end" pos="-0.014 -0.05 0.006" size="0.002" group="4"/>
