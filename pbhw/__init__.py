@@ -7,6 +7,12 @@ Quick start::
         state = rig.arm.read_state()
 """
 
+import os
+
+# Offscreen rendering without a display or GPU (EGL on Mesa); must be set before MuJoCo is
+# first imported. Set MUJOCO_GL yourself to use another backend.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from pbhw.errors import (
     ArmError,
     CommunicationError,

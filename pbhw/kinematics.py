@@ -32,6 +32,8 @@ class ArmDynamics:
         dJ_dq: J_dot @ dq (6,), the classical acceleration of the EE at zero joint acceleration.
         M: Joint-space mass matrix (7, 7), symmetric, with armature.
         Minv: Its inverse (7, 7).
+        Lambda: Operational-space inertia (J M^-1 J^T + damping I)^-1 (6, 6), damped near
+            singularities by the kinematics' ``task_damping``.
         c: Coriolis and centrifugal torques C(q, dq) @ dq in [Nm], (7,).
         g: Gravity torques in [Nm], (7,).
     """
@@ -43,6 +45,7 @@ class ArmDynamics:
     dJ_dq: FloatArray
     M: FloatArray
     Minv: FloatArray
+    Lambda: FloatArray
     c: FloatArray
     g: FloatArray
 
@@ -58,7 +61,7 @@ def _symmetrize_upper(A: FloatArray, lower: tuple[np.ndarray, np.ndarray]) -> Fl
 class ArmKinematics:
     """Pinocchio model of the arm built from its MJCF file (``buildModelFromMJCF``)."""
 
-    def __init__(self, mjcf_path: str | Path, ee_frame: str = EE_SITE) -> None:
+    def __init__(self, mjcf_path: str | Path, ee_frame: str = EE_SITE, task_damping: float = 1e-3) -> None:
         self.model = pin.buildModelFromMJCF(str(mjcf_path))
         if self.model.nv != DOF:
             raise PbhwError(f"{mjcf_path}: expected a {DOF}-DoF arm, Pinocchio found nv={self.model.nv}")
@@ -71,6 +74,7 @@ class ArmKinematics:
         self.damping = np.array(self.model.damping, dtype=float)
         self._zero = np.zeros(self.model.nv)
         self._lower = np.tril_indices(self.model.nv, -1)
+        self.task_damping = task_damping
 
     def frame_id(self, name: str) -> int:
         if not self.model.existFrame(name):
@@ -113,14 +117,18 @@ class ArmKinematics:
         M = _symmetrize_upper(data.M, self._lower)
         Minv = _symmetrize_upper(pin.computeMinverse(model, data, q), self._lower)
         g = np.array(data.g)
+        J = np.array(J)
+        Lambda_inv = J @ (Minv @ J.T)
+        Lambda_inv.flat[::7] += self.task_damping
         return ArmDynamics(
             q=q,
             dq=dq,
             O_T_EE=oMf.homogeneous,
-            J=np.array(J),
+            J=J,
             dJ_dq=np.concatenate((acc.linear, acc.angular)),
             M=M,
             Minv=Minv,
+            Lambda=np.linalg.inv(Lambda_inv),
             c=data.nle - g,
             g=g,
         )

@@ -5,7 +5,7 @@ The action of the policies is the end-effector's linear acceleration a_des in [m
 reference R_ref, with a posture task in the null space:
 
     xdd_task = [a_des; Kp_o log(R_ref R^T) - Kd_o w] - Jdot dq
-    Lambda   = (J M^-1 J^T + lambda I)^-1
+    Lambda   = (J M^-1 J^T + lambda I)^-1   (ArmDynamics.Lambda)
     tau      = J^T Lambda xdd_task + (M - J^T Lambda J) qdd_posture + C dq + D dq
 
 with qdd_posture = Kp_q (q_posture - q) - Kd_q dq. (M - J^T Lambda J) = M N is the posture
@@ -15,6 +15,7 @@ the robot adds it (libfranka's torque contract). D dq compensates the model's jo
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +57,6 @@ class CartesianAccelerationController:
         self.config = config
         self.q_posture = np.array(q_posture_rad, dtype=float)
         self.R_ref: FloatArray | None = None if R_ref is None else np.array(R_ref, dtype=float)
-        self._eye6 = np.eye(6)
 
     def hold_orientation(self, R_ref: ArrayLike) -> None:
         """Set the end-effector orientation to hold (rotation matrix, base frame)."""
@@ -66,30 +66,24 @@ class CartesianAccelerationController:
         """Torques (7,) tracking ``a_des_m_s2`` (3,) at ``state``; ``dynamics`` are the
         model terms at that state if the caller already computed them."""
         a_des = np.asarray(a_des_m_s2, dtype=float)
-        if a_des.shape != (3,) or not np.all(np.isfinite(a_des)):
+        if a_des.shape != (3,) or not np.isfinite(a_des).all():
             raise InvalidCommandError(f"desired acceleration must be 3 finite values, got {a_des!r}")
         cfg = self.config
-        norm = float(np.linalg.norm(a_des))
+        norm = math.sqrt(a_des @ a_des)
         if norm > cfg.max_accel_m_s2:
             a_des = a_des * (cfg.max_accel_m_s2 / norm)
         dyn = dynamics if dynamics is not None else self.kin.compute(state.q, state.dq)
         R = dyn.O_T_EE[:3, :3]
         if self.R_ref is None:
             self.R_ref = R.copy()
-        J, M, dq = dyn.J, dyn.M, state.dq
+        J, dq = dyn.J, state.dq
         e_rot = pin.log3(self.R_ref @ R.T)
-        w = J[3:] @ dq
-        xdd = np.empty(6)
-        xdd[:3] = a_des
-        xdd[3:] = cfg.orientation_kp_per_s2 * e_rot - cfg.orientation_kd_per_s * w
-        xdd -= dyn.dJ_dq
-        Minv_Jt = dyn.Minv @ J.T
-        Lambda_inv = J @ Minv_Jt
-        Lambda_inv += cfg.damping_lambda * self._eye6
-        Lambda = np.linalg.inv(Lambda_inv)
-        JtLambda = J.T @ Lambda
+        alpha = cfg.orientation_kp_per_s2 * e_rot - cfg.orientation_kd_per_s * (J[3:] @ dq)
         qdd_posture = cfg.nullspace_kp_per_s2 * (self.q_posture - state.q) - cfg.nullspace_kd_per_s * dq
-        tau = JtLambda @ xdd + M @ qdd_posture - JtLambda @ (J @ qdd_posture) + dyn.c + self.kin.damping * dq
+        # Task-space acceleration left for the task after the posture's share: the posture
+        # acceleration then acts only in the null space (M - J^T Lambda J) qdd_posture.
+        y = np.concatenate((a_des, alpha)) - dyn.dJ_dq - J @ qdd_posture
+        tau = J.T @ (dyn.Lambda @ y) + dyn.M @ qdd_posture + dyn.c + self.kin.damping * dq
         return OscCommand(tau_Nm=tau, a_cmd_m_s2=a_des, dynamics=dyn)
 
 

@@ -88,7 +88,7 @@ class ControlConfig:
     orientation_kd_per_s: float = param(40.0, bounds=(0.0, 1e3))
     nullspace_kp_per_s2: float = param(25.0, bounds=(0.0, 1e3), doc="posture stiffness")
     nullspace_kd_per_s: float = param(10.0, bounds=(0.0, 1e3))
-    damping_lambda: float = param(1e-3, bounds=(0.0, 1.0), doc="damped inverse regulariser")
+    damping_lambda: float = param(1e-3, bounds=(0.0, 1.0), doc="damping of the operational-space inertia inverse")
     max_accel_m_s2: float = param(20.0, bounds=(0.1, 200.0), doc="clip of the commanded accel")
     reach_kp_per_s2: float = param(400.0, bounds=(1.0, 1e4), doc="demo target stiffness")
     reach_kd_per_s: float = param(40.0, bounds=(0.1, 1e3))

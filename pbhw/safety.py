@@ -161,8 +161,14 @@ class SafetyLayer:
             except InvalidCommandError as exc:
                 self._record(state.time, ["invalid"], {"invalid": str(exc)})
                 raise
-        J = dynamics.J if dynamics is not None else self.kin.jacobian(state.q)
-        f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
+        if dynamics is not None:
+            J = dynamics.J
+            # Dynamically consistent inverse of tau_ext = J^T F: F = Lambda J M^-1 tau_ext
+            # (equal to the least-squares wrench when the contact is at the end-effector).
+            f_c = (dynamics.Lambda @ (J @ (dynamics.Minv @ state.tau_ext_hat_filtered)))[:3]
+        else:
+            J = self.kin.jacobian(state.q)
+            f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
         f_norm = float(np.sqrt(f_c @ f_c))
         if not self.stopped and f_norm > cfg.contact_force_limit_N:
             self.stop_cause = f"contact force {f_norm:.1f} N above the limit {cfg.contact_force_limit_N} N"
@@ -183,7 +189,7 @@ class SafetyLayer:
 
         q, dq = state.q, state.dq
         below, above = q < self.soft_min, q > self.soft_max
-        if below.any() or above.any():
+        if (below | above).any():
             k, d = cfg.joint_limit_stiffness_Nm_per_rad, cfg.joint_limit_damping_Nm_s_per_rad
             push = np.where(below, k * (self.soft_min - q), 0.0) + np.where(above, k * (self.soft_max - q), 0.0)
             tau += push - np.where(below | above, d * dq, 0.0)

@@ -23,8 +23,6 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
-from pbhw.sim.faults import FaultInjector
-from pbhw.sim.world import SimWorld
 
 from pbhw.errors import (
     ArmError,
@@ -48,6 +46,8 @@ from pbhw.interfaces import Arm, requires_connection
 from pbhw.interfaces.arm import validate_torque
 from pbhw.rig_config import ArmConfig, FaultConfig
 from pbhw.samples import FloatArray, Health, RobotMode, RobotState
+from pbhw.sim.faults import FaultInjector
+from pbhw.sim.world import SimWorld
 
 # Numerical slack on the contract checks (commands computed to exactly 1 Nm must pass).
 _RATE_EPS_NM = 1e-9
@@ -79,6 +79,8 @@ class MockArm(Arm):
         self._f6 = np.zeros(6)
         self._qfrc_ext = np.zeros(world.model.nv)
         self._no_ext = np.zeros(DOF)
+        self._q_lo = Q_MIN_RAD - _LIMIT_EPS_RAD
+        self._q_hi = Q_MAX_RAD + _LIMIT_EPS_RAD
         self._O_T_EE_template = np.eye(4)
         self._noise_scale = np.repeat(
             [config.q_noise_std_rad, config.tau_J_noise_std_Nm, config.tau_ext_noise_std_Nm], DOF
@@ -239,6 +241,15 @@ class MockArm(Arm):
         if injected is not None:
             self._stop(ReflexError(f"injected reflex fault at t={t:.3f} s"))
             return
+        # One vectorised test on the nominal path; the details only when something is off.
+        bad = (
+            (q < self._q_lo)
+            | (q > self._q_hi)
+            | (np.abs(dq) > DQ_MAX_RAD_S)
+            | (np.abs(tau_ext) > self._torque_threshold)
+        )
+        if not bad.any() and force_N <= self.config.collision_force_threshold_N:
+            return
         over = np.abs(tau_ext) > self._torque_threshold
         if over.any():
             j = int(np.flatnonzero(over)[0])
@@ -255,8 +266,8 @@ class MockArm(Arm):
                     f"{self.config.collision_force_threshold_N:.1f} N"
                 )
             )
-        elif ((q < Q_MIN_RAD - _LIMIT_EPS_RAD) | (q > Q_MAX_RAD + _LIMIT_EPS_RAD)).any():
-            j = int(np.flatnonzero((q < Q_MIN_RAD - _LIMIT_EPS_RAD) | (q > Q_MAX_RAD + _LIMIT_EPS_RAD))[0])
+        elif ((q < self._q_lo) | (q > self._q_hi)).any():
+            j = int(np.flatnonzero((q < self._q_lo) | (q > self._q_hi))[0])
             self._stop(JointLimitError(f"joint {j + 1} at {q[j]:.4f} rad outside [{Q_MIN_RAD[j]}, {Q_MAX_RAD[j]}]"))
         elif (np.abs(dq) > DQ_MAX_RAD_S).any():
             j = int(np.argmax(np.abs(dq) / DQ_MAX_RAD_S))
