@@ -13,13 +13,13 @@ from collections.abc import Callable
 
 import mujoco
 import numpy as np
-from pbhw.sim.scene import TaskObject, build_scene, task_object
 
 from pbhw.clock import SimClock
 from pbhw.errors import ConfigError
 from pbhw.franka_constants import ACTUATOR_NAMES, ARM_BODIES, DOF, EE_SITE, JOINT_NAMES, Q_READY_RAD
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray
+from pbhw.sim.scene import TaskObject, build_scene, task_object
 
 TickHook = Callable[[], None]
 

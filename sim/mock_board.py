@@ -1,0 +1,444 @@
+"""A simple mock of the sensor board: reward sensors read from the task object's joint, and
+the finger LED toggled in the MuJoCo model.
+
+This mock works at the level of samples, not bytes; a later one speaks the board's wire
+protocol.
+
+Clocks
+------
+The board is a separate microcontroller with its own clock::
+
+    board_time_s = world_time_s * (1 + clock_drift_ppm * 1e-6) + clock_offset_s
+
+Reward samples are taken every ``1 / sample_rate_Hz`` of *board* time (at the first control
+tick at or after each due time) and carry the board time of that tick. ``host_time`` is the
+simulation time at which the host received the sample (later than the sample under a
+``late`` fault). Staleness (:meth:`MockSensorBoard.read_reward`) is measured on the host
+clock from the moment the sample was taken.
+
+Readings
+--------
+Only the task object in the scene is measured (``world.task.joint``); the other two sensors
+read their reset values (0 rad, 0 V). The breaker outputs :data:`BREAKER_ON_VOLTS` while its
+rocker is past centre (joint angle > 0 rad), else 0 V; ``breaker_on`` is the output of a
+Schmitt trigger with debounce on those volts (:class:`BreakerDebouncer`), so a rocker
+dithering around centre does not chatter.
+
+LED
+---
+:meth:`MockSensorBoard.set_led_pattern` starts a blink pattern at once (LED on first), with
+edges scheduled on the board clock: on for ``duty * period_s``, off for the rest. With
+``pseudo_random`` each half period is lengthened by :data:`PRBS_STRETCH` of itself when the
+next bit of a 16-bit LFSR (:func:`lfsr16_bits`, seeded with ``pattern.seed``) is 1. The board
+switches the MJCF light ``finger_led`` (``model.light_active``) at the control tick at or after
+each scheduled edge and reports a :class:`~pbhw.samples.LedEdge` with the board time of that
+tick (the instant the light really changed in the world). A camera whose tick hook runs
+before the board's sees an edge one frame later: connect the board before the cameras.
+
+Faults (``RigConfig.faults`` with ``device`` equal to the board's ``name``)
+-------------------------------------------------------------------------
+* ``drop``: a reward sample or an LED edge report is lost (its ``seq`` is used, so a gap
+  shows; the LED itself still switches);
+* ``late``: a sample or edge report reaches the host ``delay_s`` later;
+* ``disconnect``: the link is down: every call raises
+  :class:`~pbhw.errors.DeviceDisconnectedError`, reports sent meanwhile are lost, the board
+  keeps running (its LED keeps blinking).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterator
+
+import mujoco
+
+from pbhw.errors import ConfigError, DeviceDisconnectedError, InvalidCommandError, StaleDataError
+from pbhw.franka_constants import FINGER_LED
+from pbhw.interfaces import BoardInfo, LedPattern, SensorBoard, requires_connection
+from pbhw.rig_config import BoardConfig
+from pbhw.samples import Health, LedEdge, RewardSample
+from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.world import SimWorld
+
+FIRMWARE_VERSION = "sim-0.1"
+PROTOCOL_VERSION = 1
+
+BOARD_FAULT_KINDS = ("drop", "late", "disconnect")
+"""Fault kinds the board accepts."""
+
+BREAKER_ON_VOLTS = 5.0
+"""Breaker output in [V] while the rocker is past centre."""
+BREAKER_ON_THRESHOLD_V = 3.0
+"""The debounced state may switch on only at or above this voltage [V]."""
+BREAKER_OFF_THRESHOLD_V = 1.5
+"""The debounced state may switch off only at or below this voltage [V]."""
+BREAKER_DEBOUNCE_S = 0.03
+"""How long [s] the volts must stay beyond a threshold before ``breaker_on`` follows."""
+
+PRBS_STRETCH = 0.5
+"""Fraction by which a pseudo-random LED half period is lengthened when its bit is 1."""
+
+# Which RewardSample field the task object's joint drives.
+_JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
+_TIME_EPS_S = 1e-9
+
+
+def lfsr16_bits(seed: int) -> Iterator[int]:
+    """Endless bits of a maximal-length 16-bit Galois LFSR (polynomial x^16+x^14+x^13+x^11+1,
+    taps 0xB400, period 65535), the sequence the board firmware uses.
+
+    The state starts at ``seed & 0xFFFF`` (1 if that is 0); each step yields the low bit and
+    shifts.
+    """
+    state = seed & 0xFFFF or 1
+    while True:
+        bit = state & 1
+        state >>= 1
+        if bit:
+            state ^= 0xB400
+        yield bit
+
+
+def led_half_periods_s(pattern: LedPattern) -> Iterator[float]:
+    """Durations in [s] of the LED's half periods, on first: on, off, on, ..."""
+    on_s = pattern.duty * pattern.period_s
+    off_s = pattern.period_s - on_s
+    bits = lfsr16_bits(pattern.seed) if pattern.pseudo_random else None
+    on = True
+    while True:
+        half_s = on_s if on else off_s
+        if bits is not None and next(bits):
+            half_s *= 1.0 + PRBS_STRETCH
+        yield half_s
+        on = not on
+
+
+class BreakerDebouncer:
+    """Schmitt trigger with debounce on the breaker voltage.
+
+    The state switches on after ``count`` consecutive samples at or above ``on_threshold_V``
+    and off after ``count`` consecutive samples at or below ``off_threshold_V``; samples in
+    between, or back on the current side, restart the count. The first sample sets the state
+    directly (the board reads the breaker at power-up).
+
+    Args:
+        count: Consecutive samples needed to switch (>= 1).
+        on_threshold_V, off_threshold_V: Thresholds in [V], ``off < on``.
+    """
+
+    def __init__(
+        self,
+        count: int,
+        on_threshold_V: float = BREAKER_ON_THRESHOLD_V,
+        off_threshold_V: float = BREAKER_OFF_THRESHOLD_V,
+    ) -> None:
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        if not off_threshold_V < on_threshold_V:
+            raise ValueError(f"off_threshold_V {off_threshold_V} must be < on_threshold_V {on_threshold_V}")
+        self.count = count
+        self.on_threshold_V = on_threshold_V
+        self.off_threshold_V = off_threshold_V
+        self.state: bool | None = None
+        self._run = 0
+
+    def update(self, volts: float) -> bool:
+        """Feed one sample in [V]; returns the debounced state."""
+        if self.state is None:
+            self.state = volts >= self.on_threshold_V
+            return self.state
+        towards_other = volts <= self.off_threshold_V if self.state else volts >= self.on_threshold_V
+        self._run = self._run + 1 if towards_other else 0
+        if self._run >= self.count:
+            self.state = not self.state
+            self._run = 0
+        return self.state
+
+    def reset(self) -> None:
+        """Forget the state (as at power-up)."""
+        self.state = None
+        self._run = 0
+
+
+def _check_pattern(pattern: LedPattern) -> None:
+    if not (math.isfinite(pattern.period_s) and pattern.period_s > 0.0):
+        raise InvalidCommandError(f"LED period_s must be finite and > 0, got {pattern.period_s}")
+    if not 0.0 < pattern.duty < 1.0:
+        raise InvalidCommandError(f"LED duty must be in (0, 1), got {pattern.duty}")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Taken:
+    """A reward sample with the host time at which it was taken (for staleness)."""
+
+    sample: RewardSample
+    taken_host_s: float
+
+
+class MockSensorBoard(SensorBoard):
+    """The sensor board in simulation (reward sensors + finger LED), in lockstep with the
+    world.
+
+    Args:
+        world: The simulated world (its task object and the ``finger_led`` light).
+        config: Sample rate, default LED pattern, board clock offset and drift.
+        name: Device name: selects the faults addressed to it and names its random stream.
+
+    ``counters`` (also in :meth:`health`): ``samples`` delivered, ``dropped`` samples,
+    ``late`` reports (samples and edges), ``edges`` switched, ``edges_dropped`` edge reports,
+    ``disconnected`` reports lost while the link was down, ``stale_reads``.
+    """
+
+    def __init__(self, world: SimWorld, config: BoardConfig, name: str = "board") -> None:
+        super().__init__(name)
+        self._world = world
+        self._config = config
+        self._period_s = 1.0 / config.sample_rate_Hz
+        try:
+            self._sensor = _JOINT_SENSOR[world.task.joint]
+        except KeyError:
+            raise ConfigError(
+                "task", f"no reward sensor for joint {world.task.joint!r}; known: {sorted(_JOINT_SENSOR)}"
+            ) from None
+        led_id = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
+        if led_id < 0:
+            raise ConfigError("arm", f"the scene has no light {FINGER_LED!r} (the finger LED)")
+        self._led_id = led_id
+        rng = device_rng(world, name)
+        self._faults = FaultInjector(world.config.faults, name, rng.spawn(1)[0], allowed_kinds=BOARD_FAULT_KINDS)
+        self._debouncer = BreakerDebouncer(max(1, round(BREAKER_DEBOUNCE_S * config.sample_rate_Hz)))
+        self._connected = False
+        self._pending_samples: DelayLine[_Taken] = DelayLine()
+        self._pending_edges: DelayLine[LedEdge] = DelayLine()
+        self._latest: _Taken | None = None
+        self._edges: list[LedEdge] = []
+        self._b_connect_s = 0.0
+        self._slot = 0
+        self._sample_seq = 0
+        self._edge_seq = 0
+        self._pattern: LedPattern | None = None
+        self._halves: Iterator[float] | None = None
+        self._next_edge_b_s = 0.0
+        self._next_edge_on = True
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("samples", "dropped", "late", "edges", "edges_dropped", "disconnected", "stale_reads"), 0
+        )
+
+    # -- clocks -----------------------------------------------------------------------------
+    def _board_time_s(self, world_time_s: float) -> float:
+        c = self._config
+        return world_time_s * (1.0 + c.clock_drift_ppm * 1e-6) + c.clock_offset_s
+
+    @property
+    def default_led_pattern(self) -> LedPattern:
+        """The LED pattern of the board config (period, duty, pseudo-random)."""
+        c = self._config
+        return LedPattern(period_s=c.led_period_s, duty=c.led_duty, pseudo_random=c.led_pseudo_random)
+
+    @property
+    def led_pattern(self) -> LedPattern | None:
+        """The pattern the LED is blinking with, or None when it is off."""
+        return self._pattern
+
+    @property
+    def led_on(self) -> bool:
+        """Whether the finger LED is lit in the world now."""
+        return bool(self._world.model.light_active[self._led_id])
+
+    # -- lifecycle --------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def connect(self) -> None:
+        """Start sampling on the world's ticks with the LED off (no-op if connected)."""
+        if self._connected:
+            return
+        self._pending_samples.clear()
+        self._pending_edges.clear()
+        self._latest = None
+        self._edges.clear()
+        self._debouncer.reset()
+        self._b_connect_s = self._board_time_s(self._world.clock.now())
+        self._slot = 0
+        self._sample_seq = 0
+        self._edge_seq = 0
+        self._pattern = None
+        self._halves = None
+        self._set_light(False)
+        self._world.add_tick_hook(self._on_tick)
+        self._connected = True
+
+    def close(self) -> None:
+        """Stop sampling and switch the LED off. Idempotent."""
+        if not self._connected:
+            return
+        self._world.remove_tick_hook(self._on_tick)
+        self._pattern = None
+        self._halves = None
+        self._set_light(False)
+        self._pending_samples.clear()
+        self._pending_edges.clear()
+        self._connected = False
+
+    def health(self) -> Health:
+        counters = dict(self.counters)
+        if not self._connected:
+            return Health(connected=False, ok=False, detail="closed", counters=counters)
+        now = self._world.clock.now()
+        if self._faults.disconnected(now):
+            return Health(connected=False, ok=False, detail="link down (injected disconnect)", counters=counters)
+        if self._latest is None:
+            return Health(connected=True, ok=True, detail="waiting for the first sample", counters=counters)
+        age_s = now - self._latest.taken_host_s
+        if age_s > 3.0 * self._period_s:
+            return Health(
+                connected=True, ok=False, detail=f"newest sample is {age_s * 1e3:.1f} ms old", counters=counters
+            )
+        return Health(connected=True, ok=True, detail="streaming", counters=counters)
+
+    @requires_connection
+    def info(self) -> BoardInfo:
+        self._check_link()
+        return BoardInfo(
+            firmware_version=FIRMWARE_VERSION, protocol_version=PROTOCOL_VERSION, board_id=f"sim-{self.name}"
+        )
+
+    @property
+    def sample_period_s(self) -> float:
+        return self._period_s
+
+    # -- reward sensors ---------------------------------------------------------------------
+    @requires_connection
+    def latest_reward(self) -> RewardSample | None:
+        self._check_link()
+        return None if self._latest is None else self._latest.sample
+
+    @requires_connection
+    def read_reward(self, max_age_s: float | None = None) -> RewardSample:
+        """The newest sample; StaleDataError if taken more than ``max_age_s`` [s] ago (default
+        three sample periods) on the host clock, or if there is none yet."""
+        limit_s = 3.0 * self._period_s if max_age_s is None else max_age_s
+        if not limit_s > 0.0:
+            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
+        self._check_link()
+        taken = self._latest
+        age_s = math.inf if taken is None else self._world.clock.now() - taken.taken_host_s
+        if taken is None or age_s > limit_s:
+            self.counters["stale_reads"] += 1
+            raise StaleDataError(self.name, age_s, limit_s)
+        return taken.sample
+
+    # -- LED --------------------------------------------------------------------------------
+    @requires_connection
+    def set_led_pattern(self, pattern: LedPattern | None) -> None:
+        """Start ``pattern`` now (LED on first), or switch the LED off with ``None``."""
+        self._check_link()
+        now = self._world.clock.now()
+        if pattern is None:
+            self._pattern = None
+            self._halves = None
+            self._switch_led(False, now)
+            return
+        _check_pattern(pattern)
+        self._pattern = pattern
+        self._halves = led_half_periods_s(pattern)
+        self._next_edge_b_s = self._board_time_s(now)
+        self._next_edge_on = True
+        self._advance_led(now)
+
+    @requires_connection
+    def led_edges(self) -> list[LedEdge]:
+        self._check_link()
+        edges, self._edges = self._edges, []
+        return sorted(edges, key=lambda edge: edge.seq)
+
+    # -- internals --------------------------------------------------------------------------
+    def _check_link(self) -> None:
+        if self._faults.disconnected(self._world.clock.now()):
+            raise DeviceDisconnectedError(f"{self.name}: sensor-board link is down")
+
+    def _set_light(self, on: bool) -> None:
+        self._world.model.light_active[self._led_id] = 1 if on else 0
+
+    def _switch_led(self, on: bool, now_s: float) -> None:
+        """Set the LED and report the edge if it changed state."""
+        if self.led_on == on:
+            return
+        self._set_light(on)
+        edge = LedEdge(time=self._board_time_s(now_s), host_time=now_s, on=on, seq=self._edge_seq)
+        self._edge_seq += 1
+        self.counters["edges"] += 1
+        delay_s = self._transmit(now_s, "edges_dropped")
+        if delay_s is None:
+            return
+        if delay_s > 0.0:
+            self.counters["late"] += 1
+            self._pending_edges.push(edge, now_s + delay_s)
+        else:
+            self._edges.append(edge)
+
+    def _advance_led(self, now_s: float) -> None:
+        """Apply every scheduled edge due by the board time of ``now_s``."""
+        if self._halves is None:
+            return
+        board_now_s = self._board_time_s(now_s)
+        while self._next_edge_b_s <= board_now_s + _TIME_EPS_S:
+            self._switch_led(self._next_edge_on, now_s)
+            self._next_edge_b_s += next(self._halves)
+            self._next_edge_on = not self._next_edge_on
+
+    def _transmit(self, now_s: float, drop_counter: str) -> float | None:
+        """Fate of one report sent at ``now_s``: None if lost, else its extra delay in [s]."""
+        if self._faults.disconnected(now_s):
+            self.counters["disconnected"] += 1
+            return None
+        if self._faults.drops(now_s):
+            self.counters[drop_counter] += 1
+            return None
+        return self._faults.delay_s(now_s)
+
+    def _on_tick(self) -> None:
+        now = self._world.clock.now()
+        for taken in self._pending_samples.pop_due(now):
+            self._deliver_sample(taken, now)
+        for edge in self._pending_edges.pop_due(now):
+            self._edges.append(dataclasses.replace(edge, host_time=now))
+        self._advance_led(now)
+        board_now_s = self._board_time_s(now)
+        if board_now_s + _TIME_EPS_S < self._b_connect_s + self._slot * self._period_s:
+            return
+        # Next due slot strictly after now, on the board clock.
+        self._slot = math.floor((board_now_s + _TIME_EPS_S - self._b_connect_s) / self._period_s) + 1
+        self._take_sample(now, board_now_s)
+
+    def _take_sample(self, now_s: float, board_now_s: float) -> None:
+        angle_rad = self._world.object_angle_rad()
+        volts = (BREAKER_ON_VOLTS if angle_rad > 0.0 else 0.0) if self._sensor == "breaker" else 0.0
+        sample = RewardSample(
+            time=board_now_s,
+            host_time=now_s,
+            seq=self._sample_seq,
+            cap_angle_rad=angle_rad if self._sensor == "cap" else 0.0,
+            dial_angle_rad=angle_rad if self._sensor == "dial" else 0.0,
+            breaker_volts=volts,
+            breaker_on=self._debouncer.update(volts),
+        )
+        self._sample_seq += 1
+        taken = _Taken(sample=sample, taken_host_s=now_s)
+        delay_s = self._transmit(now_s, "dropped")
+        if delay_s is None:
+            return
+        if delay_s > 0.0:
+            self.counters["late"] += 1
+            self._pending_samples.push(taken, now_s + delay_s)
+        else:
+            self._deliver_sample(taken, now_s)
+
+    def _deliver_sample(self, taken: _Taken, host_time_s: float) -> None:
+        if self._latest is not None and taken.sample.seq <= self._latest.sample.seq:
+            return  # overtaken by a newer sample: keep the newest
+        sample = dataclasses.replace(taken.sample, host_time=host_time_s)
+        self._latest = _Taken(sample=sample, taken_host_s=taken.taken_host_s)
+        self.counters["samples"] += 1

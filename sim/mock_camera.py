@@ -1,0 +1,520 @@
+"""MuJoCo-rendered mocks of the finger camera (RGB) and the fixed camera (RGB-D).
+
+Frames
+------
+MuJoCo cameras look along their **-z** axis with **+y up** and +x right. The OpenCV optical
+frame that the intrinsics ``K`` and all perception code use has x right, **y down**, **z
+forward**. The two differ by a rotation of pi about the camera x axis::
+
+    R_cam_optical = diag(1, -1, -1)        p_cam = R_cam_optical @ p_optical
+    T_world_optical = T_world_cam @ [[R_cam_optical, 0], [0, 1]]
+
+so a point at optical coordinates ``p = (x, y, z)`` (``z > 0`` in front of the camera) projects
+to the pixel ``(u, v) = (fx x / z + cx, fy y / z + cy)``, ``u`` along the image rows (right),
+``v`` down the columns, with pixel centres at integer coordinates (OpenCV convention; row 0 of
+the image array is the top row). The world frame is the robot base frame "O" (the arm is
+attached at the world origin).
+
+Intrinsics
+----------
+MuJoCo renders a symmetric pinhole frustum with vertical field of view ``fovy`` and square
+pixels, so ``fy = (h / 2) / tan(fovy / 2)``, ``fx = fy`` and the principal point is the image
+centre, ``(cx, cy) = ((w - 1) / 2, (h - 1) / 2)`` in pixel-centre coordinates. No distortion.
+
+Timing
+------
+On ``connect()`` a camera registers a tick hook with the world. Frame ``k`` is due at
+``t_connect + k / rate_Hz`` on the simulation clock and is captured at the first control tick
+at or after that, so frame intervals jitter by at most one control tick and never drift. The
+whole exposure is collapsed to the instant of the rendered physics state: ``time`` (the
+camera's timestamp, mid-exposure) is that tick's simulation time, and the image shows the
+kinematics of the current ``qpos`` (recomputed on a private ``MjData``, never touching the
+shared one). ``host_time`` is the simulation time at which the frame was delivered (equal to
+``time`` unless a ``late`` fault delays it).
+
+Faults (``RigConfig.faults`` with ``device`` equal to the camera's ``name``)
+---------------------------------------------------------------------------
+* ``drop``: the frame is not produced, but ``seq`` still counts it, so a gap is visible;
+* ``late``: the frame is delivered ``delay_s`` later (``host_time > time``);
+* ``freeze``: no new frame: the last one is repeated, its timestamps stop advancing, and it
+  goes stale;
+* ``disconnect``: the link is down: ``read()``/``latest()`` raise
+  :class:`~pbhw.errors.DeviceDisconnectedError`, ``health()`` reports not connected, and the
+  frames captured meanwhile are lost (``seq`` keeps counting them).
+
+Rendering
+---------
+One ``mujoco.Renderer`` (one EGL context) per camera, offscreen multisampling and shadows off.
+Cameras mounted on the arm (the finger camera) do not render geom group 3, the transparent
+skin they look through; other cameras render groups 0-3. Gaussian pixel noise of
+``noise_std`` 8-bit counts comes from the device's own random stream. Exposure, gain and white
+balance are recorded (and can be locked) but not simulated photometrically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import weakref
+from typing import ClassVar
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from pbhw.errors import (
+    ConfigError,
+    DeviceDisconnectedError,
+    DeviceError,
+    InvalidCommandError,
+    StaleDataError,
+)
+from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera, requires_connection
+from pbhw.rig_config import CameraConfig
+from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, RgbdSample
+from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.world import SimWorld
+
+R_CAM_OPTICAL: FloatArray = np.diag([1.0, -1.0, -1.0])
+"""Rotation of the OpenCV optical frame in the MuJoCo camera frame (x right, y down, z forward
+versus x right, y up, looking along -z). It is its own inverse."""
+
+T_CAM_OPTICAL: FloatArray = np.diag([1.0, -1.0, -1.0, 1.0])
+"""Homogeneous transform of the optical frame in the MuJoCo camera frame (no translation)."""
+
+CAMERA_FAULT_KINDS = ("drop", "late", "freeze", "disconnect")
+"""Fault kinds a camera accepts."""
+
+SKIN_GEOM_GROUP = 3
+"""Geom group of the finger's transparent skin, hidden from cameras mounted on the arm."""
+
+DEFAULT_WHITE_BALANCE_K = 6500.0
+_TIME_EPS_S = 1e-9
+_DEPTH_FAR_FRACTION = 0.999  # depth at or beyond this fraction of zfar is "no return" (0)
+
+
+# -- geometry -------------------------------------------------------------------------------
+def camera_id(model: mujoco.MjModel, camera: str) -> int:
+    """Id of the MJCF camera named ``camera``; ConfigError listing the cameras if absent."""
+    cid = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera))
+    if cid < 0:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ConfigError("camera", f"no camera {camera!r} in the scene; cameras: {names}")
+    return cid
+
+
+def intrinsics_from_fovy(fovy_deg: float, width_px: int, height_px: int) -> CameraIntrinsics:
+    """Pinhole intrinsics of a MuJoCo perspective camera (see the module docstring).
+
+    Args:
+        fovy_deg: Vertical field of view in [deg].
+        width_px, height_px: Image size in [px].
+    """
+    if not 0.0 < fovy_deg < 180.0:
+        raise ValueError(f"fovy_deg must be in (0, 180), got {fovy_deg}")
+    fy_px = (height_px / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
+    K = np.array([[fy_px, 0.0, (width_px - 1) / 2.0], [0.0, fy_px, (height_px - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return CameraIntrinsics(width_px=width_px, height_px=height_px, K=K)
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: str, width_px: int, height_px: int) -> CameraIntrinsics:
+    """Intrinsics of the MJCF camera ``camera`` rendered at ``width_px`` x ``height_px``."""
+    cid = camera_id(model, camera)
+    if int(model.cam_projection[cid]) != int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE):
+        raise ConfigError("camera", f"camera {camera!r} is not a perspective camera")
+    return intrinsics_from_fovy(float(model.cam_fovy[cid]), width_px, height_px)
+
+
+class _KinematicsSnapshot:
+    """A private MjData holding the position-dependent quantities of the world's current
+    ``qpos`` (MuJoCo leaves ``xpos``/``cam_xpos`` of the previous physics step in the shared
+    data after ``mj_step``)."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+
+    def update(self, source: mujoco.MjData) -> mujoco.MjData:
+        """Copy the state of ``source`` and compute kinematics, cameras, lights and tendons."""
+        m, d = self.model, self.data
+        d.time = source.time
+        d.qpos[:] = source.qpos
+        d.qvel[:] = source.qvel
+        if m.nmocap:
+            d.mocap_pos[:] = source.mocap_pos
+            d.mocap_quat[:] = source.mocap_quat
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        mujoco.mj_tendon(m, d)
+        return d
+
+
+def _T_world_optical_from(data: mujoco.MjData, cid: int) -> FloatArray:
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.asarray(data.cam_xmat[cid]).reshape(3, 3)
+    T_world_cam[:3, 3] = data.cam_xpos[cid]
+    return T_world_cam @ T_CAM_OPTICAL
+
+
+_SNAPSHOTS: weakref.WeakKeyDictionary[mujoco.MjModel, _KinematicsSnapshot] = weakref.WeakKeyDictionary()
+
+
+def T_world_optical(world: SimWorld, camera: str) -> FloatArray:
+    """Pose (4, 4) of ``camera``'s OpenCV optical frame in the world (= robot base) frame, at
+    the world's current ``qpos`` (the state that a frame captured now shows).
+
+    ``p_world = T @ [p_optical, 1]``; translation in [m]. The shared ``world.data`` is not
+    modified.
+    """
+    cid = camera_id(world.model, camera)
+    snapshot = _SNAPSHOTS.get(world.model)
+    if snapshot is None:
+        snapshot = _SNAPSHOTS[world.model] = _KinematicsSnapshot(world.model)
+    return _T_world_optical_from(snapshot.update(world.data), cid)
+
+
+# -- rendering ------------------------------------------------------------------------------
+class CameraRenderer:
+    """Offscreen renderer of one MJCF camera at one image size (one GL context).
+
+    Multisampling is forced off for its context and shadows and reflections are off in its
+    scene. Cameras mounted on an arm body hide geom group 3 (the skin they look through).
+
+    Args:
+        world: The world whose model is rendered.
+        camera: MJCF camera name.
+        width_px, height_px: Image size in [px].
+    """
+
+    def __init__(self, world: SimWorld, camera: str, width_px: int, height_px: int) -> None:
+        model = world.model
+        self.camera_id = camera_id(model, camera)
+        self.width_px = width_px
+        self.height_px = height_px
+        self.hides_skin = int(model.cam_bodyid[self.camera_id]) in world.arm_body_ids
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[:4] = 1
+        if self.hides_skin:
+            self._option.geomgroup[SKIN_GEOM_GROUP] = 0
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = self.camera_id
+        self._snapshot = _KinematicsSnapshot(model)
+        far_m = float(model.vis.map.zfar * model.stat.extent)
+        self._depth_invalid_m = np.float32(_DEPTH_FAR_FRACTION * far_m)
+        # The GL context takes its framebuffer size and multisampling from the model at
+        # creation: set what we need for the creation only.
+        quality, glob = model.vis.quality, model.vis.global_
+        saved = (int(quality.offsamples), int(glob.offwidth), int(glob.offheight))
+        quality.offsamples = 0
+        glob.offwidth = max(saved[1], width_px)
+        glob.offheight = max(saved[2], height_px)
+        try:
+            self._renderer: mujoco.Renderer | None = mujoco.Renderer(model, height_px, width_px)
+        except Exception as exc:  # mujoco raises FatalError/RuntimeError without a GL backend
+            raise DeviceError(
+                f"cannot create an offscreen renderer for camera {camera!r} ({exc}); "
+                "import pbhw.sim before mujoco so that MUJOCO_GL=egl applies"
+            ) from exc
+        finally:
+            quality.offsamples, glob.offwidth, glob.offheight = saved
+        flags = self._renderer.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+
+    @property
+    def closed(self) -> bool:
+        return self._renderer is None
+
+    def _live(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            raise DeviceError("the camera renderer is closed")
+        return self._renderer
+
+    def update(self, data: mujoco.MjData) -> None:
+        """Build the scene from ``data``'s current ``qpos`` (kinematics recomputed privately)."""
+        self._live().update_scene(self._snapshot.update(data), self._camera, self._option)
+
+    def render_rgb(self) -> NDArray[np.uint8]:
+        """Colour image (H, W, 3) of the last :meth:`update`, row 0 at the top."""
+        return self._live().render()
+
+    def render_depth_m(self) -> NDArray[np.float32]:
+        """Depth along the optical axis in [m] (H, W) of the last :meth:`update`; 0 where
+        nothing was hit before the far clipping plane."""
+        renderer = self._live()
+        renderer.enable_depth_rendering()
+        try:
+            depth = renderer.render()
+        finally:
+            renderer.disable_depth_rendering()
+        depth[depth >= self._depth_invalid_m] = 0.0
+        return depth
+
+    def close(self) -> None:
+        """Free the GL context. Idempotent."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+# -- the mocks ------------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Frame:
+    time_s: float
+    seq: int
+    rgb: NDArray[np.uint8]
+    depth_m: NDArray[np.float32] | None
+    exposure_s: float
+
+
+class MockRgbCamera(RgbCamera):
+    """A MuJoCo-rendered RGB camera (the finger camera), in lockstep with the world.
+
+    Args:
+        world: The simulated world.
+        config: Image size, frame rate, exposure, pixel noise.
+        camera: MJCF camera name (``"finger_cam"`` or ``"fixed_cam"``).
+        name: Device name: names the random stream and selects the faults addressed to it
+            (``"finger_camera"`` / ``"fixed_camera"``).
+
+    ``counters`` (also in :meth:`health`): ``frames`` delivered, ``dropped``, ``late``,
+    ``frozen`` (slots that produced no new frame while frozen), ``disconnected`` (slots lost
+    while the link was down), ``stale_reads``.
+    """
+
+    _with_depth: ClassVar[bool] = False
+
+    def __init__(self, world: SimWorld, config: CameraConfig, camera: str, name: str) -> None:
+        super().__init__(name)
+        self._world = world
+        self._config = config
+        self._camera = camera
+        self._intrinsics = camera_intrinsics(world.model, camera, config.width_px, config.height_px)
+        self._period_s = 1.0 / config.rate_Hz
+        self._rng = device_rng(world, name)
+        self._faults = FaultInjector(world.config.faults, name, self._rng.spawn(1)[0], allowed_kinds=CAMERA_FAULT_KINDS)
+        self._exposure = ExposureSettings(
+            exposure_s=config.exposure_s, gain=1.0, white_balance_K=DEFAULT_WHITE_BALANCE_K, locked=False
+        )
+        self._renderer: CameraRenderer | None = None
+        self._hook_registered = False
+        self._pending: DelayLine[_Frame] = DelayLine()
+        self._latest_frame: _Frame | None = None
+        self._latest_image: ImageSample | None = None
+        self._latest_rgbd: RgbdSample | None = None
+        self._t_connect_s = 0.0
+        self._slot = 0  # index of the next due frame since connect
+        self._seq = 0
+        self.counters: dict[str, int] = dict.fromkeys(
+            ("frames", "dropped", "late", "frozen", "disconnected", "stale_reads"), 0
+        )
+
+    # -- lifecycle --------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self._renderer is not None
+
+    def connect(self) -> None:
+        """Create the renderer and start capturing on the world's ticks (no-op if open)."""
+        if self._renderer is not None:
+            return
+        self._renderer = CameraRenderer(self._world, self._camera, self._config.width_px, self._config.height_px)
+        self._pending.clear()
+        self._latest_frame = self._latest_image = self._latest_rgbd = None
+        self._t_connect_s = self._world.clock.now()
+        self._slot = 0
+        self._seq = 0
+        self._world.add_tick_hook(self._on_tick)
+        self._hook_registered = True
+
+    def close(self) -> None:
+        """Stop capturing and free the renderer. Idempotent."""
+        if self._hook_registered:
+            self._world.remove_tick_hook(self._on_tick)
+            self._hook_registered = False
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._pending.clear()
+
+    def health(self) -> Health:
+        counters = dict(self.counters)
+        if self._renderer is None:
+            return Health(connected=False, ok=False, detail="closed", counters=counters)
+        now = self._world.clock.now()
+        if self._faults.disconnected(now):
+            return Health(connected=False, ok=False, detail="link down (injected disconnect)", counters=counters)
+        if self._latest_frame is None:
+            return Health(connected=True, ok=True, detail="waiting for the first frame", counters=counters)
+        age_s = now - self._latest_frame.time_s
+        if age_s > self._default_max_age_s:
+            return Health(
+                connected=True, ok=False, detail=f"newest frame is {age_s * 1e3:.1f} ms old", counters=counters
+            )
+        return Health(connected=True, ok=True, detail="streaming", counters=counters)
+
+    # -- properties -------------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    @property
+    def frame_period_s(self) -> float:
+        return self._period_s
+
+    @property
+    def camera(self) -> str:
+        """The MJCF camera name."""
+        return self._camera
+
+    @property
+    def _default_max_age_s(self) -> float:
+        return 3.0 * self._period_s
+
+    def T_world_optical(self) -> FloatArray:
+        """Pose (4, 4) of this camera's optical frame in the world frame now (see module doc)."""
+        return T_world_optical(self._world, self._camera)
+
+    # -- frames -----------------------------------------------------------------------------
+    @requires_connection
+    def latest(self) -> ImageSample | None:
+        """The newest delivered frame, or None; raises DeviceDisconnectedError while the link
+        is down."""
+        self._check_link()
+        return self._latest_image
+
+    @requires_connection
+    def read(self, max_age_s: float | None = None) -> ImageSample:
+        """The newest frame; StaleDataError if it is older than ``max_age_s`` [s] (default
+        three frame periods) on the sim clock, or if there is none yet."""
+        self._check_fresh(max_age_s)
+        assert self._latest_image is not None
+        return self._latest_image
+
+    @requires_connection
+    def exposure(self) -> ExposureSettings:
+        return self._exposure
+
+    @requires_connection
+    def lock_exposure(self, settings: ExposureSettings) -> None:
+        """Fix exposure, gain and white balance; recorded in every following frame."""
+        values = {
+            "exposure_s": settings.exposure_s,
+            "gain": settings.gain,
+            "white_balance_K": settings.white_balance_K,
+        }
+        for key, value in values.items():
+            if not math.isfinite(value) or value <= 0.0:
+                raise InvalidCommandError(f"{self.name}: {key} must be finite and > 0, got {value}")
+        if settings.exposure_s > self._period_s:
+            raise InvalidCommandError(
+                f"{self.name}: exposure_s {settings.exposure_s} s exceeds the frame period {self._period_s:.6f} s"
+            )
+        self._exposure = dataclasses.replace(settings, locked=True)
+
+    def _check_link(self) -> None:
+        if self._faults.disconnected(self._world.clock.now()):
+            raise DeviceDisconnectedError(f"{self.name}: camera link is down")
+
+    def _check_fresh(self, max_age_s: float | None) -> None:
+        limit_s = self._default_max_age_s if max_age_s is None else max_age_s
+        if not limit_s > 0.0:
+            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
+        self._check_link()
+        frame = self._latest_frame
+        age_s = math.inf if frame is None else self._world.clock.now() - frame.time_s
+        if age_s > limit_s:
+            self.counters["stale_reads"] += 1
+            raise StaleDataError(self.name, age_s, limit_s)
+
+    # -- capture ----------------------------------------------------------------------------
+    def _on_tick(self) -> None:
+        now = self._world.clock.now()
+        for frame in self._pending.pop_due(now):
+            self._publish(frame, now)
+        if now + _TIME_EPS_S < self._t_connect_s + self._slot * self._period_s:
+            return
+        # Next due slot strictly after now (a long gap between hooks skips slots, uncounted).
+        self._slot = math.floor((now + _TIME_EPS_S - self._t_connect_s) / self._period_s) + 1
+        seq = self._seq
+        self._seq += 1
+        if self._faults.disconnected(now):
+            self.counters["disconnected"] += 1
+            return
+        if self._faults.frozen(now):
+            self.counters["frozen"] += 1
+            return
+        if self._faults.drops(now):
+            self.counters["dropped"] += 1
+            return
+        frame = self._capture(now, seq)
+        delay_s = self._faults.delay_s(now)
+        if delay_s > 0.0:
+            self.counters["late"] += 1
+            self._pending.push(frame, now + delay_s)
+        else:
+            self._publish(frame, now)
+
+    def _capture(self, now_s: float, seq: int) -> _Frame:
+        renderer = self._renderer
+        assert renderer is not None
+        renderer.update(self._world.data)
+        rgb = self._add_noise(renderer.render_rgb())
+        depth = renderer.render_depth_m() if self._with_depth else None
+        rgb.flags.writeable = False
+        if depth is not None:
+            depth.flags.writeable = False
+        return _Frame(time_s=now_s, seq=seq, rgb=rgb, depth_m=depth, exposure_s=self._exposure.exposure_s)
+
+    def _add_noise(self, rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        std = self._config.noise_std
+        if std <= 0.0:
+            return rgb
+        noise = self._rng.standard_normal(rgb.shape, dtype=np.float32)
+        noise *= np.float32(std)
+        noise += rgb
+        np.clip(noise, 0.0, 255.0, out=noise)
+        noise += np.float32(0.5)  # round half up on the way to uint8
+        return noise.astype(np.uint8)
+
+    def _publish(self, frame: _Frame, host_time_s: float) -> None:
+        if self._latest_frame is not None and frame.seq <= self._latest_frame.seq:
+            return  # an older frame overtaken by a newer one: keep the newest
+        self._latest_frame = frame
+        exposure_s = frame.exposure_s
+        self._latest_image = ImageSample(
+            time=frame.time_s, host_time=host_time_s, seq=frame.seq, rgb=frame.rgb, exposure_s=exposure_s
+        )
+        if frame.depth_m is not None:
+            self._latest_rgbd = RgbdSample(
+                time=frame.time_s,
+                host_time=host_time_s,
+                seq=frame.seq,
+                rgb=frame.rgb,
+                depth_m=frame.depth_m,
+                exposure_s=exposure_s,
+            )
+        self.counters["frames"] += 1
+
+
+class MockRgbdCamera(MockRgbCamera, RgbdCamera):
+    """A MuJoCo-rendered RGB-D camera (the fixed Azure-Kinect-like camera).
+
+    Same arguments as :class:`MockRgbCamera`; every frame also carries depth along the optical
+    axis in [m], registered to the colour image (same camera), 0 where nothing was hit.
+    """
+
+    _with_depth: ClassVar[bool] = True
+
+    @requires_connection
+    def latest_rgbd(self) -> RgbdSample | None:
+        self._check_link()
+        return self._latest_rgbd
+
+    @requires_connection
+    def read_rgbd(self, max_age_s: float | None = None) -> RgbdSample:
+        self._check_fresh(max_age_s)
+        assert self._latest_rgbd is not None
+        return self._latest_rgbd
