@@ -131,6 +131,10 @@ def check(obj: Any, path: str = "") -> None:
         _check_meta(value, f.metadata, fpath)
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             check(value, fpath)
+        elif isinstance(value, tuple):
+            for i, item in enumerate(value):
+                if dataclasses.is_dataclass(item) and not isinstance(item, type):
+                    check(item, f"{fpath}[{i}]")
 
 
 def from_dict(cls: type[T], data: Mapping[str, Any], path: str = "") -> T:

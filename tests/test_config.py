@@ -67,3 +67,12 @@ def test_not_a_rig_kind_or_file() -> None:
         resolve_config("lab")
     with pytest.raises(ConfigError, match="config file not found"):
         resolve_config("/nonexistent/rig.toml")
+
+
+def test_replace_validates_nested_faults() -> None:
+    """Faults given in code are checked like faults from a file."""
+    from pbhw.rig_config import FaultConfig
+
+    config = resolve_config("sim")
+    with pytest.raises(ConfigError, match=r"faults\[0\]\.kind: 'explode' is not one of"):
+        config.replace(faults=(FaultConfig(device="arm", kind="explode"),))

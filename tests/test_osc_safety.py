@@ -1,0 +1,130 @@
+"""Operational-space control reaches targets in the start cube with the orientation held and
+no safety intervention; the safety layer's limits each act and are counted."""
+
+from __future__ import annotations
+
+import types
+
+import numpy as np
+from conftest import make_bench
+
+from pbhw.demo import reach_targets, rotation_angle_deg
+from pbhw.kinematics import ArmKinematics
+from pbhw.safety import SafetyLayer
+from pbhw.samples import RobotState
+from pbhw.workspace import sample_in_cube
+
+
+def test_osc_reaches_targets_in_the_start_cube(kinematics: ArmKinematics) -> None:
+    """Three seeded targets in the 20 cm cube: final error < 2 mm, orientation drift < 1 deg,
+    no safety intervention on this nominal run."""
+    b = make_bench(kinematics, seed=7)
+    cfg = b.config
+    rng = np.random.default_rng(7)
+    b.place(sample_in_cube(np.array(cfg.start_cube_center_m), cfg.start_cube_size_m, rng)[0])
+    targets = sample_in_cube(np.array(cfg.start_cube_center_m), cfg.start_cube_size_m, rng, 3)
+    rig = types.SimpleNamespace(config=cfg, arm=b.arm, kinematics=kinematics)
+    results = reach_targets(rig, targets)  # type: ignore[arg-type]
+    for r in results:
+        assert r.final_error_mm < 2.0, r
+        assert r.orientation_drift_deg < 1.0, r
+        assert r.interventions == 0, r
+    # The targets really were spread over the cube (not a trivial hold).
+    assert np.ptp(targets, axis=0).min() > 0.02
+
+
+def _state_at(
+    kin: ArmKinematics,
+    q: np.ndarray,
+    dq: np.ndarray | None = None,
+    tau_prev: np.ndarray | None = None,
+    tau_ext: np.ndarray | None = None,
+    t: float = 1.0,
+) -> RobotState:
+    return RobotState(
+        time=t,
+        host_time=t,
+        q=q,
+        dq=np.zeros(7) if dq is None else dq,
+        tau_J=np.zeros(7),
+        tau_J_d=np.zeros(7) if tau_prev is None else tau_prev,
+        tau_ext_hat_filtered=np.zeros(7) if tau_ext is None else tau_ext,
+        O_T_EE=kin.pose(q),
+    )
+
+
+def test_workspace_box_pushes_back(kinematics: ArmKinematics) -> None:
+    """With the end-effector below the box floor, the safety layer adds a force pushing it up
+    (through J^T) and counts a workspace intervention."""
+    b = make_bench(kinematics)
+    b.place(np.array([0.45, 0.0, 0.30]))
+    q = b.arm.read_state().q
+    cfg = b.config.safety
+    import dataclasses
+
+    high_floor = dataclasses.replace(cfg, workspace_min_m=(0.15, -0.45, 0.35))
+    safety = SafetyLayer(high_floor, kinematics)
+    state = _state_at(kinematics, q)
+    res = safety.filter(state, np.zeros(7))
+    assert "workspace" in res.interventions and safety.counts["workspace"] == 1
+    # The applied torque is J^T of an upward spring force (then rate-limited).
+    J = kinematics.jacobian(q)
+    depth_m = 0.35 - state.O_T_EE[2, 3]
+    assert 0.04 < depth_m < 0.06
+    expected = J[:3].T @ np.array([0.0, 0.0, high_floor.workspace_stiffness_N_per_m * depth_m])
+    np.testing.assert_allclose(res.tau_Nm, np.clip(expected, -0.99, 0.99), atol=1e-9)
+
+
+def test_joint_soft_limit_pushes_away(kinematics: ArmKinematics) -> None:
+    """A joint inside its soft zone gets a torque pushing it back toward the middle."""
+    b = make_bench(kinematics)
+    safety = SafetyLayer(b.config.safety, kinematics)
+    from pbhw.franka_constants import Q_MAX_RAD, Q_READY_RAD
+
+    q = Q_READY_RAD.copy()
+    q[6] = Q_MAX_RAD[6] - 0.05  # 0.05 rad inside the 0.15 rad soft zone (the wrist: EE stays put)
+    res = safety.filter(_state_at(kinematics, q), np.zeros(7))
+    assert res.interventions == ("joint_limit", "rate_limit")
+    assert res.tau_Nm[6] < 0 and np.all(res.tau_Nm[:6] == 0)
+
+
+def test_watchdog_brakes_on_stale_command(kinematics: ArmKinematics) -> None:
+    """A command older than the watchdog timeout is replaced by braking (joint damping)."""
+    b = make_bench(kinematics)
+    safety = SafetyLayer(b.config.safety, kinematics)
+    from pbhw.franka_constants import Q_READY_RAD
+
+    dq = np.full(7, 0.1)
+    state = _state_at(kinematics, Q_READY_RAD, dq=dq, t=1.0)
+    res = safety.filter(state, np.full(7, 0.5), command_time_s=1.0 - 0.05)
+    assert "watchdog" in res.interventions
+    assert np.all(res.tau_Nm < 0)  # opposes the motion
+    fresh = safety.filter(state, np.full(7, 0.5), command_time_s=1.0)
+    assert "watchdog" not in fresh.interventions
+    np.testing.assert_allclose(fresh.tau_Nm, 0.5)
+
+
+def test_contact_force_limit_latches_a_stop(kinematics: ArmKinematics) -> None:
+    """External torques that mean a contact force above the limit latch a stop: commands are
+    replaced by braking until reset(), and the event is recorded."""
+    b = make_bench(kinematics)
+    safety = SafetyLayer(b.config.safety, kinematics)
+    from pbhw.franka_constants import Q_READY_RAD
+
+    J = kinematics.jacobian(Q_READY_RAD)
+    tau_ext = J.T @ np.array([0.0, 0.0, 50.0, 0.0, 0.0, 0.0])
+    res = safety.filter(_state_at(kinematics, Q_READY_RAD, tau_ext=tau_ext), np.full(7, 0.5))
+    assert res.stopped and "contact_force" in res.interventions
+    np.testing.assert_allclose(res.contact_force_N, [0.0, 0.0, 50.0], atol=1e-3)
+    np.testing.assert_allclose(res.tau_Nm, 0.0)  # braking at rest
+    calm = safety.filter(_state_at(kinematics, Q_READY_RAD), np.full(7, 0.5))
+    assert calm.stopped and "stopped" in calm.interventions
+    safety.reset()
+    assert not safety.filter(_state_at(kinematics, Q_READY_RAD), np.full(7, 0.5)).stopped
+    assert "contact_force" in {e.kind for e in safety.events}
+
+
+def test_rotation_angle_is_the_geodesic_distance() -> None:
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    assert abs(rotation_angle_deg(np.eye(3), R) - np.degrees(0.3)) < 1e-9
