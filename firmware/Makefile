@@ -1,0 +1,55 @@
+# Sensor-board firmware (ATmega328P), host build of the protocol code, simavr harness.
+#   make            firmware ELF + HEX (avr-gcc), sizes
+#   make host-test  build and run the C protocol unit test (gcc)
+#   make host       host tools (build/host/pbframe)
+#   make simavr     simavr harness (build/simavr/pbsim; needs libsimavr-dev)
+#   make all-host   host + host-test + simavr
+#   make clean
+MCU ?= atmega328p
+F_CPU ?= 16000000UL
+BUILD ?= build
+AVR_CC ?= avr-gcc
+AVR_OBJCOPY ?= avr-objcopy
+AVR_SIZE ?= avr-size
+CC ?= gcc
+HOST_CFLAGS ?= -std=c99 -O2 -g -Wall -Wextra -Werror
+AVR_CFLAGS = -std=gnu99 -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -g -Wall -Wextra -Werror \
+             -ffunction-sections -fdata-sections -Iprotocol -I/usr/include/simavr/avr
+AVR_LDFLAGS = -mmcu=$(MCU) -Wl,--gc-sections -Wl,--undefined=_mmcu  # keep simavr's .mmcu section
+
+FW_SRC = src/main.c protocol/pbproto.c
+FW_ELF = $(BUILD)/avr/sensor_board.elf
+
+.PHONY: firmware host host-test simavr all-host clean size
+firmware: $(FW_ELF) $(BUILD)/avr/sensor_board.hex size
+
+$(FW_ELF): $(FW_SRC) src/config.h protocol/pbproto.h | $(BUILD)/avr
+	$(AVR_CC) $(AVR_CFLAGS) $(FW_SRC) $(AVR_LDFLAGS) -o $@
+
+$(BUILD)/avr/sensor_board.hex: $(FW_ELF)
+	$(AVR_OBJCOPY) -O ihex -R .eeprom -R .mmcu $< $@
+
+size: $(FW_ELF)
+	$(AVR_SIZE) --format=avr --mcu=$(MCU) $< 2>/dev/null || $(AVR_SIZE) $<
+
+host: $(BUILD)/host/pbframe
+$(BUILD)/host/pbframe: host/pbframe.c protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
+	$(CC) $(HOST_CFLAGS) -Iprotocol host/pbframe.c protocol/pbproto.c -o $@
+
+$(BUILD)/host/test_protocol: host/test_protocol.c protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
+	$(CC) $(HOST_CFLAGS) -fsanitize=address,undefined -Iprotocol host/test_protocol.c protocol/pbproto.c -o $@
+
+host-test: $(BUILD)/host/test_protocol host
+	$(BUILD)/host/test_protocol
+
+simavr: $(BUILD)/simavr/pbsim
+$(BUILD)/simavr/pbsim: simavr/pbsim.c | $(BUILD)/simavr
+	$(CC) -std=gnu99 -O2 -g -Wall -Wextra -I/usr/include/simavr simavr/pbsim.c -o $@ -lsimavr -lsimavrparts -lutil
+
+all-host: host host-test simavr
+
+$(BUILD)/avr $(BUILD)/host $(BUILD)/simavr:
+	mkdir -p $@
+
+clean:
+	rm -rf $(BUILD)
