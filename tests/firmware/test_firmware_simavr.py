@@ -4,6 +4,7 @@ LED edge timing against simulated time."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import shutil
@@ -49,6 +50,7 @@ class Board:
 
         self.ser = serial.Serial(port, 115200, timeout=0.05)
         self.parser = bp.StreamParser()
+        self.session_start = bp.ParserStats()
         self.seq = 0
         self.messages: list[bp.Message] = []
 
@@ -92,6 +94,9 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
         board = Board(line.split()[1])
         board.send(bp.MsgType.HELLO, bytes([bp.PROTOCOL_VERSION]))
         info = board.wait_for(bp.Info)
+        # The session starts at the handshake: the board's boot log may have been cut when
+        # the host opened the pty (as after an Arduino's DTR reset), so count from here.
+        board.session_start = dataclasses.replace(board.parser.stats, by_reason=dict(board.parser.stats.by_reason))
         board.send(bp.MsgType.LED_CONFIG, led)
         assert board.wait_for(bp.Ack).result == 0
         board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, 100))
@@ -122,8 +127,9 @@ def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
     info, board, led_lines, err = _run(built, tmp_path, script, 3_000_000, led)
 
     assert info.protocol_version == 1 and info.board_id == "PBSB0001"
-    st = board.parser.stats
-    assert st.crc_errors == 0 and st.framing_errors == 0 and st.lost_frames == 0, (st, err)
+    st, st0 = board.parser.stats, board.session_start
+    errors = (st.crc_errors - st0.crc_errors, st.framing_errors - st0.framing_errors, st.lost_frames - st0.lost_frames)
+    assert errors == (0, 0, 0), (st0, st, err)
 
     samples = [m for m in board.messages if isinstance(m, bp.Sample)]
     assert [s.counter for s in samples] == list(range(len(samples)))
