@@ -92,8 +92,17 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
                 break
         assert line.startswith("PTY "), f"harness did not report its pty: {line!r}"
         board = Board(line.split()[1])
-        board.send(bp.MsgType.HELLO, bytes([bp.PROTOCOL_VERSION]))
-        info = board.wait_for(bp.Info)
+        # The host starts the session and repeats HELLO until the board answers: bytes sent
+        # while the firmware is still booting (or simavr is starting under load) are lost.
+        info = None
+        for _ in range(40):
+            board.send(bp.MsgType.HELLO, bytes([bp.PROTOCOL_VERSION]))
+            try:
+                info = board.wait_for(bp.Info, timeout=0.5)
+                break
+            except AssertionError:
+                continue
+        assert isinstance(info, bp.Info), "the board never answered HELLO within 20 s"
         # The session starts at the handshake: the board's boot log may have been cut when
         # the host opened the pty (as after an Arduino's DTR reset), so count from here.
         board.session_start = dataclasses.replace(board.parser.stats, by_reason=dict(board.parser.stats.by_reason))
