@@ -15,6 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from pbhw.osc import CartesianAccelerationController
+from pbhw.realtime import realtime_loop
 from pbhw.rig import Rig, open_rig
 from pbhw.safety import SafetyLayer
 
@@ -66,11 +67,12 @@ def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float
         tick = _hold_loop(rig)
         for _ in range(500):
             tick()
-        compute, full = [], []
-        for _ in range(ticks):
-            t0, t1, t2 = tick()
-            compute.append(t2 - t1)
-            full.append(t2 - t0)
+        compute, full = [0.0] * ticks, [0.0] * ticks
+        with realtime_loop():
+            for i in range(ticks):
+                t0, t1, t2 = tick()
+                compute[i] = t2 - t1
+                full[i] = t2 - t0
         kin = rig.kinematics
         model, data, fid = kin.model, kin.data, kin.ee_id
         q = rig.arm.read_state().q
@@ -101,17 +103,19 @@ def bench_sim(seconds: float = 10.0, task: str = "open_cap") -> dict[str, float]
         assert rig.world is not None
         tick = _hold_loop(rig)
         n = round(seconds / rig.arm.control_period_s)
-        t0 = time.perf_counter()
-        for _ in range(n):
-            tick()
-        with_cameras_s = time.perf_counter() - t0
+        with realtime_loop():
+            t0 = time.perf_counter()
+            for _ in range(n):
+                tick()
+            with_cameras_s = time.perf_counter() - t0
         # The same loop without rendering (what control and learning runs without images pay).
         rig.finger_camera.close()
         rig.fixed_camera.close()
-        t0 = time.perf_counter()
-        for _ in range(n):
-            tick()
-        loop_s = time.perf_counter() - t0
+        with realtime_loop():
+            t0 = time.perf_counter()
+            for _ in range(n):
+                tick()
+            loop_s = time.perf_counter() - t0
         world = rig.world
         t0 = time.perf_counter()
         for _ in range(n * world.substeps):

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbhw.osc import CartesianAccelerationController
+from pbhw.realtime import realtime_loop
 from pbhw.rig import Rig
 from pbhw.safety import SafetyLayer
 from pbhw.samples import FloatArray, RobotState
@@ -120,7 +121,8 @@ def run_demo(rig: Rig, n_targets: int = 4, print_fn: Callable[[str], None] = pri
         rig.world.reset(q0)
     targets = sample_in_cube(np.array(cfg.start_cube_center_m), cfg.start_cube_size_m, rng, n_targets)
     wall0 = time.perf_counter()
-    results = reach_targets(rig, targets)
+    with realtime_loop():
+        results = reach_targets(rig, targets)
     wall = time.perf_counter() - wall0
     sim_s = sum(r.duration_s for r in results)
     print_fn(

@@ -8,22 +8,22 @@ does. Gravity is computed but the torque controllers leave it out: the robot add
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from pbhw.errors import PbhwError
 from pbhw.franka_constants import DOF, EE_SITE, Q_MAX_RAD, Q_MIN_RAD, Q_READY_RAD
+from pbhw.osc_kernel import symmetric_from_upper, task_space_inertia
 from pbhw.samples import FloatArray
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
-@dataclass(frozen=True, slots=True)
-class ArmDynamics:
-    """Everything a torque controller needs at one state.
+class ArmDynamics(NamedTuple):
+    """Everything a torque controller needs at one state (a NamedTuple: built every tick).
 
     Attributes:
         q, dq: The joint state it was computed at, [rad], [rad/s], (7,).
@@ -50,14 +50,6 @@ class ArmDynamics:
     g: FloatArray
 
 
-def _symmetrize_upper(A: FloatArray, lower: tuple[np.ndarray, np.ndarray]) -> FloatArray:
-    """A copy of A with its strictly lower triangle filled from the upper one (Pinocchio
-    fills only the upper triangle of M and M^-1)."""
-    out = np.array(A)
-    out[lower] = out.T[lower]
-    return out
-
-
 class ArmKinematics:
     """Pinocchio model of the arm built from its MJCF file (``buildModelFromMJCF``)."""
 
@@ -73,7 +65,6 @@ class ArmKinematics:
         self.ee_id = self.model.getFrameId(ee_frame)
         self.damping = np.array(self.model.damping, dtype=float)
         self._zero = np.zeros(self.model.nv)
-        self._lower = np.tril_indices(self.model.nv, -1)
         self.task_damping = task_damping
 
     def frame_id(self, name: str) -> int:
@@ -95,7 +86,7 @@ class ArmKinematics:
 
     def mass_matrix(self, q: FloatArray) -> FloatArray:
         """Joint-space mass matrix (7, 7), symmetric, with armature."""
-        return _symmetrize_upper(pin.crba(self.model, self.data, q), self._lower)
+        return symmetric_from_upper(pin.crba(self.model, self.data, q))
 
     def gravity(self, q: FloatArray) -> FloatArray:
         """Gravity torques g(q) in [Nm], (7,)."""
@@ -114,21 +105,18 @@ class ArmKinematics:
         # J_dot dq: the frame's classical acceleration with zero joint acceleration.
         pin.forwardKinematics(model, data, q, dq, self._zero)
         acc = pin.getFrameClassicalAcceleration(model, data, self.ee_id, _LWA)
-        M = _symmetrize_upper(data.M, self._lower)
-        Minv = _symmetrize_upper(pin.computeMinverse(model, data, q), self._lower)
+        M = symmetric_from_upper(data.M)
+        Minv = symmetric_from_upper(pin.computeMinverse(model, data, q))
         g = np.array(data.g)
-        J = np.array(J)
-        Lambda_inv = J @ (Minv @ J.T)
-        Lambda_inv.flat[::7] += self.task_damping
         return ArmDynamics(
             q=q,
             dq=dq,
             O_T_EE=oMf.homogeneous,
             J=J,
-            dJ_dq=np.concatenate((acc.linear, acc.angular)),
+            dJ_dq=acc.vector,  # [linear; angular]
             M=M,
             Minv=Minv,
-            Lambda=np.linalg.inv(Lambda_inv),
+            Lambda=task_space_inertia(J, Minv, self.task_damping),
             c=data.nle - g,
             g=g,
         )

@@ -15,21 +15,19 @@ the robot adds it (libfranka's torque contract). D dq compensates the model's jo
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from pbhw.errors import InvalidCommandError
 from pbhw.kinematics import ArmDynamics, ArmKinematics
+from pbhw.osc_kernel import osc_torque
 from pbhw.rig_config import ControlConfig
 from pbhw.samples import FloatArray, RobotState
 
 
-@dataclass(frozen=True, slots=True)
-class OscCommand:
+class OscCommand(NamedTuple):
     """One controller output.
 
     Attributes:
@@ -57,6 +55,14 @@ class CartesianAccelerationController:
         self.config = config
         self.q_posture = np.array(q_posture_rad, dtype=float)
         self.R_ref: FloatArray | None = None if R_ref is None else np.array(R_ref, dtype=float)
+        self._gains = np.array(
+            [
+                config.orientation_kp_per_s2,
+                config.orientation_kd_per_s,
+                config.nullspace_kp_per_s2,
+                config.nullspace_kd_per_s,
+            ]
+        )
 
     def hold_orientation(self, R_ref: ArrayLike) -> None:
         """Set the end-effector orientation to hold (rotation matrix, base frame)."""
@@ -69,22 +75,15 @@ class CartesianAccelerationController:
         if a_des.shape != (3,) or not np.isfinite(a_des).all():
             raise InvalidCommandError(f"desired acceleration must be 3 finite values, got {a_des!r}")
         cfg = self.config
-        norm = math.sqrt(a_des @ a_des)
-        if norm > cfg.max_accel_m_s2:
-            a_des = a_des * (cfg.max_accel_m_s2 / norm)
         dyn = dynamics if dynamics is not None else self.kin.compute(state.q, state.dq)
         R = dyn.O_T_EE[:3, :3]
         if self.R_ref is None:
             self.R_ref = R.copy()
-        J, dq = dyn.J, state.dq
-        e_rot = pin.log3(self.R_ref @ R.T)
-        alpha = cfg.orientation_kp_per_s2 * e_rot - cfg.orientation_kd_per_s * (J[3:] @ dq)
-        qdd_posture = cfg.nullspace_kp_per_s2 * (self.q_posture - state.q) - cfg.nullspace_kd_per_s * dq
-        # Task-space acceleration left for the task after the posture's share: the posture
-        # acceleration then acts only in the null space (M - J^T Lambda J) qdd_posture.
-        y = np.concatenate((a_des, alpha)) - dyn.dJ_dq - J @ qdd_posture
-        tau = J.T @ (dyn.Lambda @ y) + dyn.M @ qdd_posture + dyn.c + self.kin.damping * dq
-        return OscCommand(tau_Nm=tau, a_cmd_m_s2=a_des, dynamics=dyn)
+        tau, a_cmd = osc_torque(
+            dyn.J, dyn.dJ_dq, dyn.Lambda, dyn.M, dyn.c, self.kin.damping, R, self.R_ref, a_des,
+            cfg.max_accel_m_s2, state.q, state.dq, self.q_posture, self._gains,
+        )  # fmt: skip
+        return OscCommand(tau_Nm=tau, a_cmd_m_s2=a_cmd, dynamics=dyn)
 
 
 def reach_acceleration(

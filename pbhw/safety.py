@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -31,6 +32,7 @@ from pbhw.force_estimation import wrench_from_joint_torques
 from pbhw.franka_constants import DOF, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
 from pbhw.kinematics import ArmDynamics, ArmKinematics
+from pbhw.osc_kernel import consistent_force, limit_torque, outside
 from pbhw.rig_config import SafetyConfig
 from pbhw.samples import FloatArray, RobotState
 
@@ -48,8 +50,7 @@ INTERVENTIONS = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class SafetyResult:
+class SafetyResult(NamedTuple):
     """What the safety layer did to one command.
 
     Attributes:
@@ -87,6 +88,9 @@ class SafetyLayer:
         self.ws_max = np.array(config.workspace_max_m)
         self.soft_min = Q_MIN_RAD + config.joint_margin_rad
         self.soft_max = Q_MAX_RAD - config.joint_margin_rad
+        # Joint soft limits and the workspace box stacked, for one test on the nominal path.
+        self._nominal_lo = np.concatenate((self.soft_min, self.ws_min))
+        self._nominal_hi = np.concatenate((self.soft_max, self.ws_max))
         self.counts: dict[str, int] = dict.fromkeys(INTERVENTIONS, 0)
         self.events: list[SafetyEvent] = []
         self.stop_cause = ""
@@ -125,12 +129,35 @@ class SafetyLayer:
         return self._limit(tau, state.tau_J_d)[0]
 
     def _limit(self, tau: FloatArray, tau_prev: FloatArray) -> tuple[FloatArray, bool, bool]:
-        clamped = np.minimum(np.maximum(tau, -self.tau_limit), self.tau_limit)
-        torque_hit = bool((clamped != tau).any())
-        r = self.config.rate_limit_Nm_per_tick
-        limited = np.minimum(np.maximum(clamped, tau_prev - r), tau_prev + r)
-        rate_hit = bool((limited != clamped).any())
-        return limited, torque_hit, rate_hit
+        """Clamp to the torque limits, then to the rate limit from ``tau_prev``; which acted."""
+        limited, torque_hit, rate_hit = limit_torque(tau, tau_prev, self.tau_limit, self.config.rate_limit_Nm_per_tick)
+        return limited, bool(torque_hit), bool(rate_hit)
+
+    def _push_back(
+        self, state: RobotState, J: FloatArray, tau: FloatArray, kinds: list[str], details: dict[str, str]
+    ) -> FloatArray:
+        """Spring-dampers out of the joint soft zones and back into the workspace box."""
+        q, dq = state.q, state.dq
+        cfg = self.config
+        below, above = q < self.soft_min, q > self.soft_max
+        if (below | above).any():
+            k, d = cfg.joint_limit_stiffness_Nm_per_rad, cfg.joint_limit_damping_Nm_s_per_rad
+            push = np.where(below, k * (self.soft_min - q), 0.0) + np.where(above, k * (self.soft_max - q), 0.0)
+            tau += push - np.where(below | above, d * dq, 0.0)
+            kinds.append("joint_limit")
+            details["joint_limit"] = f"joints {[int(i) + 1 for i in np.flatnonzero(below | above)]} in the soft zone"
+
+        p = state.O_T_EE[:3, 3]
+        outside = (p < self.ws_min) | (p > self.ws_max)
+        if outside.any():
+            v = J[:3] @ dq
+            err = np.clip(p, self.ws_min, self.ws_max) - p
+            force = cfg.workspace_stiffness_N_per_m * err - np.where(outside, cfg.workspace_damping_N_s_per_m * v, 0.0)
+            tau += J[:3].T @ force
+            kinds.append("workspace")
+            details["workspace"] = f"end-effector at {np.round(p, 3).tolist()} outside the box"
+
+        return tau
 
     def filter(
         self,
@@ -157,7 +184,10 @@ class SafetyLayer:
             requested = np.zeros(DOF)
         else:
             try:
-                requested = validate_torque(tau_Nm)
+                if isinstance(tau_Nm, np.ndarray) and tau_Nm.shape == (DOF,) and np.isfinite(tau_Nm).all():
+                    requested = tau_Nm.astype(float, copy=False)
+                else:
+                    requested = validate_torque(tau_Nm)
             except InvalidCommandError as exc:
                 self._record(state.time, ["invalid"], {"invalid": str(exc)})
                 raise
@@ -165,7 +195,7 @@ class SafetyLayer:
             J = dynamics.J
             # Dynamically consistent inverse of tau_ext = J^T F: F = Lambda J M^-1 tau_ext
             # (equal to the least-squares wrench when the contact is at the end-effector).
-            f_c = (dynamics.Lambda @ (J @ (dynamics.Minv @ state.tau_ext_hat_filtered)))[:3]
+            f_c = consistent_force(dynamics.Lambda, J, dynamics.Minv, state.tau_ext_hat_filtered)
         else:
             J = self.kin.jacobian(state.q)
             f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
@@ -187,31 +217,15 @@ class SafetyLayer:
         else:
             tau = requested.copy()
 
-        q, dq = state.q, state.dq
-        below, above = q < self.soft_min, q > self.soft_max
-        if (below | above).any():
-            k, d = cfg.joint_limit_stiffness_Nm_per_rad, cfg.joint_limit_damping_Nm_s_per_rad
-            push = np.where(below, k * (self.soft_min - q), 0.0) + np.where(above, k * (self.soft_max - q), 0.0)
-            tau += push - np.where(below | above, d * dq, 0.0)
-            kinds.append("joint_limit")
-            details["joint_limit"] = f"joints {[int(i) + 1 for i in np.flatnonzero(below | above)]} in the soft zone"
-
-        p = state.O_T_EE[:3, 3]
-        outside = (p < self.ws_min) | (p > self.ws_max)
-        if outside.any():
-            v = J[:3] @ dq
-            err = np.clip(p, self.ws_min, self.ws_max) - p
-            force = cfg.workspace_stiffness_N_per_m * err - np.where(outside, cfg.workspace_damping_N_s_per_m * v, 0.0)
-            tau += J[:3].T @ force
-            kinds.append("workspace")
-            details["workspace"] = f"end-effector at {np.round(p, 3).tolist()} outside the box"
-
+        if outside(np.concatenate((state.q, state.O_T_EE[:3, 3])), self._nominal_lo, self._nominal_hi):
+            tau = self._push_back(state, J, tau, kinds, details)
         tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
         if torque_hit:
             kinds.append("torque_limit")
         if rate_hit:
             kinds.append("rate_limit")
-        self._record(state.time, kinds, details)
+        if kinds or self._active:
+            self._record(state.time, kinds, details)
         return SafetyResult(
             tau_Nm=tau,
             tau_requested_Nm=requested,

@@ -154,7 +154,7 @@ class MockArm(Arm):
                 TorqueLimitError(f"joint {j + 1} torque {tau[j]:.2f} Nm beyond its limit ±{TAU_MAX_NM[j]} Nm")
             )
         self._tau_cmd = tau
-        self.world.data.ctrl[self.world.arm_actuator_ids] = tau
+        self.world.data.ctrl[self.world.arm_ctrl] = tau
         self._written = True
         self._missed = 0
 

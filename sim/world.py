@@ -52,6 +52,11 @@ class SimWorld:
         self.arm_qpos_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self.arm_dof_adr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
         self.arm_actuator_ids = np.array([m.actuator(n).id for n in ACTUATOR_NAMES])
+        first = int(self.arm_actuator_ids[0])
+        if not np.array_equal(self.arm_actuator_ids, np.arange(first, first + DOF)):
+            raise ConfigError("scene", f"the arm's actuators must be contiguous, got ids {self.arm_actuator_ids}")
+        # A slice into data.ctrl (cheaper than fancy indexing at 1 kHz).
+        self.arm_ctrl = slice(first, first + DOF)
         self.arm_body_ids = frozenset(m.body(n).id for n in ARM_BODIES)
         self.ee_site_id = m.site(EE_SITE).id
         joint = m.joint(self.task.joint)

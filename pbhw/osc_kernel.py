@@ -1,0 +1,143 @@
+"""The compiled arithmetic of the 1 kHz inner loop (numba, cached on disk).
+
+The inner loop's maths is a few dozen operations on 6x7 and 7x7 matrices; in NumPy each costs
+about a microsecond of call overhead, which alone would exceed the tick budget. These
+functions do the same maths in one compiled call each. They hold no state and no policy:
+:mod:`pbhw.kinematics`, :mod:`pbhw.osc` and :mod:`pbhw.safety` call them and own the
+contracts. Shapes are fixed by the Franka: 7 joints, 6-D task.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from pbhw.samples import FloatArray
+
+
+@njit(cache=True)
+def symmetric_from_upper(A_upper: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """A copy of the square matrix with its lower triangle filled from its upper one."""
+    n = A_upper.shape[0]
+    out = A_upper.copy()
+    for i in range(n):
+        for j in range(i):
+            out[i, j] = out[j, i]
+    return out
+
+
+@njit(cache=True)
+def task_space_inertia(J: FloatArray, Minv: FloatArray, damping: float) -> FloatArray:  # pragma: no cover
+    """Lambda = (J M^-1 J^T + damping I)^-1, the operational-space inertia (6, 6)."""
+    L = J @ Minv @ J.T
+    for i in range(L.shape[0]):
+        L[i, i] += damping
+    return np.linalg.inv(L).astype(np.float64)
+
+
+@njit(cache=True)
+def rotation_log(R: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """The rotation vector (3,) [rad] of a rotation matrix (the SO(3) logarithm)."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    theta = math.acos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if theta < 1e-6:
+        return 0.5 * v
+    if math.pi - theta < 1e-4:
+        # Near pi: axis from the diagonal of R = 2 a a^T - I, sign from the skew part.
+        a = np.empty(3)
+        for i in range(3):
+            a[i] = math.sqrt(max(0.0, 0.5 * (R[i, i] + 1.0)))
+        k = int(np.argmax(a))
+        for i in range(3):
+            if i != k:
+                a[i] = math.copysign(a[i], R[k, i] + R[i, k])
+        if v[k] < 0.0:
+            a = -a
+        return theta * a / np.linalg.norm(a)
+    return (theta / (2.0 * math.sin(theta))) * v
+
+
+@njit(cache=True)
+def osc_torque(
+    J: FloatArray,
+    dJ_dq: FloatArray,
+    Lambda: FloatArray,
+    M: FloatArray,
+    c: FloatArray,
+    joint_damping: FloatArray,
+    R: FloatArray,
+    R_ref: FloatArray,
+    a_des: FloatArray,
+    max_accel: float,
+    q: FloatArray,
+    dq: FloatArray,
+    q_posture: FloatArray,
+    gains: FloatArray,
+) -> tuple[FloatArray, FloatArray]:  # pragma: no cover - compiled
+    """The operational-space torque (7,) and the tracked acceleration (3,).
+
+    a = a_des clipped to norm max_accel; xdd = [a; kp_rot log(R_ref R^T) - kd_rot w];
+    qdd0 = kp_q (q_posture - q) - kd_q dq; tau = J^T Lambda (xdd - Jdot dq - J qdd0)
+    + M qdd0 + c + D dq. ``gains`` = (kp_rot, kd_rot, kp_q, kd_q).
+    """
+    a = a_des.copy()
+    norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    if norm > max_accel:
+        a *= max_accel / norm
+    e_rot = rotation_log(R_ref @ R.T)
+    w = J[3:] @ dq
+    qdd0 = gains[2] * (q_posture - q) - gains[3] * dq
+    y = -(dJ_dq + J @ qdd0)
+    y[:3] += a
+    y[3:] += gains[0] * e_rot - gains[1] * w
+    tau = J.T @ (Lambda @ y) + M @ qdd0 + c + joint_damping * dq
+    return tau, a
+
+
+@njit(cache=True)
+def limit_torque(
+    tau: FloatArray, tau_prev: FloatArray, tau_limit: FloatArray, rate: float
+) -> tuple[FloatArray, bool, bool]:  # pragma: no cover - compiled
+    """Clamp to +-tau_limit and to tau_prev +- rate; returns (torque, torque hit, rate hit)."""
+    n = tau.shape[0]
+    out = np.empty(n)
+    torque_hit = False
+    rate_hit = False
+    for i in range(n):
+        t = tau[i]
+        if t > tau_limit[i]:
+            t = tau_limit[i]
+            torque_hit = True
+        elif t < -tau_limit[i]:
+            t = -tau_limit[i]
+            torque_hit = True
+        if t > tau_prev[i] + rate:
+            t = tau_prev[i] + rate
+            rate_hit = True
+        elif t < tau_prev[i] - rate:
+            t = tau_prev[i] - rate
+            rate_hit = True
+        out[i] = t
+    return out, torque_hit, rate_hit
+
+
+@njit(cache=True)
+def outside(x: FloatArray, lo: FloatArray, hi: FloatArray) -> bool:  # pragma: no cover - compiled
+    """Whether any x[i] is outside [lo[i], hi[i]] (NaN counts as outside)."""
+    for i in range(x.shape[0]):  # noqa: SIM110 - a plain loop compiles; a generator does not
+        if not (lo[i] <= x[i] <= hi[i]):
+            return True
+    return False
+
+
+@njit(cache=True)
+def consistent_force(
+    Lambda: FloatArray, J: FloatArray, Minv: FloatArray, tau_ext: FloatArray
+) -> FloatArray:  # pragma: no cover - compiled
+    """The force part (3,) of F = Lambda J M^-1 tau_ext, the dynamically consistent inverse of
+    tau_ext = J^T F."""
+    return (Lambda @ (J @ (Minv @ tau_ext)))[:3]
