@@ -32,6 +32,7 @@ class TaskObject:
         target_site: Site the far-plane detector should find (object centre).
         contact_site: Site where the finger acts on the object.
         success_angle_rad: Joint angle beyond which the task counts as done.
+        reset_angle_rad: The object's reset state (cap closed, dial at zero, breaker off).
     """
 
     asset: str
@@ -39,13 +40,14 @@ class TaskObject:
     target_site: str
     contact_site: str
     success_angle_rad: float
+    reset_angle_rad: float = 0.0
 
 
 TASK_OBJECTS: dict[str, TaskObject] = {
     "open_cap": TaskObject("ketchup_bottle.xml", "cap_hinge", "target_far", "cap_tab_site", 1.5708),
     "turn_dial": TaskObject("dial.xml", "dial_joint", "target_far", "dial_fin_end", 1.0472),
     # The breaker is on once its rocker is past centre; success needs it latched at the on stop.
-    "turn_breaker": TaskObject("breaker.xml", "breaker_lever", "target_far", "breaker_front", 0.2),
+    "turn_breaker": TaskObject("breaker.xml", "breaker_lever", "target_far", "breaker_front", 0.2, -0.2618),
 }
 
 

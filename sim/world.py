@@ -87,8 +87,9 @@ class SimWorld:
         return self.clock.now()
 
     # -- state -----------------------------------------------------------------------------
-    def reset(self, q_arm: FloatArray, object_angle_rad: float = 0.0) -> None:
-        """Put the arm at rest at ``q_arm`` and the task object at ``object_angle_rad``.
+    def reset(self, q_arm: FloatArray, object_angle_rad: float | None = None) -> None:
+        """Put the arm at rest at ``q_arm`` and the task object at ``object_angle_rad``
+        (default: the task's reset state, e.g. the breaker off).
 
         The clock keeps running (a reset is an event inside a run, not a new run).
         """
@@ -102,7 +103,7 @@ class SimWorld:
         d.ctrl[:] = 0.0
         d.qfrc_applied[:] = 0.0
         d.qpos[self.arm_qpos_adr] = q_arm
-        d.qpos[self.object_qpos_adr] = object_angle_rad
+        d.qpos[self.object_qpos_adr] = self.task.reset_angle_rad if object_angle_rad is None else object_angle_rad
         mujoco.mj_forward(self.model, d)
 
     def object_angle_rad(self) -> float:

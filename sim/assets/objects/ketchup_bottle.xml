@@ -25,9 +25,9 @@
         <joint name="cap_hinge" type="hinge" axis="0 1 0" range="0 2.618" damping="0.0004"
                armature="2e-5" limited="true" solreflimit="0.004 1"/>
         <geom name="cap_lid" type="cylinder" pos="-0.024 0 0.005" size="0.025 0.005" rgba="0.95 0.95 0.95 1" mass="0.003"/>
-        <geom name="cap_tab" type="box" pos="0.009 0 0.004" size="0.008 0.009 0.003" rgba="0.3 0.7 0.95 1" mass="0.0005"/>
+        <geom name="cap_tab" type="box" pos="0.012 0 0.010" size="0.008 0.009 0.004" rgba="0.3 0.7 0.95 1" mass="0.0005"/>
         <site name="cap_spring" pos="-0.010 0 0" size="0.001" group="4"/>
-        <site name="cap_tab_site" pos="0.011 0 0.007" size="0.002" group="4"/>
+        <site name="cap_tab_site" pos="0.014 0 0.014" size="0.002" group="4"/>
       </body>
       <site name="target_far" pos="0 0 0.12" size="0.003" group="4"/>
     </body>
