@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import ArmBench, make_bench
+from arm_bench import ArmBench, make_bench
 
 from pbhw.errors import (
     CommunicationError,

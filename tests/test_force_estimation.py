@@ -6,7 +6,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from conftest import make_bench
+from arm_bench import make_bench
 
 from pbhw.force_estimation import ContactForceEstimator, wrench_from_joint_torques
 from pbhw.kinematics import ArmKinematics

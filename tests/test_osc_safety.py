@@ -6,7 +6,7 @@ from __future__ import annotations
 import types
 
 import numpy as np
-from conftest import make_bench
+from arm_bench import make_bench
 
 from pbhw.demo import reach_targets, rotation_angle_deg
 from pbhw.kinematics import ArmKinematics
