@@ -1,6 +1,6 @@
 <!--
   The world every task scene shares: floor, table (its top is the robot base plane, z = 0),
-  lights, and the fixed RGB-D camera at an Azure-Kinect-like pose (about 1.2 m from the
+  lights, and the fixed RGB-D camera at an Azure-Kinect-like pose (about 0.85 m from the
   workspace, looking down at it; 59 deg vertical field of view as the Kinect's 720p colour
   mode). The arm (panda_finger.xml) and one task object (objects/*.xml) are attached to this
   by pbhw.sim.scene.
@@ -30,9 +30,9 @@
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" material="floor" class="env"/>
     <geom name="table" type="box" pos="0.45 0 -0.025" size="0.55 0.6 0.025" material="table"
           class="env"/>
-    <camera name="fixed_cam" pos="1.25 -0.65 0.75" fovy="59" mode="fixed"
+    <camera name="fixed_cam" pos="1.05 -0.476 0.59" fovy="59" mode="fixed"
             xyaxes="0.6549 0.7557 0 -0.391 0.3388 0.8558"/>
-    <site name="fixed_cam_site" pos="1.25 -0.65 0.75" size="0.01" group="4"/>
+    <site name="fixed_cam_site" pos="1.05 -0.476 0.59" size="0.01" group="4"/>
     <frame name="object_mount" pos="0.58 0 0"/>
   </worldbody>
 </mujoco>
