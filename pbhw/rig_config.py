@@ -44,16 +44,26 @@ class CameraConfig:
     exposure_s: float = param(0.005, bounds=(1e-5, 0.5), doc="exposure time")
     depth: bool = param(False, doc="also render registered depth")
     noise_std: float = param(2.0, bounds=(0.0, 50.0), doc="pixel noise in 8-bit counts")
+    frame_jitter_frac: float = param(
+        0.0, bounds=(0.0, 0.5), doc="sim: each frame interval perturbed uniformly by +-this fraction of the period"
+    )
+    # sim, finger camera only: the near-field red light of the finger LED (see pbhw.sim.mock_camera).
+    led_gain_counts: float = param(150.0, bounds=(0.0, 255.0), doc="sim: red added at the skin, 8-bit counts")
+    led_falloff_m: float = param(0.0035, bounds=(1e-4, 0.05), doc="sim: e-folding distance from the skin")
+    led_range_m: float = param(0.015, bounds=(1e-3, 0.1), doc="sim: no LED light beyond this distance from the skin")
 
 
 @dataclass(frozen=True)
 class BoardConfig:
     sample_rate_Hz: float = param(100.0, bounds=(1.0, 1000.0), doc="reward-sensor rate")
-    led_period_s: float = param(0.06, bounds=(0.002, 10.0), doc="LED blink period (on+off)")
+    led_period_s: float = param(0.1, bounds=(0.002, 10.0), doc="LED blink period (on+off)")
     led_duty: float = param(0.5, bounds=(0.05, 0.95), doc="LED on fraction")
     led_pseudo_random: bool = param(False, doc="pseudo-random half periods")
     clock_offset_s: float = param(12.5, bounds=(-1e6, 1e6), doc="board clock minus host clock")
     clock_drift_ppm: float = param(30.0, bounds=(-1000.0, 1000.0), doc="board clock drift")
+    led_jitter_frac: float = param(
+        0.0, bounds=(0.0, 0.5), doc="sim: each LED half period perturbed uniformly by +-this fraction"
+    )
 
 
 @dataclass(frozen=True)

@@ -32,8 +32,17 @@ edges scheduled on the board clock: on for ``duty * period_s``, off for the rest
 next bit of a 16-bit LFSR (:func:`lfsr16_bits`, seeded with ``pattern.seed``) is 1. The board
 switches the MJCF light ``finger_led`` (``model.light_active``) at the control tick at or after
 each scheduled edge and reports a :class:`~pbhw.samples.LedEdge` with the board time of that
-tick (the instant the light really changed in the world). A camera whose tick hook runs
-before the board's sees an edge one frame later: connect the board before the cameras.
+tick (the instant the light really changed in the world). With ``BoardConfig.led_jitter_frac``
+``f > 0`` every half period is further multiplied by ``1 + U(-f, f)`` (the board's own seeded
+stream), which stands in for a firmware whose blink timing wanders.
+
+The physical light is a world-level quantity: the board keeps the world times of its recent
+switches and its schedule of the next ones (drawn ahead as far as asked, in order, so the
+draws do not depend on who asks), and :func:`led_on_fraction` gives the fraction of any
+interval of world time during which the LED is lit, including switches still to come in the
+current exposure. The finger camera mock uses it for exposures that straddle an edge, so the
+order of the tick hooks does not matter for its LED model (the MuJoCo light, which the finger
+camera does not render, is toggled only for other viewers).
 
 Faults (``RigConfig.faults`` with ``device`` equal to the board's ``name``)
 -------------------------------------------------------------------------
@@ -49,6 +58,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
+from collections import deque
 from collections.abc import Iterator
 
 import mujoco
@@ -82,6 +93,7 @@ PRBS_STRETCH = 0.5
 # Which RewardSample field the task object's joint drives.
 _JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
 _TIME_EPS_S = 1e-9
+_LIGHT_LOG_LEN = 64  # physical switches kept for exposure queries (>> one exposure's worth)
 
 
 def lfsr16_bits(seed: int) -> Iterator[int]:
@@ -206,7 +218,9 @@ class MockSensorBoard(SensorBoard):
             raise ConfigError("arm", f"the scene has no light {FINGER_LED!r} (the finger LED)")
         self._led_id = led_id
         rng = device_rng(world, name)
-        self._faults = FaultInjector(world.config.faults, name, rng.spawn(1)[0], allowed_kinds=BOARD_FAULT_KINDS)
+        fault_rng, jitter_rng = rng.spawn(2)
+        self._faults = FaultInjector(world.config.faults, name, fault_rng, allowed_kinds=BOARD_FAULT_KINDS)
+        self._jitter_rng = jitter_rng
         self._debouncer = BreakerDebouncer(max(1, round(BREAKER_DEBOUNCE_S * config.sample_rate_Hz)))
         self._connected = False
         self._pending_samples: DelayLine[_Taken] = DelayLine()
@@ -219,8 +233,12 @@ class MockSensorBoard(SensorBoard):
         self._edge_seq = 0
         self._pattern: LedPattern | None = None
         self._halves: Iterator[float] | None = None
-        self._next_edge_b_s = 0.0
-        self._next_edge_on = True
+        # Scheduled edges not yet applied, (board time [s], on), oldest first; never empty
+        # while a pattern runs.
+        self._schedule: deque[tuple[float, bool]] = deque()
+        self._schedule_tail = (0.0, False)  # the last edge drawn
+        # Physical switches of the light, (world time [s], on), oldest first.
+        self._light_log: deque[tuple[float, bool]] = deque(maxlen=_LIGHT_LOG_LEN)
         self.counters: dict[str, int] = dict.fromkeys(
             ("samples", "dropped", "late", "edges", "edges_dropped", "disconnected", "stale_reads"), 0
         )
@@ -266,8 +284,10 @@ class MockSensorBoard(SensorBoard):
         self._edge_seq = 0
         self._pattern = None
         self._halves = None
+        self._schedule.clear()
         self._set_light(False)
         self._world.add_tick_hook(self._on_tick)
+        _BOARDS[self._world] = self
         self._connected = True
 
     def close(self) -> None:
@@ -275,8 +295,11 @@ class MockSensorBoard(SensorBoard):
         if not self._connected:
             return
         self._world.remove_tick_hook(self._on_tick)
+        if _BOARDS.get(self._world) is self:
+            del _BOARDS[self._world]
         self._pattern = None
         self._halves = None
+        self._schedule.clear()
         self._set_light(False)
         self._pending_samples.clear()
         self._pending_edges.clear()
@@ -339,13 +362,15 @@ class MockSensorBoard(SensorBoard):
         if pattern is None:
             self._pattern = None
             self._halves = None
+            self._schedule.clear()
             self._switch_led(False, now)
             return
         _check_pattern(pattern)
         self._pattern = pattern
-        self._halves = led_half_periods_s(pattern)
-        self._next_edge_b_s = self._board_time_s(now)
-        self._next_edge_on = True
+        self._halves = self._jittered(led_half_periods_s(pattern))
+        self._schedule.clear()
+        self._schedule_tail = (self._board_time_s(now), True)
+        self._schedule.append(self._schedule_tail)
         self._advance_led(now)
 
     @requires_connection
@@ -360,7 +385,55 @@ class MockSensorBoard(SensorBoard):
             raise DeviceDisconnectedError(f"{self.name}: sensor-board link is down")
 
     def _set_light(self, on: bool) -> None:
+        if self.led_on != on or not self._light_log:
+            self._light_log.append((self._world.clock.now(), on))
         self._world.model.light_active[self._led_id] = 1 if on else 0
+
+    def _jittered(self, halves: Iterator[float]) -> Iterator[float]:
+        """``halves`` each times ``1 + U(-f, f)``, ``f = led_jitter_frac`` (unchanged if 0)."""
+        frac = self._config.led_jitter_frac
+        for half_s in halves:
+            yield half_s * (1.0 + self._jitter_rng.uniform(-frac, frac)) if frac > 0.0 else half_s
+
+    def _extend_schedule(self, board_until_s: float) -> None:
+        """Draw scheduled edges until the last one is after ``board_until_s`` [board s]."""
+        if self._halves is None:
+            return
+        while self._schedule_tail[0] <= board_until_s:
+            last_b_s, last_on = self._schedule_tail
+            self._schedule_tail = (last_b_s + next(self._halves), not last_on)
+            self._schedule.append(self._schedule_tail)
+
+    def _apply_time_s(self, board_edge_s: float) -> float:
+        """World time [s] of the control tick at which a scheduled edge at ``board_edge_s``
+        is applied: the first tick whose board time reaches it (as :meth:`_advance_led`)."""
+        tick_s = self._world.clock.tick_s
+        c = self._config
+        world_s = (board_edge_s - _TIME_EPS_S - c.clock_offset_s) / (1.0 + c.clock_drift_ppm * 1e-6)
+        n = max(0, math.ceil(world_s / tick_s))
+        while self._board_time_s(n * tick_s) + _TIME_EPS_S < board_edge_s:
+            n += 1
+        while n > 0 and self._board_time_s((n - 1) * tick_s) + _TIME_EPS_S >= board_edge_s:
+            n -= 1
+        return n * tick_s
+
+    def led_on_fraction(self, t0_s: float, t1_s: float) -> float:
+        """Fraction in [0, 1] of the world-time interval ``[t0_s, t1_s]`` [s] during which the
+        LED is lit: its recorded switches plus the scheduled ones still to come (at the
+        ticks they will be applied). An empty interval gives the state at ``t0_s``."""
+        switches = list(self._light_log)
+        if self._halves is not None and self._connected:
+            self._extend_schedule(self._board_time_s(t1_s) + 2.0 * self._world.clock.tick_s)
+            now_s = self._world.clock.now()
+            on = self.led_on
+            for board_s, edge_on in self._schedule:
+                w_s = self._apply_time_s(board_s)
+                if w_s > t1_s:
+                    break
+                if edge_on != on:
+                    switches.append((max(w_s, now_s), edge_on))
+                    on = edge_on
+        return _on_fraction(switches, t0_s, t1_s)
 
     def _switch_led(self, on: bool, now_s: float) -> None:
         """Set the LED and report the edge if it changed state."""
@@ -384,10 +457,9 @@ class MockSensorBoard(SensorBoard):
         if self._halves is None:
             return
         board_now_s = self._board_time_s(now_s)
-        while self._next_edge_b_s <= board_now_s + _TIME_EPS_S:
-            self._switch_led(self._next_edge_on, now_s)
-            self._next_edge_b_s += next(self._halves)
-            self._next_edge_on = not self._next_edge_on
+        self._extend_schedule(board_now_s + _TIME_EPS_S)
+        while self._schedule[0][0] <= board_now_s + _TIME_EPS_S:
+            self._switch_led(self._schedule.popleft()[1], now_s)
 
     def _transmit(self, now_s: float, drop_counter: str) -> float | None:
         """Fate of one report sent at ``now_s``: None if lost, else its extra delay in [s]."""
@@ -442,3 +514,43 @@ class MockSensorBoard(SensorBoard):
         sample = dataclasses.replace(taken.sample, host_time=host_time_s)
         self._latest = _Taken(sample=sample, taken_host_s=taken.taken_host_s)
         self.counters["samples"] += 1
+
+
+_BOARDS: weakref.WeakKeyDictionary[SimWorld, MockSensorBoard] = weakref.WeakKeyDictionary()
+"""The connected board of each world (the one that drives its finger LED)."""
+
+
+def _on_fraction(switches: list[tuple[float, bool]], t0_s: float, t1_s: float) -> float:
+    """Lit fraction of ``[t0_s, t1_s]`` [s] for a light switching at ``switches`` ((time [s],
+    on), sorted by time; off before the first)."""
+    on = False
+    for t_s, state in switches:
+        if t_s > t0_s:
+            break
+        on = state
+    if t1_s <= t0_s:
+        return 1.0 if on else 0.0
+    lit_s = 0.0
+    t_prev = t0_s
+    for t_s, state in switches:
+        if t_s <= t0_s:
+            continue
+        if t_s >= t1_s:
+            break
+        if on:
+            lit_s += t_s - t_prev
+        t_prev, on = t_s, state
+    if on:
+        lit_s += t1_s - t_prev
+    return min(1.0, max(0.0, lit_s / (t1_s - t0_s)))
+
+
+def led_on_fraction(world: SimWorld, t0_s: float, t1_s: float) -> float:
+    """Fraction in [0, 1] of the world-time interval ``[t0_s, t1_s]`` [s] during which the
+    finger LED of ``world`` is lit: from its connected board if there is one, else the MJCF
+    light's current state (constant)."""
+    board = _BOARDS.get(world)
+    if board is not None:
+        return board.led_on_fraction(t0_s, t1_s)
+    led_id = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
+    return float(led_id >= 0 and bool(world.model.light_active[led_id]))

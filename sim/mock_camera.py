@@ -25,12 +25,36 @@ Timing
 ------
 On ``connect()`` a camera registers a tick hook with the world. Frame ``k`` is due at
 ``t_connect + k / rate_Hz`` on the simulation clock and is captured at the first control tick
-at or after that, so frame intervals jitter by at most one control tick and never drift. The
-whole exposure is collapsed to the instant of the rendered physics state: ``time`` (the
-camera's timestamp, mid-exposure) is that tick's simulation time, and the image shows the
-kinematics of the current ``qpos`` (recomputed on a private ``MjData``, never touching the
-shared one). ``host_time`` is the simulation time at which the frame was delivered (equal to
-``time`` unless a ``late`` fault delays it).
+at or after that, so frame intervals jitter by at most one control tick and never drift. With
+``CameraConfig.frame_jitter_frac`` ``f > 0`` each interval between due times is instead
+``(1 + U(-f, f)) / rate_Hz`` (seeded, the camera's own stream). The geometry of the whole
+exposure is collapsed to the instant of the rendered physics state: ``time`` (the camera's
+timestamp, mid-exposure) is that tick's simulation time, and the image shows the kinematics
+of the current ``qpos`` (recomputed on a private ``MjData``, never touching the shared one).
+The exposure itself is the interval ``[time - exposure_s / 2, time + exposure_s / 2]``: the
+finger LED's light is integrated over it (below). ``host_time`` is the simulation time at
+which the frame was delivered (equal to ``time`` unless a ``late`` fault delays it).
+
+Finger LED (arm-mounted cameras in a scene with the ``finger_led`` light)
+-------------------------------------------------------------------------
+The LED's near-field light is a photometric model on a depth render of the camera, not the
+MuJoCo light (which such a camera does not render: its GL falloff reaches far beyond 1 cm).
+With ``d`` the distance of each pixel's surface from the skin plane along the optical axis
+(``d = z - z_skin``, ``z_skin`` = 10 mm: the skin's outer face, the ``fingertip`` site, is 1
+cm in front of the camera; ``d`` clipped at 0 for a surface pressed into the skin), the
+light added is::
+
+    I(d) = led_gain_counts * (exp(-d / led_falloff_m) - exp(-R / led_falloff_m))
+                           / (1 - exp(-R / led_falloff_m))       for 0 <= d < R = led_range_m
+
+and 0 beyond ``R`` or where nothing was hit; with the defaults (150 counts, 3.5 mm, 15 mm)
+``I`` is 150 at the skin, 34 at 5 mm, 6.6 at 1 cm and 0 from 1.5 cm. ``f * I`` is added to
+the red channel and ``LED_GREEN_BLUE_FRACTION * f * I`` to green and blue (before pixel
+noise, clipped at 255), with ``f`` the fraction of the exposure interval during which the LED
+was lit (:func:`pbhw.sim.mock_board.led_on_fraction`): a frame exposed across an edge is
+neither clean on nor clean off. The depth render (~3 ms on a software renderer) is done only
+for frames with ``f > 0``. :meth:`MockRgbCamera.led_on_fraction` gives ``f`` of recent frames
+(ground truth for tests).
 
 Faults (``RigConfig.faults`` with ``device`` equal to the camera's ``name``)
 ---------------------------------------------------------------------------
@@ -53,6 +77,7 @@ balance are recorded (and can be locked) but not simulated photometrically.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 import weakref
@@ -69,10 +94,12 @@ from pbhw.errors import (
     InvalidCommandError,
     StaleDataError,
 )
+from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera, requires_connection
 from pbhw.rig_config import CameraConfig
 from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, RgbdSample
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.mock_board import led_on_fraction
 from pbhw.sim.world import SimWorld
 
 R_CAM_OPTICAL: FloatArray = np.diag([1.0, -1.0, -1.0])
@@ -89,6 +116,11 @@ SKIN_GEOM_GROUP = 3
 """Geom group of the finger's transparent skin, hidden from cameras mounted on the arm."""
 
 DEFAULT_WHITE_BALANCE_K = 6500.0
+LED_GREEN_BLUE_FRACTION = 0.12
+"""Fraction of the LED's red light that also reaches the green and blue pixels."""
+SKIN_SITE = "fingertip"
+"""Site at the centre of the skin's outer face (defines the skin plane of the LED model)."""
+_LED_LOG_LEN = 4096  # frames whose LED exposure fraction is kept for queries
 _TIME_EPS_S = 1e-9
 _DEPTH_FAR_FRACTION = 0.999  # depth at or beyond this fraction of zfar is "no return" (0)
 
@@ -193,6 +225,10 @@ class CameraRenderer:
         self.width_px = width_px
         self.height_px = height_px
         self.hides_skin = int(model.cam_bodyid[self.camera_id]) in world.arm_body_ids
+        led_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
+        # An arm camera does not render the LED's MuJoCo light (see the module docstring).
+        self.led_light_id: int | None = led_id if self.hides_skin and led_id >= 0 else None
+        self._model = model
         self._option = mujoco.MjvOption()
         self._option.geomgroup[:4] = 1
         if self.hides_skin:
@@ -234,7 +270,18 @@ class CameraRenderer:
 
     def update(self, data: mujoco.MjData) -> None:
         """Build the scene from ``data``'s current ``qpos`` (kinematics recomputed privately)."""
-        self._live().update_scene(self._snapshot.update(data), self._camera, self._option)
+        renderer = self._live()
+        snapshot = self._snapshot.update(data)
+        led = self.led_light_id
+        if led is None:
+            renderer.update_scene(snapshot, self._camera, self._option)
+            return
+        active = int(self._model.light_active[led])
+        self._model.light_active[led] = 0
+        try:
+            renderer.update_scene(snapshot, self._camera, self._option)
+        finally:
+            self._model.light_active[led] = active
 
     def render_rgb(self) -> NDArray[np.uint8]:
         """Colour image (H, W, 3) of the last :meth:`update`, row 0 at the top."""
@@ -294,7 +341,15 @@ class MockRgbCamera(RgbCamera):
         self._intrinsics = camera_intrinsics(world.model, camera, config.width_px, config.height_px)
         self._period_s = 1.0 / config.rate_Hz
         self._rng = device_rng(world, name)
-        self._faults = FaultInjector(world.config.faults, name, self._rng.spawn(1)[0], allowed_kinds=CAMERA_FAULT_KINDS)
+        fault_rng, jitter_rng = self._rng.spawn(2)
+        self._faults = FaultInjector(world.config.faults, name, fault_rng, allowed_kinds=CAMERA_FAULT_KINDS)
+        self._jitter_rng = jitter_rng
+        self._next_due_s = 0.0  # with frame jitter: the due time of the next frame
+        self._skin_z_m = _skin_plane_z_m(world.model, camera)
+        on_arm = int(world.model.cam_bodyid[camera_id(world.model, camera)]) in world.arm_body_ids
+        has_led = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED)) >= 0
+        self._models_led = on_arm and has_led and self._skin_z_m is not None
+        self._led_log: collections.OrderedDict[int, float] = collections.OrderedDict()
         self._exposure = ExposureSettings(
             exposure_s=config.exposure_s, gain=1.0, white_balance_K=DEFAULT_WHITE_BALANCE_K, locked=False
         )
@@ -324,8 +379,10 @@ class MockRgbCamera(RgbCamera):
         self._pending.clear()
         self._latest_frame = self._latest_image = self._latest_rgbd = None
         self._t_connect_s = self._world.clock.now()
+        self._next_due_s = self._t_connect_s
         self._slot = 0
         self._seq = 0
+        self._led_log.clear()
         self._world.add_tick_hook(self._on_tick)
         self._hook_registered = True
 
@@ -376,6 +433,17 @@ class MockRgbCamera(RgbCamera):
     def T_world_optical(self) -> FloatArray:
         """Pose (4, 4) of this camera's optical frame in the world frame now (see module doc)."""
         return T_world_optical(self._world, self._camera)
+
+    @property
+    def models_led(self) -> bool:
+        """Whether frames carry the finger LED's near-field light (arm camera, LED in scene)."""
+        return self._models_led
+
+    def led_on_fraction(self, seq: int) -> float | None:
+        """Ground truth: the fraction in [0, 1] of frame ``seq``'s exposure during which the
+        finger LED was lit (0 for a camera without the LED model), or None if that frame was
+        not captured in this session or is no longer remembered (the last 4096 are)."""
+        return self._led_log.get(seq)
 
     # -- frames -----------------------------------------------------------------------------
     @requires_connection
@@ -434,10 +502,17 @@ class MockRgbCamera(RgbCamera):
         now = self._world.clock.now()
         for frame in self._pending.pop_due(now):
             self._publish(frame, now)
-        if now + _TIME_EPS_S < self._t_connect_s + self._slot * self._period_s:
-            return
-        # Next due slot strictly after now (a long gap between hooks skips slots, uncounted).
-        self._slot = math.floor((now + _TIME_EPS_S - self._t_connect_s) / self._period_s) + 1
+        if self._config.frame_jitter_frac > 0.0:
+            if now + _TIME_EPS_S < self._next_due_s:
+                return
+            frac = self._config.frame_jitter_frac
+            while self._next_due_s <= now + _TIME_EPS_S:  # skipped slots are uncounted
+                self._next_due_s += self._period_s * (1.0 + self._jitter_rng.uniform(-frac, frac))
+        else:
+            if now + _TIME_EPS_S < self._t_connect_s + self._slot * self._period_s:
+                return
+            # Next due slot strictly after now (a long gap between hooks skips slots, uncounted).
+            self._slot = math.floor((now + _TIME_EPS_S - self._t_connect_s) / self._period_s) + 1
         seq = self._seq
         self._seq += 1
         if self._faults.disconnected(now):
@@ -461,19 +536,50 @@ class MockRgbCamera(RgbCamera):
         renderer = self._renderer
         assert renderer is not None
         renderer.update(self._world.data)
-        rgb = self._add_noise(renderer.render_rgb())
+        rendered = renderer.render_rgb()
         depth = renderer.render_depth_m() if self._with_depth else None
+        light = self._led_light(renderer, now_s, seq, depth)
+        rgb = self._add_noise(rendered, light)
         rgb.flags.writeable = False
         if depth is not None:
             depth.flags.writeable = False
         return _Frame(time_s=now_s, seq=seq, rgb=rgb, depth_m=depth, exposure_s=self._exposure.exposure_s)
 
-    def _add_noise(self, rgb: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    def _led_light(
+        self, renderer: CameraRenderer, now_s: float, seq: int, depth_m: NDArray[np.float32] | None
+    ) -> NDArray[np.float32] | None:
+        """The LED light (H, W) in [8-bit counts] of a frame captured at ``now_s`` (already
+        scaled by the lit fraction of its exposure), or None when there is none."""
+        skin_z_m = self._skin_z_m
+        if not self._models_led or skin_z_m is None:
+            return None
+        half_s = 0.5 * self._exposure.exposure_s
+        fraction = led_on_fraction(self._world, now_s - half_s, now_s + half_s)
+        self._led_log[seq] = fraction
+        while len(self._led_log) > _LED_LOG_LEN:
+            self._led_log.popitem(last=False)
+        c = self._config
+        if fraction <= 0.0 or c.led_gain_counts <= 0.0:
+            return None
+        if depth_m is None:
+            depth_m = renderer.render_depth_m()
+        return led_light_counts(depth_m, skin_z_m, fraction * c.led_gain_counts, c.led_falloff_m, c.led_range_m)
+
+    def _add_noise(self, rgb: NDArray[np.uint8], light: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
+        """Add the LED light (red, and a little green and blue) and pixel noise; round to uint8."""
         std = self._config.noise_std
-        if std <= 0.0:
+        if std <= 0.0 and light is None:
             return rgb
-        noise = self._rng.standard_normal(rgb.shape, dtype=np.float32)
-        noise *= np.float32(std)
+        if std > 0.0:
+            noise = self._rng.standard_normal(rgb.shape, dtype=np.float32)
+            noise *= np.float32(std)
+        else:
+            noise = np.zeros(rgb.shape, dtype=np.float32)
+        if light is not None:
+            noise[..., 0] += light
+            gb = light * np.float32(LED_GREEN_BLUE_FRACTION)
+            noise[..., 1] += gb
+            noise[..., 2] += gb
         noise += rgb
         np.clip(noise, 0.0, 255.0, out=noise)
         noise += np.float32(0.5)  # round half up on the way to uint8
@@ -497,6 +603,41 @@ class MockRgbCamera(RgbCamera):
                 exposure_s=exposure_s,
             )
         self.counters["frames"] += 1
+
+
+def _skin_plane_z_m(model: mujoco.MjModel, camera: str) -> float | None:
+    """Optical z [m] of the skin's outer face (the ``fingertip`` site) for a camera on the
+    same body, or None when the scene has no such site on that camera's body."""
+    site_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, SKIN_SITE))
+    cid = camera_id(model, camera)
+    if site_id < 0 or int(model.site_bodyid[site_id]) != int(model.cam_bodyid[cid]):
+        return None
+    R_body_cam = np.zeros(9)
+    mujoco.mju_quat2Mat(R_body_cam, model.cam_quat[cid])
+    z_optical_in_body = -R_body_cam.reshape(3, 3)[:, 2]  # optical z is MuJoCo's -z
+    return float(np.dot(model.site_pos[site_id] - model.cam_pos[cid], z_optical_in_body))
+
+
+def led_light_counts(
+    depth_m: NDArray[np.float32], skin_z_m: float, gain_counts: float, falloff_m: float, range_m: float
+) -> NDArray[np.float32]:
+    """The finger LED's light (H, W) in [8-bit counts] on each pixel's surface (module doc).
+
+    Args:
+        depth_m: Depth along the optical axis in [m]; 0 where nothing was hit.
+        skin_z_m: Optical z of the skin plane in [m].
+        gain_counts: Light at the skin plane in [counts].
+        falloff_m: e-folding distance in [m].
+        range_m: No light at or beyond this distance from the skin in [m].
+    """
+    d = depth_m - np.float32(skin_z_m)
+    np.maximum(d, np.float32(0.0), out=d)
+    tail = math.exp(-range_m / falloff_m)
+    light = np.exp(d * np.float32(-1.0 / falloff_m))
+    light -= np.float32(tail)
+    light *= np.float32(gain_counts / (1.0 - tail))
+    light[(d >= np.float32(range_m)) | (depth_m <= 0.0)] = 0.0
+    return light
 
 
 class MockRgbdCamera(MockRgbCamera, RgbdCamera):

@@ -27,7 +27,7 @@ class LedPattern:
         seed: Seed of the pseudo-random sequence.
     """
 
-    period_s: float = 0.06
+    period_s: float = 0.1
     duty: float = 0.5
     pseudo_random: bool = False
     seed: int = 1

@@ -93,10 +93,11 @@
                             rgba="0.25 0.25 0.25 1"/>
                       <geom name="finger_body" type="box" pos="0 0 0.06" size="0.012 0.016 0.04"
                             rgba="0.25 0.25 0.25 1"/>
-                      <!-- The transparent skin: a soft, high-friction pad over the camera. It sits
-                           in geom group 3, which the finger camera does not render, so the camera
-                           sees through it. -->
-                      <geom name="finger_skin" type="box" pos="0 0 0.106" size="0.013 0.017 0.004"
+                      <!-- The transparent skin: a soft, high-friction pad over the camera, sized
+                           to the camera's view at the skin plane (26.7 x 20 mm at fovy 90 deg,
+                           1 cm behind it). It sits in geom group 3, which the finger camera does
+                           not render, so the camera sees through it. -->
+                      <geom name="finger_skin" type="box" pos="0 0 0.106" size="0.013 0.0095 0.004"
                             rgba="0.85 0.92 1 0.25" group="3" friction="1.0 0.01 0.0001"
                             solref="0.004 1" solimp="0.9 0.97 0.001"/>
                       <site name="fingertip" pos="0 0 0.110" size="0.003" rgba="1 0.5 0 0.6" group="4"/>

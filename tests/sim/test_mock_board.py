@@ -399,3 +399,55 @@ def test_the_board_rejects_faults_it_cannot_have() -> None:
     world = SimWorld(rig_config(faults=(FaultConfig(device="board", kind="freeze"),)))
     with pytest.raises(ConfigError, match="freeze"):
         MockSensorBoard(world, world.config.board)
+
+
+def test_led_jitter_perturbs_half_periods_within_the_fraction() -> None:
+    base = rig_config()
+    world = SimWorld(base.replace(board=dataclasses.replace(base.board, led_jitter_frac=0.2)))
+    with MockSensorBoard(world, world.config.board) as board:
+        board.set_led_pattern(LedPattern(period_s=0.06))
+        run(world, 3.0)
+        halves = np.diff([e.time for e in board.led_edges()])
+    assert halves.min() >= 0.8 * 0.03 - TICK_S and halves.max() <= 1.2 * 0.03 + TICK_S
+    assert halves.std() > 0.0025
+
+
+@pytest.mark.parametrize("board_first", [True, False])
+def test_led_on_fraction_of_an_interval_matches_the_reported_edges(board_first: bool) -> None:
+    """The fraction the camera mock integrates, asked ahead of the edges, equals what the
+    edges report afterwards, whatever the order of the tick hooks."""
+    from pbhw.sim.mock_board import led_on_fraction
+
+    base = rig_config()
+    world = SimWorld(base.replace(board=dataclasses.replace(base.board, led_jitter_frac=0.2)))
+    board = MockSensorBoard(world, world.config.board)
+    asked: list[tuple[float, float]] = []
+
+    def ask() -> None:
+        now = world.clock.now()
+        asked.append((now, led_on_fraction(world, now - 0.0025, now + 0.0025)))
+
+    if board_first:
+        board.connect()
+        world.add_tick_hook(ask)
+    else:
+        world.add_tick_hook(ask)
+        board.connect()
+    board.set_led_pattern(LedPattern(period_s=0.02))
+    run(world, 0.5)
+    edges = board.led_edges()
+    board.close()
+    host = [(e.host_time, e.on) for e in edges]
+
+    def truth(t0: float, t1: float) -> float:
+        lit, t, on = 0.0, t0, max((s for s in host if s[0] <= t0), default=(0.0, False))[1]
+        for te, state in host:
+            if t0 < te < t1:
+                lit += (te - t) if on else 0.0
+                t, on = te, state
+        return (lit + ((t1 - t) if on else 0.0)) / (t1 - t0)
+
+    fractions = [f for _, f in asked]
+    assert {0.0, 1.0} <= set(fractions) and any(0.0 < f < 1.0 for f in fractions)
+    for now, f in asked[5:-5]:
+        assert f == pytest.approx(truth(now - 0.0025, now + 0.0025), abs=1e-9), now

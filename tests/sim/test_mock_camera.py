@@ -455,3 +455,37 @@ def test_a_camera_config_larger_than_the_default_framebuffer_renders(world: SimW
     with MockRgbCamera(world, config, "fixed_cam", "fixed_camera") as cam:
         assert step_until_frame(world, cam).rgb.shape == (600, 800, 3)
     assert world.model.vis.global_.offwidth == 640  # the shared model is left as it was
+
+
+# -- finger LED model and frame jitter ------------------------------------------------------
+def test_frame_jitter_perturbs_intervals_within_the_fraction_and_is_seeded() -> None:
+    def times(seed: int) -> np.ndarray:
+        base = rig_config(seed=seed)
+        w = SimWorld(base.replace(finger_camera=dataclasses.replace(base.finger_camera, frame_jitter_frac=0.2)))
+        with finger_camera(w) as cam:
+            return np.array([f.time for f in frames_over(w, cam, 1.0)])
+
+    a = times(3)
+    np.testing.assert_array_equal(a, times(3))
+    gaps = np.diff(a)
+    assert gaps.min() >= 0.8 * PERIOD_33HZ_S - TICK_S and gaps.max() <= 1.2 * PERIOD_33HZ_S + TICK_S
+    assert gaps.std() > 0.0025  # uniform +-20 % of 30 ms: std 3.5 ms
+    assert not np.array_equal(a, times(4))
+
+
+def test_led_light_is_a_depth_falloff_reaching_zero_by_1p5cm() -> None:
+    from pbhw.sim.mock_camera import led_light_counts
+
+    d = np.array([0.0, 0.005, 0.010, 0.0149, 0.0151, 0.03], np.float32)
+    light = led_light_counts(d[None, :] + np.float32(0.01), 0.01, 150.0, 0.0035, 0.015)[0]
+    assert light[0] == pytest.approx(150.0)
+    assert np.all(np.diff(light) <= 0) and light[2] < 0.06 * 150 and light[3] < 0.5
+    assert light[4] == 0.0 and light[5] == 0.0
+    assert led_light_counts(np.zeros((1, 1), np.float32), 0.01, 150.0, 0.0035, 0.015)[0, 0] == 0.0  # no return
+
+
+def test_finger_camera_skin_plane_is_1cm_in_front() -> None:
+    world = SimWorld(rig_config())
+    cam = finger_camera(world)
+    assert cam.models_led and cam._skin_z_m == pytest.approx(0.010)
+    assert not fixed_camera(world).models_led
