@@ -1,0 +1,293 @@
+"""Ground truth for perception from the simulator: tight boxes of object parts and the
+projection of world points into a camera.
+
+Boxes
+-----
+A segmentation render (``mujoco.Renderer.enable_segmentation_rendering()``) labels every
+pixel with the geom it shows. The ground-truth box of a part is the tight box around the
+pixels of that part's geoms, as seen (occlusion included) by the camera. It uses the
+convention of :class:`pbhw.detection.BoundingBox`: pixel centres at integer coordinates, so a
+part covering columns ``u0..u1`` and rows ``v0..v1`` (inclusive) has centre
+``((u0 + u1) / 2, (v0 + v1) / 2)`` and size ``(u1 - u0 + 1, v1 - v0 + 1)`` in [px].
+
+The parts of each task (:data:`TASK_PARTS`) are the geoms a colour cue sees: the *far* plane
+is the object as a whole (the red bottle body, the blue dial panel, the grey breaker
+housing), the *near* plane the part the finger acts on (the cap's push tab, the dial fin, the
+breaker rocker's red mark).
+
+Projection
+----------
+:func:`project_points` maps world (= robot base frame "O") points through a camera's
+``T_world_optical`` (see :mod:`pbhw.sim.mock_camera` for the OpenCV optical frame) and its
+:class:`~pbhw.samples.CameraIntrinsics` (distortion included) to pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import cv2
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from pbhw.detection import BoundingBox
+from pbhw.errors import ConfigError
+from pbhw.franka_constants import Q_READY_RAD
+from pbhw.kinematics import ArmKinematics
+from pbhw.samples import CameraIntrinsics, FloatArray
+from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics
+from pbhw.sim.world import SimWorld
+from pbhw.workspace import R_O_EE_DOWN
+
+PLANES = ("far", "near")
+"""Detection planes: the object seen from afar, and the part the finger acts on."""
+
+
+@dataclass(frozen=True)
+class TaskParts:
+    """The geoms (MJCF names) of one task object's far- and near-plane parts."""
+
+    far: tuple[str, ...]
+    near: tuple[str, ...]
+
+    def geoms(self, plane: str) -> tuple[str, ...]:
+        """Geom names of ``plane`` ("far" or "near")."""
+        if plane == "far":
+            return self.far
+        if plane == "near":
+            return self.near
+        raise ConfigError("plane", f"unknown plane {plane!r}; valid: {list(PLANES)}")
+
+
+TASK_PARTS: dict[str, TaskParts] = {
+    "open_cap": TaskParts(far=("bottle_body", "bottle_neck"), near=("cap_tab",)),
+    "turn_dial": TaskParts(far=("dial_panel",), near=("dial_fin",)),
+    "turn_breaker": TaskParts(far=("breaker_housing",), near=("breaker_mark",)),
+}
+
+
+def task_parts(task: str) -> TaskParts:
+    """The parts of ``task``; ConfigError for an unknown task."""
+    try:
+        return TASK_PARTS[task]
+    except KeyError:
+        raise ConfigError("task", f"unknown task {task!r}; valid tasks: {list(TASK_PARTS)}") from None
+
+
+def geom_ids(model: mujoco.MjModel, names: Iterable[str]) -> NDArray[np.int32]:
+    """Ids of the geoms named ``names``; ConfigError naming a missing one."""
+    ids = []
+    for name in names:
+        gid = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name))
+        if gid < 0:
+            raise ConfigError("geom", f"no geom {name!r} in model {model.names[:20]!r}...")
+        ids.append(gid)
+    return np.array(ids, dtype=np.int32)
+
+
+def box_from_mask(mask: NDArray[np.bool_], min_pixels: int = 1, min_piece_px: int = 1) -> BoundingBox | None:
+    """The tight box (score 1) around the True pixels of ``mask`` (H, W).
+
+    Args:
+        mask: The part's pixels.
+        min_pixels: None when fewer pixels than this remain.
+        min_piece_px: 8-connected pieces smaller than this are left out first (a sliver of
+            an edge seen through a gap past an occluder: 1 = keep every pixel).
+    """
+    if min_piece_px > 1 and mask.any():
+        _, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+        keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_piece_px)
+        keep = keep[keep > 0]
+        mask = np.isin(labels, keep)
+    count = int(np.count_nonzero(mask))
+    if count < max(1, min_pixels):
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    rows = np.flatnonzero(mask.any(axis=1))
+    u0, u1, v0, v1 = int(cols[0]), int(cols[-1]), int(rows[0]), int(rows[-1])
+    return BoundingBox(
+        cx_px=(u0 + u1) / 2.0, cy_px=(v0 + v1) / 2.0, w_px=float(u1 - u0 + 1), h_px=float(v1 - v0 + 1), score=1.0
+    )
+
+
+def part_mask(segmentation: NDArray[np.int32], ids: NDArray[np.int32]) -> NDArray[np.bool_]:
+    """Pixels (H, W) of a segmentation render (H, W, 2: object id, object type) that show one
+    of the geoms ``ids``."""
+    is_geom = segmentation[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+    return is_geom & np.isin(segmentation[..., 0], ids)
+
+
+class SegmentationRenderer(CameraRenderer):
+    """A :class:`~pbhw.sim.mock_camera.CameraRenderer` (same camera, size, hidden groups and
+    kinematics) that also renders segmentation and the ground-truth boxes of a task's parts.
+
+    Args:
+        world: The world whose model is rendered.
+        camera: MJCF camera name ("finger_cam" or "fixed_cam").
+        width_px, height_px: Image size in [px].
+        min_pixels: A part covering fewer pixels than this counts as not visible (None).
+        min_piece_px: Pieces of a part smaller than this are left out of its box (see
+            :func:`box_from_mask`).
+    """
+
+    def __init__(
+        self, world: SimWorld, camera: str, width_px: int, height_px: int, min_pixels: int = 1, min_piece_px: int = 1
+    ) -> None:
+        super().__init__(world, camera, width_px, height_px)
+        self.world = world
+        self.camera = camera
+        self.min_pixels = min_pixels
+        self.min_piece_px = min_piece_px
+        self.intrinsics: CameraIntrinsics = camera_intrinsics(world.model, camera, width_px, height_px)
+        parts = task_parts(world.config.task)
+        self._part_ids = {plane: geom_ids(world.model, parts.geoms(plane)) for plane in PLANES}
+
+    def render_segmentation(self) -> NDArray[np.int32]:
+        """Segmentation (H, W, 2) of the last :meth:`update`: [..., 0] the object id, [..., 1]
+        the ``mjtObj`` type (geom ids where the type is ``mjOBJ_GEOM``), -1 for background."""
+        renderer = self._live()
+        renderer.enable_segmentation_rendering()
+        try:
+            return renderer.render()
+        finally:
+            renderer.disable_segmentation_rendering()
+
+    def boxes(self, segmentation: NDArray[np.int32] | None = None) -> dict[str, BoundingBox | None]:
+        """Ground-truth box per plane ("far", "near") of the last :meth:`update` (None where the
+        part covers fewer than ``min_pixels``)."""
+        seg = self.render_segmentation() if segmentation is None else segmentation
+        return {
+            plane: box_from_mask(part_mask(seg, ids), self.min_pixels, self.min_piece_px)
+            for plane, ids in self._part_ids.items()
+        }
+
+    def visible_pixels(self, segmentation: NDArray[np.int32]) -> dict[str, int]:
+        """Number of visible pixels of each plane's part in ``segmentation``."""
+        return {plane: int(np.count_nonzero(part_mask(segmentation, ids))) for plane, ids in self._part_ids.items()}
+
+    def capture(self, noise_std: float = 0.0, rng: np.random.Generator | None = None) -> GroundTruthView:
+        """Render the world's current state: colour (with Gaussian pixel noise of ``noise_std``
+        8-bit counts, as the camera mocks add), segmentation, boxes and the contact site."""
+        self.update(self.world.data)
+        rgb = self.render_rgb()
+        if noise_std > 0.0:
+            rng = rng if rng is not None else np.random.default_rng(0)
+            noisy = rgb.astype(np.float32) + rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(noise_std)
+            rgb = np.clip(noisy + np.float32(0.5), 0.0, 255.0).astype(np.uint8)
+        seg = self.render_segmentation()
+        return GroundTruthView(
+            camera=self.camera,
+            rgb=rgb,
+            segmentation=seg,
+            boxes=self.boxes(seg),
+            visible_px=self.visible_pixels(seg),
+            contact_px=project_site(self.world, self.world.task.contact_site, self.camera, self.intrinsics),
+        )
+
+
+@dataclass(frozen=True)
+class GroundTruthView:
+    """One rendered view with its ground truth.
+
+    Attributes:
+        camera: MJCF camera name.
+        rgb: Colour image (H, W, 3) uint8.
+        segmentation: (H, W, 2) int32 (object id, object type), see
+            :meth:`SegmentationRenderer.render_segmentation`.
+        boxes: Ground-truth box per plane ("far", "near"), None where not visible.
+        visible_px: Visible pixels of each plane's part.
+        contact_px: The task's contact site projected (u, v) in [px], None when off-image.
+    """
+
+    camera: str
+    rgb: NDArray[np.uint8]
+    segmentation: NDArray[np.int32]
+    boxes: dict[str, BoundingBox | None]
+    visible_px: dict[str, int]
+    contact_px: FloatArray | None
+
+
+def place_fingertip(
+    world: SimWorld, kinematics: ArmKinematics, p_m: FloatArray, object_angle_rad: float = 0.0
+) -> FloatArray:
+    """Teleport the arm at rest so that the fingertip is at ``p_m`` (base frame, [m]) with the
+    finger pointing down (:data:`pbhw.workspace.R_O_EE_DOWN`), and the task object's joint at
+    ``object_angle_rad``. Returns the joint positions (7,) in [rad]."""
+    q = kinematics.inverse_kinematics(np.asarray(p_m, dtype=float), R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD)
+    world.reset(q, object_angle_rad)
+    return q
+
+
+def site_position_m(world: SimWorld, site: str) -> FloatArray:
+    """World position (3,) in [m] of the MJCF site ``site`` at the world's current ``qpos``."""
+    sid = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_SITE, site))
+    if sid < 0:
+        raise ConfigError("site", f"no site {site!r} in the scene")
+    # site_xpos of the shared data may lag qpos after a physics step: recompute privately.
+    data = mujoco.MjData(world.model)
+    data.qpos[:] = world.data.qpos
+    if world.model.nmocap:
+        data.mocap_pos[:] = world.data.mocap_pos
+        data.mocap_quat[:] = world.data.mocap_quat
+    mujoco.mj_kinematics(world.model, data)
+    return np.array(data.site_xpos[sid])
+
+
+def project_points(
+    points_world_m: FloatArray, T_world_opt: FloatArray, intrinsics: CameraIntrinsics
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Project world points into a camera.
+
+    Args:
+        points_world_m: Points (N, 3) or (3,) in the world (robot base) frame in [m].
+        T_world_opt: Pose (4, 4) of the camera's OpenCV optical frame in the world frame.
+        intrinsics: The camera's intrinsics (distortion applied when non-zero).
+
+    Returns:
+        (pixels (N, 2) as (u, v) in [px], pixel-centre convention; in_front (N,) True where
+        the point is in front of the camera (optical z > 0); pixels of points behind it are
+        NaN). A point in front may still project outside the image: see :func:`in_image`.
+    """
+    pts = np.atleast_2d(np.asarray(points_world_m, dtype=float))
+    if pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3), got {pts.shape}")
+    T_opt_world = np.linalg.inv(np.asarray(T_world_opt, dtype=float))
+    p_opt = pts @ T_opt_world[:3, :3].T + T_opt_world[:3, 3]
+    in_front = p_opt[:, 2] > 1e-9
+    uv = np.full((len(pts), 2), np.nan)
+    if np.any(in_front):
+        dist = np.asarray(intrinsics.dist, dtype=float)
+        front = p_opt[in_front]
+        if np.any(dist != 0.0):
+            projected, _ = cv2.projectPoints(front.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intrinsics.K, dist)
+            uv[in_front] = projected.reshape(-1, 2)
+        else:
+            K = intrinsics.K
+            uv[in_front, 0] = K[0, 0] * front[:, 0] / front[:, 2] + K[0, 1] * front[:, 1] / front[:, 2] + K[0, 2]
+            uv[in_front, 1] = K[1, 1] * front[:, 1] / front[:, 2] + K[1, 2]
+    return uv, in_front
+
+
+def in_image(uv_px: FloatArray, intrinsics: CameraIntrinsics) -> NDArray[np.bool_]:
+    """Whether each pixel (N, 2) lies on the image (pixel-centre convention: the image covers
+    [-0.5, W - 0.5) x [-0.5, H - 0.5)); NaN counts as outside."""
+    uv = np.atleast_2d(uv_px)
+    with np.errstate(invalid="ignore"):
+        return (
+            (uv[:, 0] >= -0.5)
+            & (uv[:, 0] < intrinsics.width_px - 0.5)
+            & (uv[:, 1] >= -0.5)
+            & (uv[:, 1] < intrinsics.height_px - 0.5)
+        )
+
+
+def project_site(world: SimWorld, site: str, camera: str, intrinsics: CameraIntrinsics) -> FloatArray | None:
+    """Pixel (u, v) in [px] of the MJCF site ``site`` (e.g. the task's contact site) in
+    ``camera`` at the world's current ``qpos``; None when it is behind the camera or off the
+    image. The shared ``world.data`` is not modified."""
+    uv, front = project_points(site_position_m(world, site), T_world_optical(world, camera), intrinsics)
+    if not front[0] or not in_image(uv, intrinsics)[0]:
+        return None
+    return np.asarray(uv[0])
