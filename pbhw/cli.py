@@ -36,6 +36,21 @@ def _cmd_sim_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_json(figures: dict[str, float], path: Path | None) -> None:
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(figures, indent=2) + "\n")
+        print(f"wrote {path}")
+
+
+def _cmd_sensing_check(args: argparse.Namespace) -> int:
+    from pbhw.sensing_check import sensing_check
+
+    figures = sensing_check(task=args.task, seed=args.seed)
+    _write_json(figures, args.json)
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from pbhw.bench import BENCHMARKS
 
@@ -44,10 +59,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print(f"pbhw bench {args.which}")
     for key, value in figures.items():
         print(f"  {key:<{width}}  {value:12.3f}")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    _write_json(figures, args.json)
     return 0
 
 
@@ -76,6 +88,16 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--task", required=True, choices=TASKS)
     export.add_argument("--out", required=True, type=Path, help="output folder")
     export.set_defaults(func=_cmd_sim_export)
+
+    sensing = sub.add_parser("sensing", help="the sensing pipeline (detection, triangulation, LED, p_c)")
+    sensing_sub = sensing.add_subparsers(dest="sensing_command", required=True)
+    check = sensing_sub.add_parser(
+        "check", help="scripted approach-and-touch in sim; errors against ground truth and processing time"
+    )
+    check.add_argument("--task", choices=TASKS, default="open_cap")
+    check.add_argument("--seed", type=int, default=0)
+    check.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    check.set_defaults(func=_cmd_sensing_check)
 
     bench = sub.add_parser("bench", help="benchmarks (medians and ratios to a same-run baseline)")
     bench.add_argument("which", choices=("control", "sim", "render"))

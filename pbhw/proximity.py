@@ -70,6 +70,8 @@ class ProximityConfig:
         open_px: Morphological opening kernel size [px] (1: none).
         min_area_px: Fewest kept pixels for a contact [px].
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
+        require_both_neighbours: Only score an on frame between two off frames (the
+            minimum of the two differences cancels motion; one difference does not).
         max_age_s: Largest age [s] of the on frame at ``now_s`` (stale beyond).
         black_level_counts: A frame whose mean over all channels is below this is black.
         saturated_fraction: A frame with more than this fraction of pixels at 255 in every
@@ -82,6 +84,7 @@ class ProximityConfig:
     open_px: int = 3
     min_area_px: int = 12
     max_neighbour_gap_s: float = 0.1
+    require_both_neighbours: bool = True
     max_age_s: float = 0.2
     black_level_counts: float = 2.0
     saturated_fraction: float = 0.5
@@ -141,13 +144,16 @@ def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
 def proximity_score(
     on: NDArray[np.uint8], offs: Sequence[NDArray[np.uint8]], gain_counts: float, blur_px: int = 3
 ) -> NDArray[np.float32]:
-    """Smoothed score image (H, W) float32: red of the on frame minus the mean red of the
-    off frames, over ``gain_counts`` (module doc). Inputs are (H, W) uint8 red channels."""
-    if len(offs) == 1:
-        off = offs[0].astype(np.float32)
-    else:
-        off = np.asarray(cv2.addWeighted(offs[0], 0.5, offs[1], 0.5, 0.0, dtype=cv2.CV_32F), dtype=np.float32)
-    score = np.asarray(cv2.subtract(on, off, dtype=cv2.CV_32F), dtype=np.float32)
+    """Smoothed score image (H, W) float32: how much redder the on frame is than its off
+    neighbours, over ``gain_counts`` (module doc). Inputs are (H, W) uint8 red channels.
+
+    With both neighbours the score is the smaller of the two differences: the LED makes the
+    on frame brighter than the frames before *and* after it, while a moving edge makes it
+    brighter than one and darker than the other (intensity changes monotonically through the
+    three exposures), so motion does not read as proximity."""
+    score = np.asarray(cv2.subtract(on, offs[0], dtype=cv2.CV_32F), dtype=np.float32)
+    for off in offs[1:]:
+        score = np.minimum(score, np.asarray(cv2.subtract(on, off, dtype=cv2.CV_32F), dtype=np.float32))
     if blur_px > 1:
         score = np.asarray(cv2.blur(score, (blur_px, blur_px)), dtype=np.float32)
     score *= np.float32(1.0 / gain_counts)
@@ -210,6 +216,8 @@ def contact_position(
         shape = np.asarray(on.rgb).shape
         if any(np.asarray(f.rgb).shape != shape for f in offs):
             return bad("frames of different sizes")
+        if cfg.require_both_neighbours and len(offs) < 2:
+            return bad("needs LED-off frames on both sides (a single difference reads motion as proximity)")
         score = proximity_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.blur_px)
         p_c, area = contact_from_score(score, cfg)
         peak = float(score.max())
@@ -237,7 +245,7 @@ class ProximityTracker:
         self.config = config or ProximityConfig()
         self._frames: dict[int, ImageSample] = {}
         self._last_off: ImageSample | None = None
-        self._pending_on: ImageSample | None = None
+        self._pending_on: list[ImageSample] = []
         self._latest: ProximityResult = ProximityResult(None, ProximityStatus.BAD_INPUT, "no frame yet")
         self.process_s: list[float] = []  # host processing time [s] of each evaluation
 
@@ -267,14 +275,14 @@ class ProximityTracker:
             if frame is None:
                 continue
             if lab.label is FrameLabel.OFF:
-                if self._pending_on is not None:
-                    out.append(self._evaluate(self._pending_on, frame))
-                    self._pending_on = None
+                # Every on frame since the previous off frame now has off frames on both sides.
+                if self._last_off is not None:  # on frames before the first off frame are skipped
+                    for on in self._pending_on:
+                        out.append(self._evaluate(on, frame))
+                self._pending_on = []
                 self._last_off = frame
             elif lab.label is FrameLabel.ON:
-                if self._pending_on is not None:  # two on frames in a row: no off after the first
-                    out.append(self._evaluate(self._pending_on, None))
-                self._pending_on = frame
+                self._pending_on.append(frame)
         for seq in [s for s in self._frames if labels and s < labels[-1].seq - 64]:
             del self._frames[seq]
         return out

@@ -106,6 +106,18 @@ class ControlConfig:
 
 
 @dataclass(frozen=True)
+class SensingConfig:
+    """Rates of the blending state's features (paper: images 33 Hz / force 100 Hz in sim,
+    5 Hz / 30 Hz on the bench)."""
+
+    images_Hz: float = param(33.0, bounds=(0.1, 240.0), doc="image features (boxes, p_c, g_obj)")
+    force_Hz: float = param(100.0, bounds=(1.0, 1000.0), doc="force feature f_c")
+    stale_after_periods: float = param(3.0, bounds=(1.0, 100.0), doc="an entry older than this many periods is stale")
+    box_noise_px: float = param(1.0, bounds=(0.05, 50.0), doc="box-centre noise for triangulation covariance")
+    match_tolerance_s: float = param(0.015, bounds=(0.0, 1.0), doc="max finger/fixed frame time difference")
+
+
+@dataclass(frozen=True)
 class FaultConfig:
     """One injected fault (for tests): on ``device``, of ``kind``, from ``start_s``.
 
@@ -135,6 +147,7 @@ class RigConfig:
     board: BoardConfig = param(BoardConfig())
     safety: SafetyConfig = param(SafetyConfig())
     control: ControlConfig = param(ControlConfig())
+    sensing: SensingConfig = param(SensingConfig())
     faults: tuple[FaultConfig, ...] = param(())
 
     def replace(self, **changes: Any) -> RigConfig:

@@ -158,6 +158,8 @@ def test_bad_input_gives_none_with_a_reason_never_an_exception() -> None:
         assert r.p_c is None and r.status is ProximityStatus.BAD_INPUT, expected
         assert expected.lower().split()[0] in r.reason.lower(), (expected, r.reason)
     r = contact_position(ok_on, ok_off, None)
+    assert r.status is ProximityStatus.BAD_INPUT and "both sides" in r.reason
+    r = contact_position(ok_on, ok_off, image(2, 0.06, 80))
     assert r.status is ProximityStatus.NOTHING_NEAR
 
 

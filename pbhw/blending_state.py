@@ -1,0 +1,126 @@
+"""The blending state s_t = [b^f, b^n, f_c, p_c] the policies and the blending strategy see,
+plus the object estimates g_obj^f, g_obj^n and the distance vectors d^f, d^n the primitives
+use (paper section III-C).
+
+Every entry carries its age (how long ago its sensor produced it) and a validity flag (False
+when the sensor is out of range, found nothing, or its data is stale). Ablation masks (the
+paper's Table III: d^f, d^r, b^f, b^r, f_c, p_c; superscript r is the near plane, n here)
+select what a policy sees: a masked-out entry is zeroed with its validity flag, so the vector
+keeps its layout.
+
+Layout of :meth:`BlendingState.vector` (all in SI units / pixels):
+
+    b^f (cx, cy, w, h) px | b^n (4) px | f_c (3) N | p_c (u, v) px | d^f (3) m | d^n (3) m |
+    validity flags of those six entries (6)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from pbhw.errors import ConfigError
+from pbhw.samples import FloatArray
+
+ENTRIES = ("b_f", "b_n", "f_c", "p_c", "d_f", "d_n")
+SIZES = {"b_f": 4, "b_n": 4, "f_c": 3, "p_c": 2, "d_f": 3, "d_n": 3}
+# The paper's names (Table III) for each entry; r is its near plane.
+PAPER_NAMES = {"b_f": "b^f", "b_n": "b^r", "f_c": "f_c", "p_c": "p_c", "d_f": "d^f", "d_n": "d^r"}
+_ALIASES = {
+    **{e: e for e in ENTRIES},
+    **{v.replace("^", ""): k for k, v in PAPER_NAMES.items()},
+    **{v: k for k, v in PAPER_NAMES.items()},
+    "bn": "b_n",
+    "dn": "d_n",
+}
+
+
+@dataclass(frozen=True)
+class AblationMask:
+    """Which entries of s_t a policy sees (all by default)."""
+
+    enabled: frozenset[str] = frozenset(ENTRIES)
+
+    ALL: ClassVar[str] = "all"
+
+    @classmethod
+    def parse(cls, text: str) -> AblationMask:
+        """``"all"``, or a comma list of entries to keep (``"b^f,f_c,p_c"``), or entries to
+        drop prefixed with ``-`` (``"-p_c,-d^r"``). Names: the paper's (b^f, b^r, d^f, d^r,
+        f_c, p_c) or pbhw's (b_f, b_n, d_f, d_n, f_c, p_c)."""
+        text = text.strip()
+        if text in ("", cls.ALL):
+            return cls()
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        drops = [t[1:] for t in items if t.startswith("-")]
+        keeps = [t for t in items if not t.startswith("-")]
+        if drops and keeps:
+            raise ConfigError("ablation", f"{text!r}: either list entries to keep or entries to drop (-x), not both")
+
+        def resolve(name: str) -> str:
+            try:
+                return _ALIASES[name]
+            except KeyError:
+                valid = sorted(set(PAPER_NAMES.values()) | set(ENTRIES))
+                raise ConfigError("ablation", f"unknown entry {name!r}; valid: {valid}") from None
+
+        if drops:
+            return cls(frozenset(ENTRIES) - {resolve(d) for d in drops})
+        return cls(frozenset(resolve(k) for k in keeps))
+
+    def __str__(self) -> str:
+        if self.enabled == frozenset(ENTRIES):
+            return self.ALL
+        return ",".join(PAPER_NAMES[e] for e in ENTRIES if e in self.enabled)
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One entry of the state: its value, age in [s] and validity."""
+
+    value: FloatArray
+    age_s: float
+    valid: bool
+
+
+def _empty(name: str) -> Entry:
+    return Entry(np.zeros(SIZES[name]), float("inf"), False)
+
+
+@dataclass(frozen=True)
+class BlendingState:
+    """s_t at one policy step.
+
+    Attributes:
+        time_s: When it was assembled, on the rig's clock.
+        entries: Entry per name in ENTRIES.
+        g_obj_f_m, g_obj_n_m: Tracked object position from the far / near detections, base
+            frame (3,), or None when no track.
+        p_ee_m: End-effector position used for d^f, d^n (3,).
+    """
+
+    time_s: float
+    entries: dict[str, Entry] = field(default_factory=lambda: {n: _empty(n) for n in ENTRIES})
+    g_obj_f_m: FloatArray | None = None
+    g_obj_n_m: FloatArray | None = None
+    p_ee_m: FloatArray | None = None
+
+    def __getitem__(self, name: str) -> Entry:
+        return self.entries[name]
+
+    @staticmethod
+    def size() -> int:
+        return sum(SIZES.values()) + len(ENTRIES)
+
+    def vector(self, mask: AblationMask | None = None) -> FloatArray:
+        """The flat state (see the module docstring), masked entries and invalid ones zeroed."""
+        mask = mask or AblationMask()
+        parts, flags = [], []
+        for name in ENTRIES:
+            entry = self.entries[name]
+            on = name in mask.enabled and entry.valid
+            parts.append(entry.value if on else np.zeros(SIZES[name]))
+            flags.append(1.0 if on else 0.0)
+        return np.concatenate([*parts, np.array(flags)])

@@ -1,0 +1,252 @@
+"""``pbhw sensing check``: the sensing pipeline against the simulator's ground truth.
+
+The sim arm runs a scripted approach-and-touch: from 12 cm above the task's contact site down
+onto it (minimum-jerk, through the OSC and the safety layer), then holds the touch. Every
+sensing step is compared with the truth the simulator knows:
+
+* detector boxes against boxes from a segmentation render (centre error, IoU, misses and
+  false detections) for both cameras and both planes;
+* triangulation of the detected box centres against triangulation of the ground-truth box
+  centres (the 3-D error the detectors cause), and the tracked g_obj against the same;
+* LED labels against the true lit fraction of each frame's exposure;
+* the contact position p_c against the finger's MuJoCo contacts projected into the finger
+  image, and p_c = None whenever nothing is within 1 cm of the skin;
+* host processing time per frame (detection + proximity, rendering excluded).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from pbhw.demo import min_jerk
+from pbhw.franka_constants import Q_READY_RAD
+from pbhw.led_sync import FrameLabel
+from pbhw.osc import CartesianAccelerationController
+from pbhw.realtime import realtime_loop
+from pbhw.rig import open_rig
+from pbhw.safety import SafetyLayer
+from pbhw.sensing import PLANES, SensingPipeline
+from pbhw.workspace import R_O_EE_DOWN
+
+CAMERAS = ("finger", "fixed")
+NEAR_FIELD_M = 0.01  # p_c must be None when nothing is this close to the skin
+
+
+@dataclass
+class _Tally:
+    centre_err_px: dict[str, list[float]] = field(default_factory=dict)
+    iou: dict[str, list[float]] = field(default_factory=dict)
+    missed: dict[str, int] = field(default_factory=dict)
+    false_detections: dict[str, int] = field(default_factory=dict)
+    tri_err_mm: dict[str, list[float]] = field(default_factory=dict)
+    track_err_mm: dict[str, list[float]] = field(default_factory=dict)
+    contact_err_px: list[float] = field(default_factory=list)
+    contact_false_positive: int = 0
+    contact_frames: int = 0
+    free_frames: int = 0
+    detect_ms: list[float] = field(default_factory=list)
+
+    def add(self, bucket: dict[str, list[float]], key: str, value: float) -> None:
+        bucket.setdefault(key, []).append(value)
+
+    def count(self, bucket: dict[str, int], key: str) -> None:
+        bucket[key] = bucket.get(key, 0) + 1
+
+
+def _skin_contacts_px(world: Any, camera: Any) -> tuple[np.ndarray | None, float]:
+    """Mean projected position of the finger skin's contacts with the object, and the
+    distance [m] of the nearest object or table surface from the skin (0 in contact)."""
+    from pbhw.sim.ground_truth import project_points
+    from pbhw.sim.mock_camera import T_world_optical
+
+    m, d = world.model, world.data
+    skin = m.geom("finger_skin").id
+    points = [np.array(d.contact[i].pos) for i in range(d.ncon) if skin in (d.contact[i].geom1, d.contact[i].geom2)]
+    if points:
+        uv, front = project_points(np.mean(points, axis=0), T_world_optical(world, "finger_cam"), camera.intrinsics)
+        return (uv[0] if front[0] else None), 0.0
+    # Nearest surface of anything the arm may touch (the environment's geoms).
+    fromto = np.zeros(6)
+    nearest = np.inf
+    for g in range(m.ngeom):
+        if m.geom_bodyid[g] in world.arm_body_ids or m.geom_contype[g] & 1 == 0:
+            continue
+        nearest = min(nearest, mujoco.mj_geomDistance(m, d, skin, g, 0.05, fromto))
+    return None, float(nearest)
+
+
+def sensing_check(
+    task: str = "open_cap",
+    seed: int = 0,
+    approach_s: float = 4.0,
+    hold_s: float = 1.0,
+    press_m: float = 0.004,
+    print_fn: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """Run the check; returns the figures (keys name the figure and its unit)."""
+    from pbhw.sim.ground_truth import SegmentationRenderer, site_position_m
+
+    with open_rig("sim", task=task, seed=seed) as rig, tempfile.TemporaryDirectory() as calib:
+        world, kin, cfg = rig.world, rig.kinematics, rig.config
+        assert world is not None, "the sensing check needs the sim rig"
+        contact = site_position_m(world, world.task.contact_site)
+        start, end = contact + np.array([-0.02, 0.0, 0.12]), contact - np.array([0.0, 0.0, press_m])
+        world.reset(kin.inverse_kinematics(start, R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD))
+        pipeline = SensingPipeline(rig, Path(calib))
+        truth = {
+            "finger": SegmentationRenderer(
+                world, "finger_cam", cfg.finger_camera.width_px, cfg.finger_camera.height_px
+            ),
+            "fixed": SegmentationRenderer(world, "fixed_cam", cfg.fixed_camera.width_px, cfg.fixed_camera.height_px),
+        }
+        state = rig.arm.read_state()
+        ctrl = CartesianAccelerationController(kin, cfg.control, state.q, state.O_T_EE[:3, :3])
+        safety = SafetyLayer(cfg.safety, kin)
+        rig.arm.write_torque(state.tau_J_d)
+        tally = _Tally()
+        t0 = state.time
+        seen = {"finger": -1, "fixed": -1}
+        gt_boxes: dict[str, dict[str, Any]] = {}
+        n_ticks = round((approach_s + hold_s) / rig.arm.control_period_s)
+        wall0 = time.perf_counter()
+        with realtime_loop():
+            for _ in range(n_ticks):
+                state = rig.arm.read_state()
+                dyn = kin.compute(state.q, state.dq)
+                p_ref, v_ref, a_ref = min_jerk(start, end, approach_s, state.time - t0)
+                a = a_ref + 100.0 * (p_ref - dyn.O_T_EE[:3, 3]) + 20.0 * (v_ref - dyn.J[:3] @ state.dq)
+                rig.arm.write_torque(safety.filter(state, ctrl.compute(state, a, dyn).tau_Nm, dynamics=dyn).tau_Nm)
+                s_t = pipeline.update(state)
+                _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally)
+        wall = time.perf_counter() - wall0
+        for r in truth.values():
+            r.close()
+        finger = rig.finger_camera
+        figures = _figures(pipeline, tally, finger)
+        figures["wall_s"] = wall
+        figures["object_angle_deg_final"] = float(np.degrees(world.object_angle_rad()))
+    _print_table(task, figures, print_fn)
+    return figures
+
+
+def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen: dict[str, int],
+                gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally) -> None:  # fmt: skip
+    world = rig.world
+    for cam, det in (("finger", pipeline._finger), ("fixed", pipeline._fixed)):
+        if det.seq == seen[cam]:
+            continue
+        seen[cam] = det.seq
+        renderer = truth[cam]
+        renderer.update(world.data)
+        gt = renderer.boxes()
+        gt_boxes[cam] = gt
+        for plane in PLANES:
+            key = f"{cam}_{plane}"
+            box, ref = det.boxes[plane], gt[plane]
+            if ref is None and box is not None:
+                tally.count(tally.false_detections, key)
+            elif ref is not None and box is None:
+                tally.count(tally.missed, key)
+            elif ref is not None and box is not None:
+                tally.add(tally.centre_err_px, key, box.centre_error_px(ref))
+                tally.add(tally.iou, key, box.iou(ref))
+        if cam == "finger":
+            t = time.perf_counter()
+            pipeline.detectors["finger"].far.detect(rig.finger_camera.latest().rgb)
+            pipeline.detectors["finger"].near.detect(rig.finger_camera.latest().rgb)
+            tally.detect_ms.append((time.perf_counter() - t) * 1e3)
+            uv, distance = _skin_contacts_px(world, rig.finger_camera)
+            p_c = s_t["p_c"]
+            if uv is not None:
+                tally.contact_frames += 1
+                if p_c.valid:
+                    tally.contact_err_px.append(float(np.linalg.norm(p_c.value - uv)))
+            elif distance > NEAR_FIELD_M:
+                tally.free_frames += 1
+                if p_c.valid:
+                    tally.contact_false_positive += 1
+        if cam == "fixed" and "finger" in gt_boxes:
+            _score_triangulation(pipeline, gt_boxes, s_t, tally)
+
+
+def _score_triangulation(
+    pipeline: SensingPipeline, gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally
+) -> None:
+    a = pipeline._finger
+    if a.q_rad is None:
+        return
+    for plane in PLANES:
+        ga, gb = gt_boxes["finger"][plane], gt_boxes["fixed"][plane]
+        result = pipeline.triangulation_results.get(plane)
+        if ga is None or gb is None:
+            continue
+        ref = pipeline.triangulator.triangulate(np.array([ga.cx_px, ga.cy_px]), a.q_rad, np.array([gb.cx_px, gb.cy_px]))
+        if not ref.accepted:
+            continue
+        if result is not None and result.accepted:
+            tally.add(tally.tri_err_mm, plane, float(np.linalg.norm(result.p_base_m - ref.p_base_m)) * 1e3)
+        g = s_t.g_obj_f_m if plane == "far" else s_t.g_obj_n_m
+        if g is not None:
+            tally.add(tally.track_err_mm, plane, float(np.linalg.norm(g - ref.p_base_m)) * 1e3)
+
+
+def _median(values: list[float]) -> float:
+    return float(np.median(values)) if values else float("nan")
+
+
+def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for cam in CAMERAS:
+        for plane in PLANES:
+            key = f"{cam}_{plane}"
+            out[f"detector_{key}_centre_err_px_median"] = _median(tally.centre_err_px.get(key, []))
+            out[f"detector_{key}_iou_median"] = _median(tally.iou.get(key, []))
+            out[f"detector_{key}_missed_frames"] = float(tally.missed.get(key, 0))
+            out[f"detector_{key}_false_frames"] = float(tally.false_detections.get(key, 0))
+    for plane in PLANES:
+        out[f"triangulation_{plane}_err_mm_median"] = _median(tally.tri_err_mm.get(plane, []))
+        out[f"track_{plane}_err_mm_median"] = _median(tally.track_err_mm.get(plane, []))
+    mislabelled = flagged = mixed_truth = labelled = 0
+    for lf in pipeline.labels:
+        frac = finger.led_on_fraction(lf.seq)
+        if frac is None or lf.label is FrameLabel.UNKNOWN:
+            continue
+        labelled += 1
+        true_label = FrameLabel.ON if frac >= 1.0 else FrameLabel.OFF if frac <= 0.0 else FrameLabel.MIXED
+        mixed_truth += true_label is FrameLabel.MIXED
+        flagged += lf.label is FrameLabel.MIXED and true_label is FrameLabel.MIXED
+        if lf.label in (FrameLabel.ON, FrameLabel.OFF) and lf.label is not true_label:
+            mislabelled += 1
+    out.update(
+        led_frames=float(labelled),
+        led_mislabelled_frames=float(mislabelled),
+        led_mixed_frames=float(mixed_truth),
+        led_mixed_flagged=float(flagged),
+        contact_frames=float(tally.contact_frames),
+        contact_err_px_median=_median(tally.contact_err_px),
+        contact_err_px_max=max(tally.contact_err_px) if tally.contact_err_px else float("nan"),
+        free_frames=float(tally.free_frames),
+        contact_false_positive_frames=float(tally.contact_false_positive),
+        detect_ms_per_frame_median=_median(tally.detect_ms),
+        proximity_ms_per_frame_median=_median([s * 1e3 for s in pipeline.proximity.process_s]),
+        sensing_step_ms_median=_median([s * 1e3 for s in pipeline.process_s]),
+        triangulations_rejected=float(pipeline.counters.triangulations_rejected),
+        triangulations=float(pipeline.counters.triangulations),
+    )
+    out["frame_processing_ms_median"] = out["detect_ms_per_frame_median"] + out["proximity_ms_per_frame_median"]
+    return out
+
+
+def _print_table(task: str, figures: dict[str, float], print_fn: Callable[[str], None]) -> None:
+    print_fn(f"pbhw sensing check: task {task}, scripted approach-and-touch against the simulator's truth")
+    width = max(len(k) for k in figures)
+    for key, value in figures.items():
+        print_fn(f"  {key:<{width}}  {value:10.3f}")
