@@ -439,3 +439,20 @@ class Unwrapper:
                 self._epoch -= 1
         self._last = us
         return self._epoch * (1 << 32) + us
+
+
+class BoardVersionError(ProtocolError):
+    """The board speaks another protocol version than this host.
+
+    Attributes:
+        host_version: The version this host speaks.
+        board_version: The version the board's frames carry.
+    """
+
+    def __init__(self, device: str, host_version: int, board_version: int) -> None:
+        super().__init__(
+            f"{device}: the sensor board speaks protocol version {board_version}, this host speaks "
+            f"{host_version}; flash the firmware of this pbhw (make -C firmware) or use a matching pbhw"
+        )
+        self.host_version = host_version
+        self.board_version = board_version

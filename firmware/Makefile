@@ -1,7 +1,9 @@
 # Sensor-board firmware (ATmega328P), host build of the protocol code, simavr harness.
 #   make            firmware ELF + HEX (avr-gcc), sizes
+#   make firmware-v2  the same firmware speaking protocol version 2 (host mismatch test)
 #   make host-test  build and run the C protocol unit test (gcc)
 #   make host       host tools (build/host/pbframe)
+#   make host-lib   the protocol code as a shared library (build/host/libpbproto.so, ctypes)
 #   make simavr     simavr harness (build/simavr/pbsim; needs libsimavr-dev)
 #   make all-host   host + host-test + simavr
 #   make clean
@@ -20,11 +22,16 @@ AVR_LDFLAGS = -mmcu=$(MCU) -Wl,--gc-sections -Wl,--undefined=_mmcu  # keep simav
 FW_SRC = src/main.c protocol/pbproto.c
 FW_ELF = $(BUILD)/avr/sensor_board.elf
 
-.PHONY: firmware host host-test simavr all-host clean size
+.PHONY: firmware firmware-v2 host-lib host host-test simavr all-host clean size
 firmware: $(FW_ELF) $(BUILD)/avr/sensor_board.hex size
 
 $(FW_ELF): $(FW_SRC) src/config.h protocol/pbproto.h | $(BUILD)/avr
 	$(AVR_CC) $(AVR_CFLAGS) $(FW_SRC) $(AVR_LDFLAGS) -o $@
+
+# The same firmware speaking protocol version 2: only for the host's version-mismatch test.
+firmware-v2: $(BUILD)/avr/sensor_board_v2.elf
+$(BUILD)/avr/sensor_board_v2.elf: $(FW_SRC) src/config.h protocol/pbproto.h | $(BUILD)/avr
+	$(AVR_CC) $(AVR_CFLAGS) -DPB_PROTOCOL_VERSION=2u $(FW_SRC) $(AVR_LDFLAGS) -o $@
 
 $(BUILD)/avr/sensor_board.hex: $(FW_ELF)
 	$(AVR_OBJCOPY) -O ihex -R .eeprom -R .mmcu $< $@
@@ -33,6 +40,10 @@ size: $(FW_ELF)
 	$(AVR_SIZE) --format=avr --mcu=$(MCU) $< 2>/dev/null || $(AVR_SIZE) $<
 
 host: $(BUILD)/host/pbframe
+# The protocol code as a shared library, for the sim rig's wire-level board mock (ctypes).
+host-lib: $(BUILD)/host/libpbproto.so
+$(BUILD)/host/libpbproto.so: protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
+	$(CC) $(HOST_CFLAGS) -fPIC -shared -Iprotocol protocol/pbproto.c -o $@
 $(BUILD)/host/pbframe: host/pbframe.c protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
 	$(CC) $(HOST_CFLAGS) -Iprotocol host/pbframe.c protocol/pbproto.c -o $@
 

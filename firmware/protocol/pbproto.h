@@ -6,7 +6,9 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#ifndef PB_PROTOCOL_VERSION /* overridable only to build a version-mismatch test firmware */
 #define PB_PROTOCOL_VERSION 1u
+#endif
 #define PB_MAX_PAYLOAD 64u
 #define PB_HEADER_LEN 4u /* version, type, seq (u16 LE) */
 #define PB_CRC_LEN 2u

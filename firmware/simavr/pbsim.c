@@ -1,6 +1,6 @@
 /* simavr harness for the sensor-board firmware.
  *
- *   pbsim [-d duration_s] [-s script] [-l ledlog] [-c corrupt_ppm] [-r] firmware.elf
+ *   pbsim [-d duration_s] [-s script] [-l ledlog] [-c corrupt_ppm] [-r] [-L link] [-P pull_ms] firmware.elf
  *
  * Runs the ELF on an ATmega328P at 16 MHz, bridges UART0 to a pty (prints "PTY <path>" on
  * stdout once ready), feeds scripted ADC millivolts and logs every edge of the LED pin (PB1)
@@ -9,6 +9,10 @@
  * 0..5 mV (about one 10-bit LSB; any 16 consecutive conversions sum the whole cycle), the
  * input noise that makes 16x oversampling yield 12 bits. -c corrupts that many bytes per
  * million of the board's output (fault injection); -r paces simulated time to wall time.
+ * -L keeps a symlink at that path pointing to the current pty (a stable port name, like a udev
+ * rule). SIGUSR1 pulls the cable: the pty is closed (the host's reads fail), the board's output
+ * is lost for pull_ms of wall time (-P, default 500), then a new pty is opened, the link is
+ * updated and "PTY <path>" is printed again. The board keeps running throughout.
  * Ends after the duration, on SIGTERM/SIGINT, or when the firmware sleeps with interrupts off. */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -38,7 +42,8 @@ static int master = -1;
 static FILE *ledlog;
 static uint32_t corrupt_ppm;
 static uint32_t rng_state = 0x12345678u;
-static volatile sig_atomic_t stop;
+static volatile sig_atomic_t stop, pull_req;
+static const char *link_path;
 static int xon = 1;
 static uint64_t last_feed_ns;
 static unsigned dither_k[8];
@@ -80,7 +85,7 @@ static void uart_out(struct avr_irq_t *irq, uint32_t value, void *param) {
         b ^= (uint8_t)(1u << (rnd() % 8));
         corrupted++;
     }
-    if (write(master, &b, 1) != 1) tx_lost++; /* no reader, or its buffer is full */
+    if (master < 0 || write(master, &b, 1) != 1) tx_lost++; /* cable out, no reader, or buffer full */
 }
 
 static void uart_xon(struct avr_irq_t *irq, uint32_t value, void *param) { (void)irq; (void)value; (void)param; xon = 1; }
@@ -98,6 +103,39 @@ static void led_pin(struct avr_irq_t *irq, uint32_t value, void *param) {
 }
 
 static void on_signal(int sig) { (void)sig; stop = 1; }
+static void on_pull(int sig) { (void)sig; pull_req = 1; }
+
+static uint64_t wall_ns(void) {
+    struct timespec w;
+    clock_gettime(CLOCK_MONOTONIC, &w);
+    return (uint64_t)w.tv_sec * 1000000000ull + (uint64_t)w.tv_nsec;
+}
+
+/* A new raw, non-blocking pty master; the link (if any) is switched atomically to its slave. */
+static int open_pty(void) {
+    int m = posix_openpt(O_RDWR | O_NOCTTY);
+    if (m < 0 || grantpt(m) || unlockpt(m)) {
+        perror("pty");
+        exit(2);
+    }
+    struct termios tio;
+    tcgetattr(m, &tio);
+    cfmakeraw(&tio);
+    tcsetattr(m, TCSANOW, &tio);
+    fcntl(m, F_SETFL, O_NONBLOCK);
+    if (link_path) {
+        char tmp[4096];
+        snprintf(tmp, sizeof tmp, "%s.tmp%d", link_path, (int)getpid());
+        unlink(tmp);
+        if (symlink(ptsname(m), tmp) || rename(tmp, link_path)) {
+            perror(link_path);
+            exit(2);
+        }
+    }
+    printf("PTY %s\n", ptsname(m));
+    fflush(stdout);
+    return m;
+}
 
 static void load_script(const char *path) {
     FILE *f = fopen(path, "r");
@@ -124,14 +162,17 @@ static void load_script(const char *path) {
 int main(int argc, char **argv) {
     double duration_s = 0;
     int realtime = 0, opt;
+    double pull_ms = 500;
     const char *script = NULL, *ledpath = NULL;
-    while ((opt = getopt(argc, argv, "d:s:l:c:r")) != -1) {
+    while ((opt = getopt(argc, argv, "d:s:l:c:rL:P:")) != -1) {
         switch (opt) {
         case 'd': duration_s = atof(optarg); break;
         case 's': script = optarg; break;
         case 'l': ledpath = optarg; break;
         case 'c': corrupt_ppm = (uint32_t)strtoul(optarg, NULL, 10); break;
         case 'r': realtime = 1; break;
+        case 'L': link_path = optarg; break;
+        case 'P': pull_ms = atof(optarg); break;
         default: fprintf(stderr, "usage: pbsim [-d s] [-s script] [-l ledlog] [-c ppm] [-r] fw.elf\n"); return 2;
         }
     }
@@ -160,16 +201,6 @@ int main(int argc, char **argv) {
         return 2;
     }
 
-    master = posix_openpt(O_RDWR | O_NOCTTY);
-    if (master < 0 || grantpt(master) || unlockpt(master)) {
-        perror("pty");
-        return 2;
-    }
-    struct termios tio;
-    tcgetattr(master, &tio);
-    cfmakeraw(&tio);
-    tcsetattr(master, TCSANOW, &tio);
-    fcntl(master, F_SETFL, O_NONBLOCK);
     if (ledpath) {
         ledlog = fopen(ledpath, "w");
         if (!ledlog) {
@@ -192,13 +223,18 @@ int main(int argc, char **argv) {
     signal(SIGTERM, on_signal);
     signal(SIGINT, on_signal);
     signal(SIGPIPE, SIG_IGN);
-    printf("PTY %s\n", ptsname(master));
-    fflush(stdout);
+    signal(SIGUSR1, on_pull);
 
     const uint64_t byte_ns = 10ull * 1000000000ull / 115200ull;
     uint64_t end_ns = duration_s > 0 ? (uint64_t)(duration_s * 1e9) : UINT64_MAX;
     struct timespec t0;
     clock_gettime(CLOCK_MONOTONIC, &t0);
+    uint64_t max_lag_ns = 0;
+    /* simulated time 0 in CLOCK_MONOTONIC (with -r, simulated time follows it; the host's
+     * time.monotonic() is the same clock) */
+    printf("CLOCK %lld.%09ld\n", (long long)t0.tv_sec, t0.tv_nsec);
+    master = open_pty();
+    uint64_t reconnect_wall_ns = 0;
     int state = cpu_Running;
     unsigned long iter = 0;
     while (!stop && state != cpu_Done && state != cpu_Crashed) {
@@ -206,7 +242,14 @@ int main(int argc, char **argv) {
         if ((++iter & 255) != 0) continue;
         uint64_t now = sim_ns();
         if (now >= end_ns) break;
-        if (xon && now - last_feed_ns >= byte_ns) { /* host -> board at the line rate */
+        if (pull_req) { /* cable pulled: the host sees its port fail */
+            pull_req = 0;
+            if (master >= 0) close(master);
+            master = -1;
+            reconnect_wall_ns = wall_ns() + (uint64_t)(pull_ms * 1e6);
+        }
+        if (master < 0 && wall_ns() >= reconnect_wall_ns) master = open_pty();
+        if (master >= 0 && xon && now - last_feed_ns >= byte_ns) { /* host -> board at the line rate */
             uint8_t b;
             if (read(master, &b, 1) == 1) {
                 avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT), b);
@@ -214,19 +257,22 @@ int main(int argc, char **argv) {
                 last_feed_ns = now;
             }
         }
-        if (realtime && (iter & 4095) == 0) {
+        if (realtime) { /* every 256 instructions (~20 µs simulated): keep within ~0.1 ms of wall time */
             struct timespec w;
             clock_gettime(CLOCK_MONOTONIC, &w);
             uint64_t wall = (uint64_t)(w.tv_sec - t0.tv_sec) * 1000000000ull + (uint64_t)(w.tv_nsec - t0.tv_nsec);
-            if (now > wall + 1000000ull) {
+            if (wall > now + max_lag_ns) max_lag_ns = wall - now;
+            if (now > wall + 100000ull) {
                 struct timespec d = {0, (long)(now - wall)};
                 if (d.tv_nsec > 50000000L) d.tv_nsec = 50000000L;
                 nanosleep(&d, NULL);
             }
         }
     }
+    if (realtime) fprintf(stderr, "pbsim: max lag of simulated behind wall time %.3f ms\n", max_lag_ns / 1e6);
     fprintf(stderr, "pbsim: done at %.6f s simulated, state %d, tx %lu (lost %lu, corrupted %lu), rx %lu, led edges %lu\n",
             sim_ns() / 1e9, state, tx_bytes, tx_lost, corrupted, rx_bytes, led_edges);
     if (ledlog) fclose(ledlog);
+    if (link_path) unlink(link_path);
     return state == cpu_Crashed ? 1 : 0;
 }

@@ -455,7 +455,10 @@ int main(void) {
                 rx_delim_tail++;
                 sei();
             }
+            uint16_t version_errors = rx.version_errors;
             if (pb_rx_feed(&rx, b, &f)) handle(&f, rx_us);
+            else if (rx.version_errors != version_errors && f.type == PB_HELLO)
+                send_info(); /* a HELLO in another version: answer in ours, so the host can tell */
         }
         if (ready) publish_sample();
         while (edge_tail != edge_head) {

@@ -1,0 +1,361 @@
+"""The sim rig's sensor board at the wire: physical sensor models, the firmware's own protocol
+code, and a pty that the serial driver cannot tell from a real port.
+
+Pipeline, once per sample instant (board time, ``1 / rate`` apart):
+
+    object joint angle [rad] ──► sensor model [V] ──► 12-bit ADC [counts] ──► SAMPLE frame ──► pty
+
+* cap: a flex sensor (25 kΩ straight, +25 kΩ/rad of bend) from Vcc to A0 over 47 kΩ to ground;
+* dial: a linear 300° potentiometer as a divider (5 % of the track at 0 rad);
+* breaker: 4.5 V while the rocker is past centre, 0 V otherwise, with contact bounce: for
+  ``bounce_s`` after each change the contact chatters pseudo-randomly (seeded) between both;
+* ADC: ``round(V * 4092 / 5)`` clipped to 0..4092, as the firmware's 16× oversampling gives;
+  the breaker flag uses the firmware's thresholds (3.0 V / 2.0 V) and 3-sample debounce.
+
+(sensor constants: :mod:`pbhw.drivers.board_calibration`, whose default calibration inverts them.)
+Only the task object in the world is measured; the other two channels read their rest values.
+
+Frames are built, and host commands parsed, by ``firmware/protocol/pbproto.c`` itself, built
+as a shared library (``make -C firmware host-lib``) and called through ctypes (:class:`PbProto`).
+Where no C compiler is available, ``codec="python"`` uses :mod:`pbhw.drivers.board_protocol`
+instead, which the tests hold byte-for-byte equal to the C code.
+
+The mock runs in its own thread on the host's monotonic clock (not in lockstep with the world:
+a pty and a reader thread are not deterministic), with the board clock
+``board = (host − boot) · (1 + drift_ppm·1e-6)``. Faults: ``corrupt_ppm`` (bit flips in the
+output), :meth:`WireBoardMock.pull_cable` (the pty closes; a new one appears behind the same
+link after a while) and :meth:`WireBoardMock.reset_board` (a power cycle: stops streaming, clock
+and counters restart, boot log).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import random
+import select
+import struct
+import subprocess
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from pbhw.drivers import board_protocol as bp
+from pbhw.drivers.board_calibration import (
+    ADC_COUNTS_FULL_SCALE,
+    BREAKER_ON_V,
+    BreakerCalibration,
+    BreakerState,
+    flex_volts,
+    pot_volts,
+    volts_to_counts,
+)
+
+FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+_JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
+
+
+class _Frame(ctypes.Structure):
+    _fields_ = [
+        ("version", ctypes.c_uint8), ("type", ctypes.c_uint8), ("seq", ctypes.c_uint16),
+        ("len", ctypes.c_uint8), ("payload", ctypes.c_uint8 * bp.MAX_PAYLOAD),
+    ]
+
+
+class _Rx(ctypes.Structure):
+    _fields_ = [
+        ("buf", ctypes.c_uint8 * bp.MAX_ENCODED), ("n", ctypes.c_uint8), ("overflow", ctypes.c_uint8),
+        ("ok", ctypes.c_uint16), ("crc_errors", ctypes.c_uint16), ("framing_errors", ctypes.c_uint16),
+        ("version_errors", ctypes.c_uint16),
+    ]
+
+
+class PbProto:
+    """The firmware's protocol code (``pbproto.c``) through ctypes: frame building and the
+    incremental receiver. Builds ``firmware/build/host/libpbproto.so`` if it is missing."""
+
+    def __init__(self, path: Path | None = None) -> None:
+        path = path or FIRMWARE / "build" / "host" / "libpbproto.so"
+        if not path.exists():
+            subprocess.run(["make", "-s", "-C", str(FIRMWARE), "host-lib"], check=True, capture_output=True)
+        self.lib = ctypes.CDLL(str(path))
+        self.lib.pb_build.argtypes = [ctypes.c_uint8, ctypes.c_uint16, ctypes.c_char_p, ctypes.c_uint8, ctypes.c_char_p]
+        self.lib.pb_build.restype = ctypes.c_size_t
+        self.lib.pb_rx_feed.argtypes = [ctypes.POINTER(_Rx), ctypes.c_uint8, ctypes.POINTER(_Frame)]
+        self.lib.pb_rx_feed.restype = ctypes.c_int
+        self.lib.pb_rx_init.argtypes = [ctypes.POINTER(_Rx)]
+        self._rx = _Rx()
+        self._frame = _Frame()
+        self.lib.pb_rx_init(ctypes.byref(self._rx))
+
+    def build(self, msg_type: int, seq: int, payload: bytes) -> bytes:
+        out = ctypes.create_string_buffer(bp.MAX_ENCODED + 2)
+        n = self.lib.pb_build(msg_type, seq, payload, len(payload), out)
+        return out.raw[:n]
+
+    def feed(self, data: bytes) -> list[bp.Frame]:
+        frames = []
+        for b in data:
+            if self.lib.pb_rx_feed(ctypes.byref(self._rx), b, ctypes.byref(self._frame)):
+                f = self._frame
+                frames.append(bp.Frame(type=f.type, seq=f.seq, payload=bytes(f.payload[: f.len]), version=f.version))
+        return frames
+
+
+class _PyProto:
+    """The same interface on the Python codec."""
+
+    def __init__(self) -> None:
+        self._parser = bp.StreamParser()
+
+    def build(self, msg_type: int, seq: int, payload: bytes) -> bytes:
+        return bp.encode_frame(msg_type, seq, payload)
+
+    def feed(self, data: bytes) -> list[bp.Frame]:
+        return self._parser.feed(data)
+
+
+class WireBoardMock:
+    """A sensor board served over a pty (see the module docstring).
+
+    Args:
+        read_angle_rad: The task object's joint angle [rad], called at each sample instant.
+        sensor: Which sensor that joint drives: "cap", "dial" or "breaker".
+        link: A symlink kept pointing at the current pty (stable port name); None: use :attr:`port`.
+        drift_ppm: Board clock rate error [ppm].
+        bounce_s: Breaker contact bounce after each change [s].
+        corrupt_ppm: Output bytes per million with one bit flipped.
+        seed: Seed of the bounce and corruption streams.
+        codec: "c" (the firmware's pbproto.c via ctypes) or "python".
+    """
+
+    def __init__(
+        self,
+        read_angle_rad: Callable[[], float],
+        sensor: str,
+        *,
+        link: Path | None = None,
+        drift_ppm: float = 30.0,
+        bounce_s: float = 0.005,
+        corrupt_ppm: int = 0,
+        seed: int = 0,
+        codec: str = "c",
+    ) -> None:
+        if sensor not in ("cap", "dial", "breaker"):
+            raise ValueError(f"sensor must be cap, dial or breaker, got {sensor!r}")
+        self.read_angle_rad = read_angle_rad
+        self.sensor = sensor
+        self.link = link
+        self.drift_ppm = drift_ppm
+        self.bounce_s = bounce_s
+        self.corrupt_ppm = corrupt_ppm
+        self._rng = random.Random(seed)
+        self._proto: PbProto | _PyProto = PbProto() if codec == "c" else _PyProto()
+        self._master = -1
+        self._slave_path = ""
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._pull_until = 0.0
+        self.tx_bytes = self.corrupted = 0
+        self._boot()
+
+    @classmethod
+    def from_world(cls, world: object, **kwargs: object) -> WireBoardMock:
+        """A mock measuring ``world``'s task object (a :class:`pbhw.sim.world.SimWorld`)."""
+        joint = world.task.joint  # type: ignore[attr-defined]
+        return cls(world.object_angle_rad, _JOINT_SENSOR[joint], **kwargs)  # type: ignore[attr-defined,arg-type]
+
+    # ---------------------------------------------------------------- lifecycle
+    @property
+    def port(self) -> str:
+        """The port to open: the link if any, else the current pty slave."""
+        return str(self.link) if self.link else self._slave_path
+
+    def start(self) -> WireBoardMock:
+        self._open_pty()
+        self._thread = threading.Thread(target=self._run, name="wire-board-mock", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread:
+            self._thread.join(timeout=5)
+        self._close_pty()
+        if self.link:
+            self.link.unlink(missing_ok=True)
+
+    def pull_cable(self, duration_s: float = 0.5) -> None:
+        """Close the pty now; a new one opens behind the link after ``duration_s`` [s]."""
+        with self._lock:
+            self._close_pty()
+            self._pull_until = time.monotonic() + duration_s
+
+    def reset_board(self) -> None:
+        """Power-cycle the board: streaming stops, clock and counters restart."""
+        with self._lock:
+            self._boot()
+            self._send(bp.MsgType.LOG, bp.pack_log(1, "boot"))
+
+    # ---------------------------------------------------------------- board state
+    def _boot(self) -> None:
+        self._boot_host = time.monotonic()
+        self._tx_seq = 0
+        self._rate = 0
+        self._next_sample_us: int | None = None
+        self._counter = 0
+        self._breaker = BreakerState(BreakerCalibration(3.0, 2.0, 3))
+        self._contact: bool | None = None
+        self._bounce_until_us = 0
+        self._led_mode = 0
+        self._led_on = False
+        self._led_next_us = 0
+        self._led_times = (0, 0, 0)
+        self._lfsr = 1
+        self._edge_counter = 0
+        self._next_status_us = 1_000_000
+        self._rx_ok = 0
+
+    def board_us(self) -> int:
+        """Board time now [µs], not wrapped."""
+        return int((time.monotonic() - self._boot_host) * (1.0 + self.drift_ppm * 1e-6) * 1e6)
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        self._slave_path = os.ttyname(slave)
+        os.close(slave)  # the driver opens it by name
+        os.set_blocking(master, False)
+        self._master = master
+        if self.link:
+            tmp = self.link.with_name(self.link.name + ".tmp")
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(self._slave_path)
+            tmp.replace(self.link)
+
+    def _close_pty(self) -> None:
+        if self._master >= 0:
+            os.close(self._master)
+            self._master = -1
+
+    def _send(self, msg_type: int, payload: bytes) -> None:
+        wire = bytearray(self._proto.build(msg_type, self._tx_seq, payload))
+        self._tx_seq = (self._tx_seq + 1) & 0xFFFF
+        if self.corrupt_ppm:
+            for i in range(len(wire)):
+                if self._rng.randrange(1_000_000) < self.corrupt_ppm:
+                    wire[i] ^= 1 << self._rng.randrange(8)
+                    self.corrupted += 1
+        self.tx_bytes += len(wire)
+        if self._master < 0:
+            return  # cable out: lost
+        with contextlib.suppress(OSError):  # nobody has the port open, or its buffer is full: lost
+            os.write(self._master, bytes(wire))
+
+    # ---------------------------------------------------------------- sensor models
+    def volts(self, now_us: int) -> tuple[float, float, float]:
+        """Flex, potentiometer and breaker voltages [V] now."""
+        angle = self.read_angle_rad()
+        flex = flex_volts(angle if self.sensor == "cap" else 0.0)
+        pot = pot_volts(angle if self.sensor == "dial" else 0.0)
+        contact = self.sensor == "breaker" and angle > 0.0
+        if self._contact is not None and contact != self._contact:
+            self._bounce_until_us = now_us + int(self.bounce_s * 1e6)
+        self._contact = contact
+        closed = self._rng.random() < 0.5 if now_us < self._bounce_until_us else contact
+        return flex, pot, BREAKER_ON_V if closed else 0.0
+
+    @staticmethod
+    def counts(volts: float) -> int:
+        """12-bit ADC reading [counts] of ``volts``."""
+        return min(ADC_COUNTS_FULL_SCALE, max(0, round(volts_to_counts(volts))))
+
+    # ---------------------------------------------------------------- the board's loop
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                if self._master < 0 and time.monotonic() >= self._pull_until:
+                    self._open_pty()
+                master = self._master
+            if master >= 0:
+                try:
+                    ready, _, _ = select.select([master], [], [], 0.001)
+                    data = os.read(master, 4096) if ready else b""
+                except OSError:
+                    data = b""  # the driver's side is closed
+                if data:
+                    with self._lock:
+                        for f in self._proto.feed(data):
+                            self._handle(f)
+            else:
+                time.sleep(0.001)
+            with self._lock:
+                self._tick(self.board_us())
+
+    def _handle(self, f: bp.Frame) -> None:
+        self._rx_ok += 1
+        t, p = f.type, f.payload
+        ack = struct.Struct("<BHB")
+        if t == bp.MsgType.HELLO:
+            flags = (1 if self._rate else 0) | (2 if self._led_mode else 0)
+            now = self.board_us() & 0xFFFFFFFF
+            info = bp.Info(bp.PROTOCOL_VERSION, (1, 0, 0), "PBSBWIRE", 1, now, self._rate, flags)
+            self._send(bp.MsgType.INFO, bp.pack_info(info))
+        elif t == bp.MsgType.START:
+            (rate,) = struct.unpack("<H", p)
+            ok = 1 <= rate <= 200
+            if ok:
+                self._rate, self._counter = rate, 0
+                self._period_us = round(1e6 / rate)
+                self._next_sample_us = self.board_us() + 2000
+            self._send(bp.MsgType.ACK, ack.pack(t, f.seq, 0 if ok else 2))
+        elif t == bp.MsgType.STOP:
+            self._rate, self._next_sample_us = 0, None
+            self._send(bp.MsgType.ACK, ack.pack(t, f.seq, 0))
+        elif t == bp.MsgType.LED_CONFIG:
+            mode, on, off, ext, seed = struct.unpack("<BIIIH", p)
+            now = self.board_us()
+            if self._led_on:
+                self._edge(now, False)
+            self._led_mode, self._led_times, self._lfsr = mode, (on, off, ext), seed or 1
+            self._led_next_us = now + 2000
+            self._send(bp.MsgType.ACK, ack.pack(t, f.seq, 0))
+        elif t == bp.MsgType.TIME_REQ:
+            now = self.board_us() & 0xFFFFFFFF
+            self._send(bp.MsgType.TIME_RESP, p + struct.pack("<II", now, self.board_us() & 0xFFFFFFFF))
+        else:
+            self._send(bp.MsgType.ACK, ack.pack(t, f.seq, 3))
+
+    def _edge(self, t_us: int, on: bool) -> None:
+        self._led_on = on
+        self._send(bp.MsgType.LED_EDGE, bp.pack(bp.MsgType.LED_EDGE, self._edge_counter, t_us & 0xFFFFFFFF, int(on)))
+        self._edge_counter += 1
+
+    def _tick(self, now_us: int) -> None:
+        if self._next_sample_us is not None and now_us >= self._next_sample_us:
+            t = self._next_sample_us
+            flex, pot, brk = self.volts(now_us)
+            c = [self.counts(v) for v in (flex, pot, brk)]
+            on = self._breaker.update(c[2] * 5.0 / ADC_COUNTS_FULL_SCALE)
+            payload = bp.pack(bp.MsgType.SAMPLE, self._counter, t & 0xFFFFFFFF, *c, int(on))
+            self._send(bp.MsgType.SAMPLE, payload)
+            self._counter += 1
+            self._next_sample_us = t + self._period_us
+        while self._led_mode and now_us >= self._led_next_us:
+            t = self._led_next_us
+            self._edge(t, not self._led_on)
+            on_us, off_us, ext_us = self._led_times
+            half = on_us if self._led_on else off_us
+            if self._led_mode == bp.LED_PRBS:
+                bit = self._lfsr & 1
+                self._lfsr = (self._lfsr >> 1) ^ (0xB400 if bit else 0)
+                half += ext_us if bit else 0
+            self._led_next_us = t + half
+        if now_us >= self._next_status_us:
+            flags = (1 if self._rate else 0) | (2 if self._led_mode else 0)
+            t_st = self._next_status_us & 0xFFFFFFFF
+            st = bp.pack(bp.MsgType.STATUS, t_st, self._rx_ok & 0xFFFF, 0, 0, 0, 0, 0, flags)
+            self._send(bp.MsgType.STATUS, st)
+            self._next_status_us += 1_000_000
