@@ -69,6 +69,9 @@ class ProximityConfig:
         blur_px: Box-filter size [px] before thresholding (1: none).
         open_px: Morphological opening kernel size [px] (1: none).
         min_area_px: Fewest kept pixels for a contact [px].
+        peak_fraction: Pixels below this fraction of the peak score are left out of the
+            centre of mass (0: threshold only). The LED light falls by e every 3.5 mm, so 0.5
+            keeps what is within about 2.4 mm of the nearest surface: the contact patch.
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).
@@ -82,7 +85,8 @@ class ProximityConfig:
     threshold: float = DEFAULT_THRESHOLD
     blur_px: int = 3
     open_px: int = 3
-    min_area_px: int = 12
+    min_area_px: int = 60
+    peak_fraction: float = 0.5
     max_neighbour_gap_s: float = 0.1
     require_both_neighbours: bool = True
     max_age_s: float = 0.2
@@ -163,7 +167,12 @@ def proximity_score(
 def contact_from_score(score: NDArray[np.float32], config: ProximityConfig) -> tuple[tuple[float, float] | None, int]:
     """Threshold, open and take the grey-scale centre of mass of a score image: (p_c (u, v)
     in [px] or None, pixels kept)."""
-    mask: NDArray[np.uint8] = (score > np.float32(config.threshold)).view(np.uint8)
+    level = config.threshold
+    if config.peak_fraction > 0.0:
+        # The contact is where the light is strongest: keep the pixels within a factor of the
+        # peak, so other surfaces inside the near field do not pull p_c off the contact.
+        level = max(level, config.peak_fraction * float(score.max()))
+    mask: NDArray[np.uint8] = (score > np.float32(level)).view(np.uint8)
     if config.open_px > 1:
         kernel = np.ones((config.open_px, config.open_px), np.uint8)
         mask = np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), dtype=np.uint8)

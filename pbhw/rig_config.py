@@ -48,7 +48,12 @@ class CameraConfig:
         0.0, bounds=(0.0, 0.5), doc="sim: each frame interval perturbed uniformly by +-this fraction of the period"
     )
     # sim, finger camera only: the near-field red light of the finger LED (see pbhw.sim.mock_camera).
-    led_gain_counts: float = param(150.0, bounds=(0.0, 255.0), doc="sim: red added at the skin, 8-bit counts")
+    led_gain_counts: float = param(
+        250.0, bounds=(0.0, 255.0), doc="sim: red added at the skin (at image_gain 1), 8-bit counts"
+    )
+    image_gain: float = param(
+        1.0, bounds=(0.05, 4.0), doc="sim: brightness of the scene relative to the render (exposure x gain)"
+    )
     led_falloff_m: float = param(0.0035, bounds=(1e-4, 0.05), doc="sim: e-folding distance from the skin")
     led_range_m: float = param(0.015, bounds=(1e-3, 0.1), doc="sim: no LED light beyond this distance from the skin")
 

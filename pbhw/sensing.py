@@ -34,7 +34,7 @@ from pbhw.force_estimation import ContactForceEstimator
 from pbhw.interfaces import LedPattern
 from pbhw.led_sync import LabelledFrame, LedSync
 from pbhw.object_tracker import ObjectTracker, PlaneTrackers, TrackEstimate
-from pbhw.proximity import ProximityConfig, ProximityStatus, ProximityTracker
+from pbhw.proximity import ProximityConfig, ProximityResult, ProximityStatus, ProximityTracker
 from pbhw.rig import Rig
 from pbhw.samples import FloatArray, ImageSample, RobotState
 from pbhw.triangulation import TriangulationResult, TwoViewTriangulator
@@ -121,6 +121,7 @@ class SensingPipeline:
         self.counters = SensingCounters()
         self.process_s: deque[float] = deque(maxlen=10_000)  # host time per image step [s]
         self.labels: deque[LabelledFrame] = deque(maxlen=10_000)
+        self.proximity_results: deque[ProximityResult] = deque(maxlen=10_000)
         self.triangulation_results: dict[str, TriangulationResult | None] = dict.fromkeys(PLANES)
         self._q_history: deque[tuple[float, FloatArray]] = deque(maxlen=2000)
         self._finger = CameraDetections()
@@ -179,7 +180,7 @@ class SensingPipeline:
             self.counters.device_errors += 1
         labelled = self.led.pop_labelled(now_s)
         self.labels.extend(labelled)
-        self.proximity.add_labels(labelled)
+        self.proximity_results.extend(self.proximity.add_labels(labelled))
         self.process_s.append(time.perf_counter() - t0)
 
     def _triangulate(self, now_s: float) -> None:

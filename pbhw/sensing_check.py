@@ -9,8 +9,9 @@ sensing step is compared with the truth the simulator knows:
 * triangulation of the detected box centres against triangulation of the ground-truth box
   centres (the 3-D error the detectors cause), and the tracked g_obj against the same;
 * LED labels against the true lit fraction of each frame's exposure;
-* the contact position p_c against the finger's MuJoCo contacts projected into the finger
-  image, and p_c = None whenever nothing is within 1 cm of the skin;
+* the contact position p_c of each LED-on frame against the centroid of the surface touching the skin (within
+  2 mm of the skin plane in a depth render of the finger camera), and p_c = None whenever
+  nothing in view is within 1 cm of the skin;
 * host processing time per frame (detection + proximity, rendering excluded).
 """
 
@@ -23,13 +24,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from pbhw.demo import min_jerk
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.led_sync import FrameLabel
 from pbhw.osc import CartesianAccelerationController
+from pbhw.proximity import ProximityStatus
 from pbhw.realtime import realtime_loop
 from pbhw.rig import open_rig
 from pbhw.safety import SafetyLayer
@@ -49,7 +50,10 @@ class _Tally:
     tri_err_mm: dict[str, list[float]] = field(default_factory=dict)
     track_err_mm: dict[str, list[float]] = field(default_factory=dict)
     contact_err_px: list[float] = field(default_factory=list)
+    # Per finger frame seq: (contact centroid (u, v) or None, nearest surface from the skin [m]).
+    near_truth: dict[int, tuple[np.ndarray | None, float]] = field(default_factory=dict)
     contact_false_positive: int = 0
+    contact_missed: int = 0
     contact_frames: int = 0
     free_frames: int = 0
     detect_ms: list[float] = field(default_factory=list)
@@ -61,26 +65,24 @@ class _Tally:
         bucket[key] = bucket.get(key, 0) + 1
 
 
-def _skin_contacts_px(world: Any, camera: Any) -> tuple[np.ndarray | None, float]:
-    """Mean projected position of the finger skin's contacts with the object, and the
-    distance [m] of the nearest object or table surface from the skin (0 in contact)."""
-    from pbhw.sim.ground_truth import project_points
-    from pbhw.sim.mock_camera import T_world_optical
+CONTACT_DEPTH_M = 0.002  # within 2 mm of the skin plane: in contact (the silicone skin gives)
 
-    m, d = world.model, world.data
-    skin = m.geom("finger_skin").id
-    points = [np.array(d.contact[i].pos) for i in range(d.ncon) if skin in (d.contact[i].geom1, d.contact[i].geom2)]
-    if points:
-        uv, front = project_points(np.mean(points, axis=0), T_world_optical(world, "finger_cam"), camera.intrinsics)
-        return (uv[0] if front[0] else None), 0.0
-    # Nearest surface of anything the arm may touch (the environment's geoms).
-    fromto = np.zeros(6)
-    nearest = np.inf
-    for g in range(m.ngeom):
-        if m.geom_bodyid[g] in world.arm_body_ids or m.geom_contype[g] & 1 == 0:
-            continue
-        nearest = min(nearest, mujoco.mj_geomDistance(m, d, skin, g, 0.05, fromto))
-    return None, float(nearest)
+
+def _near_field_truth(renderer: Any, world: Any, skin_z_m: float) -> tuple[np.ndarray | None, float]:
+    """From a depth render of the finger camera: the centroid (u, v) [px] of the surface in
+    contact with the skin (within 1 mm of the skin plane), or None; and the distance [m] of
+    the nearest surface in view from the skin plane."""
+    renderer.update(world.data)
+    depth = renderer.render_depth_m()
+    valid = depth > 0.0
+    if not valid.any():
+        return None, float("inf")
+    gap = np.where(valid, depth - skin_z_m, np.inf)
+    nearest = float(gap.min())
+    rows, cols = np.nonzero(gap <= CONTACT_DEPTH_M)
+    if len(rows) < 5:
+        return None, nearest
+    return np.array([cols.mean(), rows.mean()]), nearest
 
 
 def sensing_check(
@@ -93,6 +95,7 @@ def sensing_check(
 ) -> dict[str, float]:
     """Run the check; returns the figures (keys name the figure and its unit)."""
     from pbhw.sim.ground_truth import SegmentationRenderer, site_position_m
+    from pbhw.sim.mock_camera import CameraRenderer
 
     with open_rig("sim", task=task, seed=seed) as rig, tempfile.TemporaryDirectory() as calib:
         world, kin, cfg = rig.world, rig.kinematics, rig.config
@@ -106,7 +109,12 @@ def sensing_check(
                 world, "finger_cam", cfg.finger_camera.width_px, cfg.finger_camera.height_px
             ),
             "fixed": SegmentationRenderer(world, "fixed_cam", cfg.fixed_camera.width_px, cfg.fixed_camera.height_px),
+            "finger_depth": CameraRenderer(
+                world, "finger_cam", cfg.finger_camera.width_px, cfg.finger_camera.height_px
+            ),
         }
+        m = world.model
+        skin_z_m = float(m.site("fingertip").pos[2] - m.cam("finger_cam").pos[2])
         state = rig.arm.read_state()
         ctrl = CartesianAccelerationController(kin, cfg.control, state.q, state.O_T_EE[:3, :3])
         safety = SafetyLayer(cfg.safety, kin)
@@ -125,7 +133,7 @@ def sensing_check(
                 a = a_ref + 100.0 * (p_ref - dyn.O_T_EE[:3, 3]) + 20.0 * (v_ref - dyn.J[:3] @ state.dq)
                 rig.arm.write_torque(safety.filter(state, ctrl.compute(state, a, dyn).tau_Nm, dynamics=dyn).tau_Nm)
                 s_t = pipeline.update(state)
-                _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally)
+                _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally, skin_z_m)
         wall = time.perf_counter() - wall0
         for r in truth.values():
             r.close()
@@ -138,7 +146,7 @@ def sensing_check(
 
 
 def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen: dict[str, int],
-                gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally) -> None:  # fmt: skip
+                gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally, skin_z_m: float) -> None:  # fmt: skip
     world = rig.world
     for cam, det in (("finger", pipeline._finger), ("fixed", pipeline._fixed)):
         if det.seq == seen[cam]:
@@ -163,16 +171,8 @@ def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen
             pipeline.detectors["finger"].far.detect(rig.finger_camera.latest().rgb)
             pipeline.detectors["finger"].near.detect(rig.finger_camera.latest().rgb)
             tally.detect_ms.append((time.perf_counter() - t) * 1e3)
-            uv, distance = _skin_contacts_px(world, rig.finger_camera)
-            p_c = s_t["p_c"]
-            if uv is not None:
-                tally.contact_frames += 1
-                if p_c.valid:
-                    tally.contact_err_px.append(float(np.linalg.norm(p_c.value - uv)))
-            elif distance > NEAR_FIELD_M:
-                tally.free_frames += 1
-                if p_c.valid:
-                    tally.contact_false_positive += 1
+            # The truth of this frame; p_c of an on frame is scored against its own frame's.
+            tally.near_truth[det.seq] = _near_field_truth(truth["finger_depth"], world, skin_z_m)
         if cam == "fixed" and "finger" in gt_boxes:
             _score_triangulation(pipeline, gt_boxes, s_t, tally)
 
@@ -214,6 +214,19 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
     for plane in PLANES:
         out[f"triangulation_{plane}_err_mm_median"] = _median(tally.tri_err_mm.get(plane, []))
         out[f"track_{plane}_err_mm_median"] = _median(tally.track_err_mm.get(plane, []))
+    for r in pipeline.proximity_results:
+        if r.seq not in tally.near_truth or r.status is ProximityStatus.BAD_INPUT:
+            continue
+        uv, distance = tally.near_truth[r.seq]
+        if uv is not None:
+            tally.contact_frames += 1
+            if r.p_c is not None:
+                tally.contact_err_px.append(float(np.hypot(r.p_c[0] - uv[0], r.p_c[1] - uv[1])))
+            else:
+                tally.contact_missed += 1
+        elif distance > NEAR_FIELD_M:
+            tally.free_frames += 1
+            tally.contact_false_positive += r.p_c is not None
     mislabelled = flagged = mixed_truth = labelled = 0
     for lf in pipeline.labels:
         frac = finger.led_on_fraction(lf.seq)
@@ -231,6 +244,7 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
         led_mixed_frames=float(mixed_truth),
         led_mixed_flagged=float(flagged),
         contact_frames=float(tally.contact_frames),
+        contact_missed_frames=float(tally.contact_missed),
         contact_err_px_median=_median(tally.contact_err_px),
         contact_err_px_max=max(tally.contact_err_px) if tally.contact_err_px else float("nan"),
         free_frames=float(tally.free_frames),

@@ -563,12 +563,17 @@ class MockRgbCamera(RgbCamera):
             return None
         if depth_m is None:
             depth_m = renderer.render_depth_m()
-        return led_light_counts(depth_m, skin_z_m, fraction * c.led_gain_counts, c.led_falloff_m, c.led_range_m)
+        light = led_light_counts(depth_m, skin_z_m, fraction * c.led_gain_counts, c.led_falloff_m, c.led_range_m)
+        # The LED light scales with the camera's exposure like the rest of the image. (It is
+        # not weighted by each surface's reflectance: the model is the skin's own glow near a
+        # surface, see the module doc.)
+        light *= np.float32(c.image_gain)
+        return light
 
     def _add_noise(self, rgb: NDArray[np.uint8], light: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
         """Add the LED light (red, and a little green and blue) and pixel noise; round to uint8."""
         std = self._config.noise_std
-        if std <= 0.0 and light is None:
+        if std <= 0.0 and light is None and self._config.image_gain == 1.0:
             return rgb
         if std > 0.0:
             noise = self._rng.standard_normal(rgb.shape, dtype=np.float32)
@@ -580,7 +585,8 @@ class MockRgbCamera(RgbCamera):
             gb = light * np.float32(LED_GREEN_BLUE_FRACTION)
             noise[..., 1] += gb
             noise[..., 2] += gb
-        noise += rgb
+        gain = self._config.image_gain
+        noise += rgb if gain == 1.0 else rgb.astype(np.float32) * np.float32(gain)
         np.clip(noise, 0.0, 255.0, out=noise)
         noise += np.float32(0.5)  # round half up on the way to uint8
         return noise.astype(np.uint8)

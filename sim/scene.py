@@ -45,7 +45,7 @@ class TaskObject:
 
 TASK_OBJECTS: dict[str, TaskObject] = {
     "open_cap": TaskObject("ketchup_bottle.xml", "cap_hinge", "target_far", "cap_tab_site", 1.5708),
-    "turn_dial": TaskObject("dial.xml", "dial_joint", "target_far", "dial_fin_end", 1.0472),
+    "turn_dial": TaskObject("dial.xml", "dial_joint", "target_far", "dial_fin_press", 1.0472),
     # The breaker is on once its rocker is past centre; success needs it latched at the on stop.
     "turn_breaker": TaskObject("breaker.xml", "breaker_lever", "target_far", "breaker_front", 0.2, -0.2618),
 }

@@ -23,7 +23,6 @@ from pbhw.proximity import (
     contact_position,
 )
 from pbhw.rig import Rig
-from pbhw.rig_config import CameraConfig
 from pbhw.samples import ImageSample
 from pbhw.sim.mock_camera import T_world_optical
 from pbhw.workspace import R_O_EE_DOWN
@@ -131,7 +130,12 @@ def test_a_surface_8mm_away_is_seen(cap_rig: Rig) -> None:
 
 
 def test_default_gain_is_the_sim_led_model() -> None:
-    assert CameraConfig().led_gain_counts == DEFAULT_GAIN_COUNTS
+    """The LED light at the skin as the shipped sim finger camera renders it (LED gain at
+    full exposure x the camera's image gain) is the proximity default."""
+    from pbhw.rig import resolve_config
+
+    finger = resolve_config("sim").finger_camera
+    assert finger.led_gain_counts * finger.image_gain == pytest.approx(DEFAULT_GAIN_COUNTS)
 
 
 # -- bad input ------------------------------------------------------------------------------

@@ -51,7 +51,9 @@ def rig_config(task: str = "open_cap", noise_std: float = 0.0, **changes: object
 
 
 def finger_camera(world: SimWorld) -> MockRgbCamera:
-    return MockRgbCamera(world, world.config.finger_camera, "finger_cam", "finger_camera")
+    # Full brightness (image_gain 1): geometry tests threshold on the rendered colours.
+    config = dataclasses.replace(world.config.finger_camera, image_gain=1.0)
+    return MockRgbCamera(world, config, "finger_cam", "finger_camera")
 
 
 def fixed_camera(world: SimWorld) -> MockRgbdCamera:
