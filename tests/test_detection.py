@@ -147,12 +147,18 @@ def test_not_in_view_gives_none(cases: list[Case]) -> None:
         assert dets.far.counters["not_found"] == 1
 
 
-def test_dial_fin_hidden_from_fixed_camera(cases: list[Case]) -> None:
-    """The fin is on the panel's robot side: the fixed camera (behind the panel) cannot see it."""
+def test_dial_fin_from_the_fixed_camera(cases: list[Case]) -> None:
+    """The fin is on the panel's robot side, mostly hidden from the fixed camera (behind the
+    panel): where too little of it shows, the near detector reports nothing rather than a
+    wrong box; where it shows, its box is on the fin."""
     for case in cases:
         if case.task == "turn_dial" and case.view.camera == "fixed_cam":
-            assert case.view.visible_px["near"] < VISIBLE_MIN_PX
-            assert color_detectors("turn_dial").near.detect(case.view.rgb) is None
+            box = color_detectors("turn_dial").near.detect(case.view.rgb)
+            ref = case.view.boxes["near"]
+            if case.view.visible_px["near"] < VISIBLE_MIN_PX:
+                assert box is None or (ref is not None and box.centre_error_px(ref) <= 3.0)
+            else:
+                assert box is not None and ref is not None and box.centre_error_px(ref) <= 3.0
 
 
 def _bad_inputs() -> dict[str, object]:
