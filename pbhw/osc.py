@@ -80,7 +80,7 @@ class CartesianAccelerationController:
         if self.R_ref is None:
             self.R_ref = R.copy()
         tau, a_cmd = osc_torque(
-            dyn.J, dyn.dJ_dq, dyn.Lambda, dyn.M, dyn.c, self.kin.damping, R, self.R_ref, a_des,
+            dyn.J, dyn.dJ_dq, dyn.Lambda, dyn.M, dyn.c, self.kin.damping, dyn.O_T_EE, self.R_ref, a_des,
             cfg.max_accel_m_s2, state.q, state.dq, self.q_posture, self._gains,
         )  # fmt: skip
         return OscCommand(tau_Nm=tau, a_cmd_m_s2=a_cmd, dynamics=dyn)

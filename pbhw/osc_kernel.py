@@ -69,7 +69,7 @@ def osc_torque(
     M: FloatArray,
     c: FloatArray,
     joint_damping: FloatArray,
-    R: FloatArray,
+    O_T_EE: FloatArray,
     R_ref: FloatArray,
     a_des: FloatArray,
     max_accel: float,
@@ -80,7 +80,8 @@ def osc_torque(
 ) -> tuple[FloatArray, FloatArray]:  # pragma: no cover - compiled
     """The operational-space torque (7,) and the tracked acceleration (3,).
 
-    a = a_des clipped to norm max_accel; xdd = [a; kp_rot log(R_ref R^T) - kd_rot w];
+    a = a_des clipped to norm max_accel; xdd = [a; kp_rot log(R_ref R^T) - kd_rot w] with R
+    the rotation of ``O_T_EE`` (4, 4);
     qdd0 = kp_q (q_posture - q) - kd_q dq; tau = J^T Lambda (xdd - Jdot dq - J qdd0)
     + M qdd0 + c + D dq. ``gains`` = (kp_rot, kd_rot, kp_q, kd_q).
     """
@@ -88,7 +89,11 @@ def osc_torque(
     norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
     if norm > max_accel:
         a *= max_accel / norm
-    e_rot = rotation_log(R_ref @ R.T)
+    R_err = np.empty((3, 3))  # R_ref R^T, with R the rotation block of O_T_EE
+    for i in range(3):
+        for j in range(3):
+            R_err[i, j] = R_ref[i, 0] * O_T_EE[j, 0] + R_ref[i, 1] * O_T_EE[j, 1] + R_ref[i, 2] * O_T_EE[j, 2]
+    e_rot = rotation_log(R_err)
     w = J[3:] @ dq
     qdd0 = gains[2] * (q_posture - q) - gains[3] * dq
     y = -(dJ_dq + J @ qdd0)
