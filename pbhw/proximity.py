@@ -33,6 +33,7 @@ neighbour, frames of different sizes, a black frame (no signal) or a saturated o
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -45,8 +46,8 @@ from numpy.typing import NDArray
 from pbhw.led_sync import FrameLabel, LabelledFrame
 from pbhw.samples import ImageSample
 
-DEFAULT_GAIN_COUNTS = 150.0
-"""Red increase [8-bit counts] of a surface on the skin (= sim ``CameraConfig.led_gain_counts``)."""
+DEFAULT_GAIN_COUNTS = 125.0
+"""Red increase [8-bit counts] of a surface on the skin (= sim ``led_gain_counts x image_gain``)."""
 DEFAULT_THRESHOLD = 0.05
 """Score threshold: a surface about 1 cm from the skin in the sim model (module doc)."""
 
@@ -69,9 +70,10 @@ class ProximityConfig:
         blur_px: Box-filter size [px] before thresholding (1: none).
         open_px: Morphological opening kernel size [px] (1: none).
         min_area_px: Fewest kept pixels for a contact [px].
-        peak_fraction: Pixels below this fraction of the peak score are left out of the
-            centre of mass (0: threshold only). The LED light falls by e every 3.5 mm, so 0.5
-            keeps what is within about 2.4 mm of the nearest surface: the contact patch.
+        contact_depth_m: Depth [m] of the contact patch: only surfaces within this distance of
+            the nearest one enter the centre of mass (0: the threshold alone decides).
+        falloff_m: e-folding distance [m] of the LED light with distance from the skin
+            (calibration; default the sim model's), to turn ``contact_depth_m`` into a score.
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).
@@ -86,7 +88,8 @@ class ProximityConfig:
     blur_px: int = 3
     open_px: int = 3
     min_area_px: int = 60
-    peak_fraction: float = 0.5
+    contact_depth_m: float = 0.002
+    falloff_m: float = 0.0035
     max_neighbour_gap_s: float = 0.1
     require_both_neighbours: bool = True
     max_age_s: float = 0.2
@@ -168,10 +171,11 @@ def contact_from_score(score: NDArray[np.float32], config: ProximityConfig) -> t
     """Threshold, open and take the grey-scale centre of mass of a score image: (p_c (u, v)
     in [px] or None, pixels kept)."""
     level = config.threshold
-    if config.peak_fraction > 0.0:
-        # The contact is where the light is strongest: keep the pixels within a factor of the
-        # peak, so other surfaces inside the near field do not pull p_c off the contact.
-        level = max(level, config.peak_fraction * float(score.max()))
+    if config.contact_depth_m > 0.0:
+        # The contact patch is what lies within contact_depth_m of the nearest surface: light
+        # within exp(-contact_depth / falloff) of the peak. Other surfaces inside the near
+        # field then do not pull p_c off the contact.
+        level = max(level, math.exp(-config.contact_depth_m / config.falloff_m) * float(score.max()))
     mask: NDArray[np.uint8] = (score > np.float32(level)).view(np.uint8)
     if config.open_px > 1:
         kernel = np.ones((config.open_px, config.open_px), np.uint8)

@@ -132,6 +132,11 @@ def sensing_check(
                 p_ref, v_ref, a_ref = min_jerk(start, end, approach_s, state.time - t0)
                 a = a_ref + 100.0 * (p_ref - dyn.O_T_EE[:3, 3]) + 20.0 * (v_ref - dyn.J[:3] @ state.dq)
                 rig.arm.write_torque(safety.filter(state, ctrl.compute(state, a, dyn).tau_Nm, dynamics=dyn).tau_Nm)
+                frame = rig.finger_camera.latest()
+                if frame is not None and frame.seq not in tally.near_truth:
+                    # The truth at the frame's capture tick (the world is at that tick now);
+                    # each on frame's p_c is scored against its own frame's truth.
+                    tally.near_truth[frame.seq] = _near_field_truth(truth["finger_depth"], world, skin_z_m)
                 s_t = pipeline.update(state)
                 _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally, skin_z_m)
         wall = time.perf_counter() - wall0
@@ -171,8 +176,6 @@ def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen
             pipeline.detectors["finger"].far.detect(rig.finger_camera.latest().rgb)
             pipeline.detectors["finger"].near.detect(rig.finger_camera.latest().rgb)
             tally.detect_ms.append((time.perf_counter() - t) * 1e3)
-            # The truth of this frame; p_c of an on frame is scored against its own frame's.
-            tally.near_truth[det.seq] = _near_field_truth(truth["finger_depth"], world, skin_z_m)
         if cam == "fixed" and "finger" in gt_boxes:
             _score_triangulation(pipeline, gt_boxes, s_t, tally)
 
