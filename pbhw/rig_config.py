@@ -85,6 +85,10 @@ class SafetyConfig:
     contact_force_limit_N: float = param(35.0, bounds=(0.5, 200.0), doc="stop above this")
     watchdog_timeout_s: float = param(0.02, bounds=(0.001, 1.0), doc="max command age")
     stop_damping_Nm_s_per_rad: float = param(8.0, bounds=(0.0, 100.0), doc="braking when stopped")
+    joint_velocity_fraction: float = param(
+        0.8, bounds=(0.1, 1.0), doc="brake joints faster than this fraction of Franka's dq_max"
+    )
+    joint_velocity_damping_Nm_s_per_rad: float = param(20.0, bounds=(0.0, 200.0), doc="braking above it")
 
     def __post_init__(self) -> None:
         for i, (lo, hi) in enumerate(zip(self.workspace_min_m, self.workspace_max_m, strict=True)):

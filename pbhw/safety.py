@@ -9,6 +9,8 @@ Every torque command passes :meth:`SafetyLayer.filter` before ``Arm.write_torque
 3. **contact_force**: the contact force estimated from ``tau_ext_hat_filtered`` above its
    limit latches a stop (the motion stops; the arm is held by braking);
 4. **joint_limit**: inside the soft zone near a joint limit a spring-damper pushes back;
+   **joint_velocity**: a joint faster than a fraction of Franka's velocity limit is braked
+   (before the robot's own joint_velocity_violation stops it);
 5. **workspace**: outside the Cartesian box a spring-damper force (through J^T) pushes back;
 6. **torque_limit**: per-joint clamp;
 7. **rate_limit**: at most ``rate_limit_Nm_per_tick`` change from the previous command
@@ -29,7 +31,7 @@ from numpy.typing import ArrayLike
 
 from pbhw.errors import InvalidCommandError
 from pbhw.force_estimation import wrench_from_joint_torques
-from pbhw.franka_constants import DOF, Q_MAX_RAD, Q_MIN_RAD
+from pbhw.franka_constants import DOF, DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
 from pbhw.kinematics import ArmDynamics, ArmKinematics
 from pbhw.osc_kernel import consistent_force, limit_torque, outside
@@ -44,6 +46,7 @@ INTERVENTIONS = (
     "watchdog",
     "contact_force",
     "joint_limit",
+    "joint_velocity",
     "workspace",
     "torque_limit",
     "rate_limit",
@@ -89,8 +92,9 @@ class SafetyLayer:
         self.soft_min = Q_MIN_RAD + config.joint_margin_rad
         self.soft_max = Q_MAX_RAD - config.joint_margin_rad
         # Joint soft limits and the workspace box stacked, for one test on the nominal path.
-        self._nominal_lo = np.concatenate((self.soft_min, self.ws_min))
-        self._nominal_hi = np.concatenate((self.soft_max, self.ws_max))
+        self.dq_soft = config.joint_velocity_fraction * DQ_MAX_RAD_S
+        self._nominal_lo = np.concatenate((self.soft_min, self.ws_min, -self.dq_soft))
+        self._nominal_hi = np.concatenate((self.soft_max, self.ws_max, self.dq_soft))
         self.counts: dict[str, int] = dict.fromkeys(INTERVENTIONS, 0)
         self.events: list[SafetyEvent] = []
         self.stop_cause = ""
@@ -136,7 +140,8 @@ class SafetyLayer:
     def _push_back(
         self, state: RobotState, J: FloatArray, tau: FloatArray, kinds: list[str], details: dict[str, str]
     ) -> FloatArray:
-        """Spring-dampers out of the joint soft zones and back into the workspace box."""
+        """Spring-dampers out of the joint soft zones and back into the workspace box, and
+        braking of joints that move too fast."""
         q, dq = state.q, state.dq
         cfg = self.config
         below, above = q < self.soft_min, q > self.soft_max
@@ -147,12 +152,23 @@ class SafetyLayer:
             kinds.append("joint_limit")
             details["joint_limit"] = f"joints {[int(i) + 1 for i in np.flatnonzero(below | above)]} in the soft zone"
 
+        fast = np.abs(dq) > self.dq_soft
+        if fast.any():
+            excess = dq - np.clip(dq, -self.dq_soft, self.dq_soft)
+            tau -= cfg.joint_velocity_damping_Nm_s_per_rad * excess
+            kinds.append("joint_velocity")
+            details["joint_velocity"] = (
+                f"joints {[int(i) + 1 for i in np.flatnonzero(fast)]} above {cfg.joint_velocity_fraction:.0%} of dq_max"
+            )
+
         p = state.O_T_EE[:3, 3]
-        outside = (p < self.ws_min) | (p > self.ws_max)
-        if outside.any():
+        out_of_box = (p < self.ws_min) | (p > self.ws_max)
+        if out_of_box.any():
             v = J[:3] @ dq
             err = np.clip(p, self.ws_min, self.ws_max) - p
-            force = cfg.workspace_stiffness_N_per_m * err - np.where(outside, cfg.workspace_damping_N_s_per_m * v, 0.0)
+            force = cfg.workspace_stiffness_N_per_m * err - np.where(
+                out_of_box, cfg.workspace_damping_N_s_per_m * v, 0.0
+            )
             tau += J[:3].T @ force
             kinds.append("workspace")
             details["workspace"] = f"end-effector at {np.round(p, 3).tolist()} outside the box"
@@ -217,7 +233,7 @@ class SafetyLayer:
         else:
             tau = requested.copy()
 
-        if outside(np.concatenate((state.q, state.O_T_EE[:3, 3])), self._nominal_lo, self._nominal_hi):
+        if outside(np.concatenate((state.q, state.O_T_EE[:3, 3], state.dq)), self._nominal_lo, self._nominal_hi):
             tau = self._push_back(state, J, tau, kinds, details)
         tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
         if torque_hit:

@@ -128,3 +128,18 @@ def test_rotation_angle_is_the_geodesic_distance() -> None:
     c, s = np.cos(0.3), np.sin(0.3)
     R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
     assert abs(rotation_angle_deg(np.eye(3), R) - np.degrees(0.3)) < 1e-9
+
+
+def test_fast_joint_is_braked_before_the_robot_limit(kinematics: ArmKinematics) -> None:
+    """A joint above 80 % of Franka's velocity limit gets a torque opposing the excess."""
+    b = make_bench(kinematics)
+    safety = SafetyLayer(b.config.safety, kinematics)
+    from pbhw.franka_constants import DQ_MAX_RAD_S, Q_READY_RAD
+
+    dq = np.zeros(7)
+    dq[3] = 0.9 * DQ_MAX_RAD_S[3]
+    res = safety.filter(_state_at(kinematics, Q_READY_RAD, dq=dq), np.zeros(7))
+    assert "joint_velocity" in res.interventions
+    assert res.tau_Nm[3] < 0 and np.all(res.tau_Nm[[0, 1, 2, 4, 5, 6]] == 0)
+    slow = safety.filter(_state_at(kinematics, Q_READY_RAD, dq=0.5 * dq), np.zeros(7))
+    assert "joint_velocity" not in slow.interventions
