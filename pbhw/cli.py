@@ -3,6 +3,7 @@
 pbhw demo                      closed-loop reaching demo on the sim rig (the main job for now)
 pbhw sim export --task T --out DIR
 pbhw bench control|sim|render [--json PATH]
+pbhw eval [--rig sim|bench] [--task T|all] [--method M|all] [--trials N] [--out DIR | --resume DIR]
 """
 
 from __future__ import annotations
@@ -63,6 +64,39 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from pbhw.eval_protocol import ProtocolConfig
+    from pbhw.evaluation import make_config, parse_fault, run_evaluation
+
+    protocol = ProtocolConfig(
+        time_limit_s=args.time_limit, success_hold_s=args.success_hold, policy_period_s=args.policy_period
+    )
+    run_options = (args.task, args.method, args.trials, args.seed, args.ablation, args.fault, args.rig)
+    if args.resume is not None:
+        if args.out is not None:
+            print("pbhw: error: give either --out (a new run) or --resume (an existing one)", file=sys.stderr)
+            return 2
+        config = None
+        if any(o is not None for o in run_options):
+            config = make_config(
+                rig=args.rig or "sim", tasks=args.task or ["open_cap"], methods=args.method or ["blend-state"],
+                ablations=args.ablation or ["all"], trials=25 if args.trials is None else args.trials,
+                seed=args.seed or 0, protocol=protocol, faults=tuple(parse_fault(f) for f in args.fault or ()),
+                policies_dir=args.policies, calibration_dir=args.calibration,
+            )  # fmt: skip
+        run_evaluation(config, resume=args.resume, workers=args.workers, ray_address=args.ray, quiet=args.quiet)
+        return 0
+    config = make_config(
+        rig=args.rig or "sim", tasks=args.task or ["open_cap"], methods=args.method or ["blend-state"],
+        ablations=args.ablation or ["all"], trials=25 if args.trials is None else args.trials,
+        seed=args.seed or 0, protocol=protocol, faults=tuple(parse_fault(f) for f in args.fault or ()),
+        policies_dir=args.policies, calibration_dir=args.calibration,
+    )  # fmt: skip
+    out = args.out or Path("out") / "eval" / f"{config.fingerprint}"
+    run_evaluation(config, out, workers=args.workers, ray_address=args.ray, quiet=args.quiet)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="pbhw",
@@ -103,6 +137,36 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("which", choices=("control", "sim", "render"))
     bench.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     bench.set_defaults(func=_cmd_bench)
+
+    ev = sub.add_parser(
+        "eval",
+        help="the N-trial evaluation (success from the reward sensors, Table II metrics, logs, report)",
+        description="Run the evaluation protocol for every task x method x ablation; write per-trial "
+        "HDF5 logs, a manifest, results.json, report.md and plots into the run directory.",
+    )
+    ev.add_argument("--rig", default=None, help="sim (default), bench, or a rig config file")
+    ev.add_argument("--task", action="append", default=None, metavar="TASK",
+                    help=f"{'|'.join(TASKS)}|all (repeatable; default open_cap)")  # fmt: skip
+    ev.add_argument("--method", action="append", default=None, metavar="METHOD",
+                    help="baseline1|baseline2|blend-time|blend-state|no-blend|all, or scripted (a scripted "
+                    "expert reference, not a paper method); repeatable; default blend-state")  # fmt: skip
+    ev.add_argument("--trials", type=int, default=None, help="trials per task x method x ablation (default 25)")
+    ev.add_argument("--seed", type=int, default=None, help="run seed (default 0)")
+    ev.add_argument("--ablation", action="append", default=None, metavar="MASK",
+                    help="s_t entries the policy sees: all, 'b^f,f_c,p_c' or '-p_c' (repeatable)")  # fmt: skip
+    ev.add_argument("--out", type=Path, default=None, help="new run directory (default out/eval/<fingerprint>)")
+    ev.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the interrupted run in DIR")
+    ev.add_argument("--workers", type=int, default=1, help="sim worker processes (default 1)")
+    ev.add_argument("--ray", default=None, metavar="ADDRESS", help="run the sim trials on this Ray cluster")
+    ev.add_argument("--time-limit", type=float, default=10.0, help="policy time limit per trial [s] (default 10)")
+    ev.add_argument("--success-hold", type=float, default=0.5, help="success must hold this long [s] (default 0.5)")
+    ev.add_argument("--policy-period", type=float, default=0.01, help="sensing + policy period [s] (default 0.01)")
+    ev.add_argument("--policies", default=None, metavar="DIR", help="trained policy artifacts (default: shipped)")
+    ev.add_argument("--calibration", default=None, metavar="DIR", help="camera calibrations (bench; sim: truth)")
+    ev.add_argument("--fault", action="append", default=None, metavar="TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]",
+                    help="sim drill: inject a mock fault into trial TRIAL (times from the trial start)")  # fmt: skip
+    ev.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    ev.set_defaults(func=_cmd_eval)
     return parser
 
 
@@ -113,6 +177,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except PbhwError as exc:
+        from pbhw.evaluation import EvalInterruptedError
+
+        if isinstance(exc, EvalInterruptedError):
+            print(f"pbhw: {exc}", file=sys.stderr)
+            return 130
         print(f"pbhw: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,421 @@
+"""``pbhw eval``: the evaluation runner (paper sections IV-V), on the sim or the bench rig.
+
+For every task x method x ablation it runs ``trials`` trials of the protocol
+(:mod:`pbhw.eval_protocol`), each logged durably to its own HDF5 file in the run directory
+(:mod:`pbhw.eval_manifest`), and then writes results.json, report.md and the plots
+(:mod:`pbhw.eval_report`).
+
+* **Determinism**: a trial depends only on (run seed, trial index, task, method, ablation):
+  in sim each trial gets a fresh rig seeded for it, so ``--workers 1`` and ``--workers N``
+  give identical results, and a resumed run gives the results of an uninterrupted one.
+* **Parallelism**: sim trials run in ``workers`` processes (``spawn``; each opens its own
+  rig per trial), or on a Ray cluster (``ray_address``) with the same trial function. The
+  bench rig runs one trial at a time on one rig.
+* **Interrupts**: Ctrl-C sets a stop flag every running trial checks each tick; the arm is
+  braked through the safety layer, the interrupted trial is not recorded, and
+  :class:`EvalInterruptedError` is raised; ``--resume DIR`` continues the run.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from pbhw.blending_state import AblationMask
+from pbhw.errors import ConfigError, PbhwError
+from pbhw.eval_manifest import EvalConfig, InjectedFault, RunDir
+from pbhw.eval_protocol import ProtocolConfig, TrialInterruptedError, TrialRecord, TrialSpec, run_sim_trial, run_trial
+from pbhw.policy import PAPER_METHODS, check_method, load_policy
+from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, TASKS, FaultConfig
+
+__all__ = [
+    "EvalConfig",
+    "EvalInterruptedError",
+    "EvalSummary",
+    "make_config",
+    "parse_fault",
+    "run_evaluation",
+]
+
+
+class EvalInterruptedError(PbhwError):
+    """The run was interrupted (Ctrl-C); the arm was stopped; the run can be resumed."""
+
+    def __init__(self, run_dir: Path, done: int, total: int) -> None:
+        super().__init__(
+            f"interrupted after {done}/{total} trials; the arm was braked to a stop. "
+            f"Continue with `pbhw eval --resume {run_dir}`"
+        )
+        self.run_dir = run_dir
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    """What a completed run produced.
+
+    Attributes:
+        run_dir: The run directory.
+        rows: The rows of results.json.
+        files: Written files by name (results, report, plots).
+        ran: Trials run by this invocation (the others were kept from before).
+        wall_s: Wall time of this invocation [s].
+    """
+
+    run_dir: Path
+    rows: list[dict[str, Any]]
+    files: dict[str, Path]
+    ran: int
+    wall_s: float
+
+
+class StopFlag(Protocol):
+    def is_set(self) -> bool: ...
+
+    def set(self) -> None: ...
+
+
+def parse_fault(text: str) -> InjectedFault:
+    """``TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]`` (times in seconds from the trial's start),
+    e.g. ``1:arm:reflex:2.5`` or ``0:board:disconnect:2.0``."""
+    parts = text.split(":")
+    if not 3 <= len(parts) <= 5:
+        raise ConfigError("fault", f"{text!r}: expected TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]")
+    try:
+        trial = int(parts[0])
+        start = float(parts[3]) if len(parts) > 3 else 0.0
+        duration = float(parts[4]) if len(parts) > 4 else 1e9
+    except ValueError:
+        raise ConfigError("fault", f"{text!r}: TRIAL must be an integer and times numbers") from None
+    if parts[1] not in FAULT_DEVICES:
+        raise ConfigError("fault", f"{text!r}: device must be one of {list(FAULT_DEVICES)}")
+    if parts[2] not in FAULT_KINDS:
+        raise ConfigError("fault", f"{text!r}: kind must be one of {list(FAULT_KINDS)}")
+    return InjectedFault(trial, FaultConfig(device=parts[1], kind=parts[2], start_s=start, duration_s=duration))
+
+
+def _expand(values: list[str] | tuple[str, ...], every: tuple[str, ...], what: str) -> tuple[str, ...]:
+    out: list[str] = []
+    for v in values:
+        for item in every if v == "all" else (v,):
+            if item not in out:
+                out.append(item)
+    if not out:
+        raise ConfigError(what, "at least one is needed")
+    return tuple(out)
+
+
+def make_config(
+    *,
+    rig: str = "sim",
+    tasks: list[str] | tuple[str, ...] = ("open_cap",),
+    methods: list[str] | tuple[str, ...] = ("blend-state",),
+    ablations: list[str] | tuple[str, ...] = ("all",),
+    trials: int = 25,
+    seed: int = 0,
+    protocol: ProtocolConfig | None = None,
+    faults: tuple[InjectedFault, ...] = (),
+    policies_dir: str | None = None,
+    calibration_dir: str | None = None,
+) -> EvalConfig:
+    """A validated run config (``all`` expands tasks and methods; masks are canonicalised).
+
+    Raises:
+        ConfigError: unknown task, trial count < 1, bad mask, bad fault; PolicyError: unknown
+        method.
+    """
+    task_list = _expand(tasks, TASKS, "task")
+    for t in task_list:
+        if t not in TASKS:
+            raise ConfigError("task", f"unknown task {t!r}; valid: {list(TASKS)} or 'all'")
+    method_list = _expand(methods, PAPER_METHODS, "method")
+    for m in method_list:
+        check_method(m)
+    if trials < 1:
+        raise ConfigError("trials", f"must be >= 1, got {trials}")
+    if seed < 0:
+        raise ConfigError("seed", f"must be >= 0, got {seed}")
+    masks = tuple(dict.fromkeys(str(AblationMask.parse(a)) for a in ablations)) or ("all",)
+    for f in faults:
+        if not 0 <= f.trial < trials:
+            raise ConfigError("fault", f"trial index {f.trial} is outside 0..{trials - 1}")
+    return EvalConfig(
+        rig=str(rig),
+        tasks=task_list,
+        methods=method_list,
+        ablations=masks,
+        trials=trials,
+        seed=seed,
+        protocol=protocol or ProtocolConfig(),
+        faults=faults,
+        policies_dir=policies_dir,
+        calibration_dir=calibration_dir,
+    )
+
+
+def check_policies(config: EvalConfig) -> None:
+    """Load every (method, task) policy once, so a missing or mismatched artifact is reported
+    before any trial runs."""
+    for task in config.tasks:
+        for method in config.methods:
+            load_policy(method, task, config.policies_dir)
+
+
+def _rig_kind(config: EvalConfig) -> str:
+    from pbhw.rig import resolve_config
+
+    return resolve_config(config.rig).kind
+
+
+def _quiet_safety_log() -> None:
+    """Safety interventions go to the trial logs; keep them off the terminal during a run."""
+    logging.getLogger("pbhw.safety").setLevel(logging.ERROR)
+
+
+# -- workers ----------------------------------------------------------------------------------
+
+_WORKER_STOP: Any = None
+
+
+def _worker_init(stop: Any) -> None:
+    """Worker process setup: the main process decides about Ctrl-C and sets ``stop``."""
+    global _WORKER_STOP
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _quiet_safety_log()
+    _WORKER_STOP = stop
+
+
+def _worker_trial(spec: TrialSpec) -> TrialRecord | None:
+    """The trial function in a worker: None when interrupted (nothing recorded)."""
+    try:
+        return run_sim_trial(spec, _WORKER_STOP)
+    except TrialInterruptedError:
+        return None
+
+
+@contextmanager
+def _sigint_sets(stop: StopFlag) -> Iterator[None]:
+    """While inside, Ctrl-C sets ``stop`` (a second Ctrl-C raises KeyboardInterrupt)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        print("\npbhw eval: stopping (braking the arm); Ctrl-C again to force", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+ProgressFn = Callable[[TrialRecord], None]
+
+
+def _run_local(specs: list[TrialSpec], stop: threading.Event, on_done: ProgressFn, bench: bool,
+               config: EvalConfig) -> bool:  # fmt: skip
+    """In this process; returns False when interrupted."""
+    if not bench:
+        for spec in specs:
+            try:
+                on_done(run_sim_trial(spec, stop))
+            except TrialInterruptedError:
+                return False
+        return True
+    from pbhw.rig import open_rig
+
+    with open_rig(config.rig) as rig:
+        for spec in specs:
+            rig_task = rig.config.task
+            if rig_task != spec.task:
+                raise PbhwError(f"the bench rig is set up for task {rig_task!r}; run --task {rig_task} on it")
+            try:
+                on_done(run_trial(rig, spec, None, stop))
+            except TrialInterruptedError:
+                return False
+    return True
+
+
+def _run_pool(specs: list[TrialSpec], workers: int, on_done: ProgressFn) -> bool:
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    interrupted = False
+    with _sigint_sets(stop), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                                 initargs=(stop,)) as pool:  # fmt: skip
+        pending: set[Future[TrialRecord | None]] = set()
+        queue = list(specs)
+        while queue or pending:
+            while queue and len(pending) < workers and not stop.is_set():
+                pending.add(pool.submit(_worker_trial, queue.pop(0)))
+            if not pending:
+                break
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for fut in done:
+                record = fut.result()
+                if record is None:
+                    interrupted = True
+                else:
+                    on_done(record)
+            if stop.is_set():
+                queue.clear()
+                interrupted = True
+    return not interrupted
+
+
+def _run_ray(specs: list[TrialSpec], address: str, on_done: ProgressFn) -> bool:
+    try:
+        import ray
+    except ImportError:
+        raise PbhwError("--ray needs Ray, which is not installed: pip install 'ray[default]'") from None
+    ray.init(address=address, ignore_reinit_error=True)
+    remote = ray.remote(_worker_trial)
+    refs = [remote.remote(spec) for spec in specs]
+    interrupted = False
+    try:
+        while refs:
+            done, refs = ray.wait(refs, num_returns=1)
+            record = ray.get(done[0])
+            if record is None:
+                interrupted = True
+            else:
+                on_done(record)
+    except KeyboardInterrupt:
+        for ref in refs:
+            ray.cancel(ref)
+        return False
+    return not interrupted
+
+
+class _Progress:
+    """A rich progress bar with the live success count (or nothing when quiet)."""
+
+    def __init__(self, total: int, already: int, successes: int, quiet: bool) -> None:
+        self.successes = successes
+        self.done = already
+        self.total = total
+        self._bar: Any = None
+        if not quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(
+                TextColumn("[bold]pbhw eval[/bold]"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("{task.fields[status]}"), TimeElapsedColumn(), transient=False,
+            )  # fmt: skip
+            self._task = self._bar.add_task("eval", total=total, completed=already, status=self._status())
+
+    def _status(self, last: str = "") -> str:
+        return f"successes {self.successes}/{self.done}" + (f"  last: {last}" if last else "")
+
+    def __enter__(self) -> _Progress:
+        if self._bar is not None:
+            self._bar.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+    def update(self, record: TrialRecord) -> None:
+        self.done += 1
+        self.successes += int(record.outcome.success)
+        if self._bar is not None:
+            last = f"{record.key} {'ok' if record.outcome.success else record.outcome.cause}"
+            self._bar.update(self._task, advance=1, status=self._status(last))
+
+
+def run_evaluation(
+    config: EvalConfig | None = None,
+    out_dir: str | Path | None = None,
+    *,
+    resume: str | Path | None = None,
+    workers: int = 1,
+    ray_address: str | None = None,
+    quiet: bool = False,
+    plots: bool = True,
+    print_fn: Callable[[str], None] = print,
+) -> EvalSummary:
+    """Run (or resume) an evaluation and write its reports.
+
+    Args:
+        config: The run (None with ``resume``: the run directory's own).
+        out_dir: A new run directory (refused if it holds another run).
+        resume: An existing run directory to continue; ``config``, if given, must match it.
+        workers: Sim worker processes (1: in this process).
+        ray_address: Run the trials on this Ray cluster instead.
+        quiet: No progress bar.
+        plots: Also write the plots.
+
+    Raises:
+        EvalInterruptedError: Ctrl-C; the run directory can be resumed.
+    """
+    from pbhw.eval_manifest import RunDirError
+    from pbhw.eval_report import write_all
+    from pbhw.trial_log import read_trial
+
+    if workers < 1:
+        raise ConfigError("workers", f"must be >= 1, got {workers}")
+    if not logging.getLogger().isEnabledFor(logging.DEBUG):
+        _quiet_safety_log()
+    if resume is not None:
+        run = RunDir.open(Path(resume))
+        if config is not None and config.fingerprint != run.config.fingerprint:
+            raise RunDirError(f"{resume} holds a different run than the options given; resume it without them")
+    else:
+        if config is None or out_dir is None:
+            raise ConfigError("out", "a new run needs a config and an output directory")
+        check_policies(config)
+        run = RunDir.create(Path(out_dir), config)
+    config = run.config
+    check_policies(config)
+    bench = _rig_kind(config) != "sim"
+    if bench and (workers > 1 or ray_address):
+        raise ConfigError("workers", "the bench rig runs one trial at a time (no --workers/--ray)")
+    done = run.completed()
+    specs = config.specs(run.path)
+    todo = [s for s in specs if s.key not in done]
+    successes = sum(bool(read_trial(s.log_path)["attrs"]["success"]) for s in specs if s.key in done)
+    if done and not quiet:
+        print_fn(f"pbhw eval: resuming {run.path}: {len(done)}/{len(specs)} trials kept, {len(todo)} to run")
+    wall0 = time.perf_counter()
+    progress = _Progress(len(specs), len(done), successes, quiet)
+    with progress:
+        if not todo:
+            completed = True
+        elif ray_address:
+            completed = _run_ray(todo, ray_address, progress.update)
+        elif workers > 1 and not bench:
+            completed = _run_pool(todo, min(workers, len(todo)), progress.update)
+        else:
+            stop = threading.Event()
+            with _sigint_sets(stop):
+                completed = _run_local(todo, stop, progress.update, bench, config)
+    if not completed:
+        raise EvalInterruptedError(run.path, progress.done, len(specs))
+    wall = time.perf_counter() - wall0
+    files = write_all(run, plots=plots, wall_s=wall)
+    run.write_manifest("complete")
+    from pbhw.eval_report import results_rows
+
+    rows = results_rows(run)
+    if not quiet:
+        for r in rows:
+            lo, hi = r["wilson95"]
+            print_fn(
+                f"{r['task']:>12} {r['method']:>11} {r['ablation']:>8}: {r['successes']}/{r['trials']} "
+                f"[{lo:.2f}, {hi:.2f}]  duration {r['duration_mean_s']:.2f} ± {r['duration_std_s']:.2f} s"
+            )
+        print_fn(f"wrote {files['results']}, {files['report']} and {len(files) - 2} plots ({wall:.1f} s)")
+    return EvalSummary(run.path, rows, files, len(todo), wall)
