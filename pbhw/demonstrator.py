@@ -676,7 +676,8 @@ class RecordedDemonstration:
         [s] (box-averaged over each period; positions and features taken at the sample).
 
         ``features`` hold every blending-state entry's raw value, plus ``<entry>_valid``
-        (0/1) so the caller can neutralise invalid samples the way the closed loop does.
+        (0/1) so the caller can neutralise invalid samples the way the closed loop does;
+        ``final_features`` the values at the tick that ended the segment (goals).
         """
         if skill not in self.segments:
             raise ConfigError("demonstration.skill", f"{self.path}: no {skill!r} segment; has {sorted(self.segments)}")
@@ -690,12 +691,20 @@ class RecordedDemonstration:
         for name in ENTRIES:
             feats[name] = np.asarray(self.state[name][idx], dtype=float).reshape(n, SIZES[name])
             feats[f"{name}_valid"] = np.asarray(self.state[f"{name}_valid"][idx], dtype=float).reshape(n, 1)
+        # The tick that ended the segment (the skill switch; for contact the touch tick, whose
+        # force is the goal f_g: the last sample above lies up to a period before it).
+        i_end = min(i1, len(self.robot["time_s"]) - 1)
+        final: dict[str, FloatArray] = {}
+        for name in ENTRIES:
+            final[name] = np.asarray(self.state[name][i_end], dtype=float).reshape(SIZES[name])
+            final[f"{name}_valid"] = np.asarray(self.state[f"{name}_valid"][i_end], dtype=float).reshape(1)
         return Demonstration(
             dt_s=step * self.period_s,
             y=np.asarray(self.robot["p_ee_m"][idx], dtype=float),
             features=feats,
             yd=np.asarray(self.robot["v_ee_m_s"][idx], dtype=float),
             ydd=acc_avg,
+            final_features=final,
         )
 
 

@@ -18,17 +18,31 @@ Bases.
     duration, written in the phase: with s(x) = clip(−ln(x) / (τ T), 0, 1) = clip(t / T, 0, 1),
     ψ_0(x) = 10 s³ − 15 s⁴ + 6 s⁵; it is 0 at x = 1 and 1 for x ≤ e^-0.5 (t ≥ T).
 
-Attractor and goal. As in the paper, y_0 is the spring's attractor: it is the start position of
-the primitive (reset to the current position when a primitive takes over, eq. 6–7) and with all
-weights zero the DMP rests at y_0. The motion is carried by the forcing term: the x-weighted
-Gaussian part vanishes as x → 0 while ψ_0 → 1, so for features that settle to φ(∞) the DMP
-converges to (see :meth:`DMP.goal`)::
+Attractor and goal. y_0 is the spring's attractor and the primitive's start (reset to the
+current position when a primitive takes over, eq. 6–7); with all weights zero and no target
+feature the DMP rests at y_0. A distance feature d = g − y (d^f for reach, d^n for adjust) is a
+``"target"`` feature: its value is the sensed target relative to the start, y + d − y_0 =
+g − y_0 (scaled), and besides its regressed weights it carries a fixed positive gain κ =
+:data:`ATTRACTOR_GAIN` = 1 on ψ_0 (``prior_weights``, not a parameter). Its term is then
+κ α_z β_z τ² ψ_0(x) (g − y_0), i.e. eq. 1 with the attractor moving from y_0 to the sensed
+target as ψ_0 goes 0 → 1 — the goal-relative DMP. The regression (and REPS) fit the residual:
+the constant feature's ψ_0 weights learn the demonstrated end offset from the target (e.g. the
+hover height), the Gaussian weights the path shape (those of the target feature scale it with
+g − y_0). Because y + d = g does not depend on y, the fixed term adds no feedback from the
+motion. For features that settle to φ(∞) the DMP converges to (see :meth:`DMP.goal`)::
 
-    y_∞ = y_0 + Σ_j φ_j(∞) ⊙ w_{j,0}          (per output dimension d: Σ_i φ_i(∞) W[i, d, K])
+    y_∞ = y_0 + Σ_i φ_i(∞) W_eff[i, :, K]   (= g + learnt offset with a target feature)
 
-Regression from demonstrations sets the w_{j,0} so that y_∞ is the demonstrations' end point;
-for sensor features that depend on the motion (d^f = g_obj − p_ee, ...) the goal follows the
-sensed object.
+Why not y_0 alone: with the attractor at y_0 the end offset y_end − y_0 (starts vary ±10 cm)
+must come from the features at the end of the motion, which are nearly the same for every
+demonstration; the regression then picks large cancelling weights on d (fed back through
+d = g − y), unstable in closed loop (baseline 1 succeeded 0/10 that way).
+
+Invalid features. A briefly invalid entry is held at its last valid value with its age
+(:class:`FeatureHold`; limits ``Feature.hold_s``: targets as positions in the base frame
+indefinitely, boxes 0.5 s, contact point 0.2 s, force 0.05 s), and a target never yet seen
+takes the demonstrations' mean target; only beyond its limit is a feature neutral (zero). The
+same holding prepares the demonstrations for regression (:meth:`DMP.demo_phi`).
 
 Features onto the 3-D output. φ is the concatenation of the skill's feature vectors (each
 component scaled by the feature's ``scale`` into a dimensionless number of order 1 and clipped
@@ -37,14 +51,11 @@ dimension d: ``W[i, d, :]`` holds (w_{i,d,1..K}, w_{i,d,0}), so the weights are 
 (n_phi, 3, K + 1) — e.g. reach, φ = [d^f (3), 1, b_g^f − b_c^f (4)], n_phi = 8, K = 10: 264
 parameters. The flat parameter vector for REPS is ``W.ravel()`` (C order).
 
-Limits of the formulation (measured with synthetic reaches, see tests/test_dmp.py). Because
-y_0 is the attractor, the end-point offset y_end − y_0 must be carried by the features at the end
-of the motion. Where demonstrations differ in it while their final features agree (different
-start poses, ±2 cm: ~3 % RMSE; surface depth varying under a force-terminated press: >10 %), one
-weight set cannot reproduce them open loop. Regressed weights also do not guarantee a good
-closed loop when the features are fed back from the motion (d^f = g − y): ridge regression may
-pick negative gains on d^f, so the motion stays bounded (below) but can leave the demonstrated
-path; REPS, which these weights initialise, optimises the closed loop.
+Limits (tests/test_dmp.py, synthetic reaches). Open-loop reproduction is < 1 % RMSE where the
+demonstrations differ in start, object and size (the target feature carries them) but not in
+pace: a ±5 % pace variation, carried by no feature, gives 0.5–1.6 %. Weights on fed-back
+image features (b^f) need a ridge (1e-5 relative here, 1e-3 in pbhw.skill_sequence): with
+1e-8 the closed-loop reach diverges although it stays bounded.
 
 Stability. The spring is critically damped (β_z = α_z / 4) and the forcing is bounded (bounded
 bases, bounded weights, clipped features), so the output stays bounded for any finite weights,
@@ -59,7 +70,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from pbhw.blending_state import SIZES, AblationMask, BlendingState
 from pbhw.errors import ConfigError
@@ -68,7 +79,12 @@ from pbhw.samples import FloatArray
 OUT_DIM = 3
 """Output dimension: end-effector position / acceleration in R^3."""
 
-FeatureKind = Literal["const", "state", "goal_error"]
+FeatureKind = Literal["const", "state", "goal_error", "target"]
+
+ATTRACTOR_GAIN = 1.0
+"""Fixed gain κ of a ``"target"`` (distance) feature on ψ_0: the spring's attractor moves from
+y_0 by κ × (sensed target − y_0) as ψ_0 goes 0 → 1 (see the module docstring). Not a
+parameter: the regression and REPS adjust the residual weights around it."""
 
 
 @dataclass(frozen=True)
@@ -77,13 +93,19 @@ class Feature:
 
     Attributes:
         name: Label, e.g. ``"d_f"``, ``"one"``, ``"b_f_err"``.
-        kind: ``"const"`` (the constant 1), ``"state"`` (a state entry as is, e.g. d^f) or
+        kind: ``"const"`` (the constant 1), ``"state"`` (a state entry as is),
             ``"goal_error"`` (goal minus current value of a state entry, e.g. b_g^f − b_c^f; the
-            goal is extracted from demonstrations).
+            goal is extracted from demonstrations) or ``"target"`` (a distance entry d = g − y,
+            d^f or d^n, turned into the sensed target relative to the primitive's start,
+            y + d − y_0 = g − y_0; it carries the fixed attractor gain :data:`ATTRACTOR_GAIN`).
         source: The :mod:`pbhw.blending_state` entry it is read from (``"d_f"``, ``"b_f"``,
             ``"f_c"``, ``"p_c"``, ...); None for ``"const"``.
         dim: Number of components.
         scale: Divides the raw value (in the entry's unit: m, px, N) to a dimensionless one.
+        hold_s: While the entry is invalid, its last valid value is held for up to this age [s]
+            (the entry's age when it was seen plus the time since); older, the feature is
+            neutral (zero). A target is held as the sensed target position in the base frame
+            (valid for a static object however the arm moves), so by default indefinitely.
     """
 
     name: str
@@ -91,6 +113,7 @@ class Feature:
     source: str | None
     dim: int
     scale: float = 1.0
+    hold_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind == "const":
@@ -102,6 +125,10 @@ class Feature:
             raise ConfigError(f"feature.{self.name}", f"dim {self.dim} != size {SIZES[self.source]} of {self.source}")
         if not self.scale > 0:
             raise ConfigError(f"feature.{self.name}", f"scale must be > 0, got {self.scale}")
+        if self.kind == "target" and self.dim != OUT_DIM:
+            raise ConfigError(f"feature.{self.name}", f"a target feature has dim {OUT_DIM}")
+        if not self.hold_s >= 0:
+            raise ConfigError(f"feature.{self.name}", f"hold_s must be >= 0, got {self.hold_s}")
 
 
 # Default scales: distances in 0.1 m, image coordinates in 100 px, forces in 10 N.
@@ -112,12 +139,17 @@ F_SCALE_N = 10.0
 ONE = Feature("one", "const", None, 1)
 
 
-def _dist(src: str) -> Feature:
-    return Feature(src, "state", src, SIZES[src], D_SCALE_M)
+# Hold limits of briefly invalid entries [s]: image boxes a few frames, forces one sample,
+# contact points a few samples; targets (positions in the base frame) indefinitely.
+HOLD_S = {"b_f": 0.5, "b_n": 0.5, "f_c": 0.05, "p_c": 0.2}
+
+
+def _target(src: str) -> Feature:
+    return Feature(src, "target", src, SIZES[src], D_SCALE_M, math.inf)
 
 
 def _err(src: str, scale: float) -> Feature:
-    return Feature(f"{src}_err", "goal_error", src, SIZES[src], scale)
+    return Feature(f"{src}_err", "goal_error", src, SIZES[src], scale, HOLD_S.get(src, 0.0))
 
 
 @dataclass(frozen=True)
@@ -145,6 +177,11 @@ class Skill:
         return sum(f.dim for f in self.features)
 
     @property
+    def target_sources(self) -> tuple[str, ...]:
+        """Distance entries used as targets (d^f, d^n)."""
+        return tuple(f.source for f in self.features if f.kind == "target" and f.source is not None)
+
+    @property
     def goal_sources(self) -> tuple[str, ...]:
         """State entries whose goal values are extracted from demonstrations."""
         return tuple(f.source for f in self.features if f.kind == "goal_error" and f.source is not None)
@@ -167,6 +204,8 @@ class Skill:
         raw: Mapping[str, ArrayLike],
         goals: Mapping[str, ArrayLike],
         valid: Mapping[str, bool] | None = None,
+        y: ArrayLike | None = None,
+        y0: ArrayLike | None = None,
     ) -> FloatArray:
         """Scaled feature vector φ (n_phi,) from raw state values.
 
@@ -176,7 +215,10 @@ class Skill:
                 (N, n_phi).
             goals: Goal value per goal source (same units).
             valid: Optional validity per source; an invalid (or masked) source gives a zero
-                feature, i.e. no forcing from that term.
+                feature, i.e. no forcing from that term (holding is the caller's:
+                :class:`FeatureHold`).
+            y, y0: End-effector position [m] (3,) or (N, 3) and the primitive's start y_0 [m]
+                (3,); needed by target features, whose value is y + d − y_0.
         """
         parts: list[FloatArray] = []
         lead: tuple[int, ...] | None = None
@@ -196,6 +238,10 @@ class Skill:
                 raise ConfigError(f"phi.{f.source}", f"shape {v.shape}, expected {(*lead, f.dim)}")
             if f.kind == "goal_error":
                 v = np.asarray(goals[f.source], dtype=float) - v
+            elif f.kind == "target":
+                if y is None or y0 is None:
+                    raise ConfigError(f"phi.{f.source}", "a target feature needs y and y0")
+                v = v + np.asarray(y, dtype=float) - np.asarray(y0, dtype=float)
             if valid is not None and not valid.get(f.source, True):
                 v = np.zeros_like(v)
             parts.append(v / f.scale)
@@ -203,8 +249,8 @@ class Skill:
 
 
 # The paper's skills. Durations are the defaults of the sim tasks.
-REACH = Skill("reach", 2.0, (_dist("d_f"), ONE, _err("b_f", PX_SCALE)))
-ADJUST = Skill("adjust", 1.5, (_dist("d_n"), ONE, _err("b_n", PX_SCALE)))
+REACH = Skill("reach", 2.0, (_target("d_f"), ONE, _err("b_f", PX_SCALE)))
+ADJUST = Skill("adjust", 1.5, (_target("d_n"), ONE, _err("b_n", PX_SCALE)))
 CONTACT = Skill("contact", 1.0, (ONE, _err("f_c", F_SCALE_N)))
 OPEN_CAP = Skill("open_cap", 2.0, (ONE, _err("p_c", PX_SCALE)))
 TURN_DIAL = Skill("turn_dial", 2.0, (ONE, _err("p_c", PX_SCALE)))
@@ -226,8 +272,14 @@ class Demonstration:
         dt_s: Sample period [s].
         y: End-effector positions [m], (N, 3).
         features: Raw state values recorded alongside, per source entry (N, dim) in its unit.
+            A ``<entry>_valid`` key (N,) or (N, 1), 0/1, marks the samples where the entry was
+            valid (all valid when absent); invalid samples are held / neutralised exactly as the
+            closed loop does (:class:`FeatureHold`).
         yd, ydd: Optional velocities [m/s] and accelerations [m/s²] (N, 3); by finite
             differences of ``y`` when None.
+        final_features: Optional raw values (dim,) per entry at the event that ended the
+            demonstration (the skill switch; for contact the touch tick, whose force is f_g),
+            with ``<entry>_valid`` flags; goals are taken from them where valid.
     """
 
     dt_s: float
@@ -235,6 +287,7 @@ class Demonstration:
     features: dict[str, FloatArray] = field(default_factory=dict)
     yd: FloatArray | None = None
     ydd: FloatArray | None = None
+    final_features: dict[str, FloatArray] | None = None
 
     def __post_init__(self) -> None:
         self.y = np.asarray(self.y, dtype=float)
@@ -263,6 +316,87 @@ class Demonstration:
         """max_t ‖y(t) − y(0)‖ [m]."""
         return float(np.max(np.linalg.norm(self.y - self.y[0], axis=1)))
 
+    def valid(self, src: str) -> NDArray[np.bool_]:
+        """Validity of entry ``src`` per sample, (N,) bool (all True without a flag)."""
+        v = self.features.get(f"{src}_valid")
+        if v is None:
+            return np.ones(self.y.shape[0], dtype=bool)
+        return np.asarray(np.asarray(v).reshape(-1) > 0.5)
+
+    def final_value(self, src: str) -> FloatArray | None:
+        """The entry's value at the ending event if recorded and valid there, else its last
+        valid sample, else None."""
+        ff = self.final_features
+        if ff is not None and src in ff and float(np.asarray(ff.get(f"{src}_valid", 1.0)).reshape(-1)[0]) > 0.5:
+            return np.asarray(ff[src], dtype=float)
+        ok = np.flatnonzero(self.valid(src))
+        return np.asarray(self.features[src][ok[-1]], dtype=float) if ok.size else None
+
+
+class FeatureHold:
+    """Holds each entry's last valid value while it is briefly invalid (per skill, online and
+    when preparing demonstrations, so both see the same features).
+
+    Per source entry the hold limit is the largest ``hold_s`` of the skill's features reading
+    it. The held value's age is the entry's age when seen plus the time since; within the
+    limit the value is used as valid, beyond it the entry is invalid (neutral feature). A
+    target entry (d = g − y) is held as the sensed target g = y + d [m] in the base frame and
+    returned as d = g − y at the current y. Before a target was ever seen, ``priors`` (the mean
+    target of the demonstrations, age ∞) stands in for it.
+    """
+
+    def __init__(self, skill: Skill, priors: Mapping[str, ArrayLike] | None = None) -> None:
+        self.skill = skill
+        self.priors = {k: np.asarray(v, dtype=float).reshape(OUT_DIM) for k, v in (priors or {}).items()}
+        self.limit_s: dict[str, float] = {}
+        for f in skill.features:
+            if f.source is not None:
+                self.limit_s[f.source] = max(self.limit_s.get(f.source, 0.0), f.hold_s)
+        self._targets = set(skill.target_sources)
+        self._last: dict[str, tuple[FloatArray, float]] = {}  # src -> (value, time of its measurement)
+        self.age_s: dict[str, float] = {}
+        """Age [s] of each entry's value at the last update (∞: prior or none)."""
+
+    def clear(self) -> None:
+        """Forget the held values (a new episode or primitive start)."""
+        self._last.clear()
+        self.age_s.clear()
+
+    def update(
+        self,
+        t_s: float,
+        raw: Mapping[str, ArrayLike],
+        valid: Mapping[str, bool],
+        y: ArrayLike,
+        ages_s: Mapping[str, float] | None = None,
+    ) -> tuple[dict[str, FloatArray], dict[str, bool]]:
+        """Values and validity to build φ from at time ``t_s`` [s] with the end effector at
+        ``y`` [m]: valid entries pass (and are remembered), invalid ones are held or neutral."""
+        y = np.asarray(y, dtype=float).reshape(OUT_DIM)
+        out: dict[str, FloatArray] = {}
+        ok: dict[str, bool] = {}
+        for src in self.skill.sources:
+            v = np.asarray(raw[src], dtype=float)
+            age = float(ages_s.get(src, 0.0)) if ages_s is not None else 0.0
+            is_target = src in self._targets
+            if valid.get(src, True) and np.all(np.isfinite(v)):
+                self._last[src] = ((y + v) if is_target else v.copy(), t_s - age)
+                self.age_s[src] = age
+                out[src], ok[src] = v, True
+                continue
+            held = self._last.get(src)
+            if held is not None and t_s - held[1] <= self.limit_s[src]:
+                self.age_s[src] = t_s - held[1]
+                out[src] = held[0] - y if is_target else held[0]
+                ok[src] = True
+            elif is_target and src in self.priors:
+                self.age_s[src] = math.inf
+                out[src], ok[src] = self.priors[src] - y, True
+            else:
+                self.age_s[src] = math.inf
+                out[src], ok[src] = np.zeros_like(v), False
+        return out, ok
+
 
 @dataclass
 class DMPState:
@@ -289,6 +423,9 @@ class DMP:
         phi_clip: Scaled features are clipped to ±phi_clip.
         max_dt_s: Largest integration sub-step [s] of :meth:`step`.
         goals: Goal values per goal source in the entry's unit (b_g [px], f_g [N], p_g [px]).
+        targets: Prior target position [m] (3,) per target source (d_f, d_n), used until the
+            sensor sees the target (:class:`FeatureHold`); extracted from demonstrations.
+        attractor_gain: κ of the target features (:data:`ATTRACTOR_GAIN`).
     """
 
     def __init__(
@@ -301,6 +438,8 @@ class DMP:
         phi_clip: float = 20.0,
         max_dt_s: float = 1e-3,
         goals: Mapping[str, ArrayLike] | None = None,
+        targets: Mapping[str, ArrayLike] | None = None,
+        attractor_gain: float = ATTRACTOR_GAIN,
     ) -> None:
         if n_basis < 1:
             raise ConfigError("dmp.n_basis", f"must be >= 1, got {n_basis}")
@@ -320,6 +459,20 @@ class DMP:
         for src in skill.goal_sources:
             g = np.zeros(SIZES[src]) if goals is None or src not in goals else np.asarray(goals[src], dtype=float)
             self.goals[src] = g.reshape(SIZES[src])
+        self.targets: dict[str, FloatArray] = {
+            k: np.asarray(v, dtype=float).reshape(OUT_DIM) for k, v in (targets or {}).items()
+        }
+        self.attractor_gain = float(attractor_gain)
+        # Fixed part of the ψ_0 weights: κ on each target component's own output dimension (the
+        # scale undoes the feature's scaling, so the term is κ α_z β_z ψ_0 (g − y_0) in metres).
+        self.prior_weights = np.zeros_like(self.weights)
+        sl = skill.slices()
+        for f in skill.features:
+            if f.kind == "target":
+                i0 = sl[f.name].start
+                for d in range(OUT_DIM):
+                    self.prior_weights[i0 + d, d, -1] = self.attractor_gain * f.scale
+        self.hold = FeatureHold(skill, self.targets)
         self.state = DMPState(np.zeros(OUT_DIM), np.zeros(OUT_DIM), 1.0, np.zeros(OUT_DIM))
 
     # --- parameters -------------------------------------------------------------------------
@@ -340,6 +493,11 @@ class DMP:
         if not np.all(np.isfinite(theta)):
             raise ConfigError("dmp.params", "non-finite values")
         self.weights = theta.reshape(self.weights.shape).copy()
+
+    @property
+    def effective_weights(self) -> FloatArray:
+        """Weights acting in eq. 2: the parameters plus the fixed attractor gains, (n_phi, 3, K + 1)."""
+        return np.asarray(self.weights + self.prior_weights)
 
     # --- bases ------------------------------------------------------------------------------
     def phase(self, t_s: ArrayLike) -> FloatArray:
@@ -367,38 +525,77 @@ class DMP:
         b = self.basis(x)
         phi = self._clip(phi)
         return {
-            name: np.einsum("i,idk,k->d", phi[sl], self.weights[sl], b)
+            name: np.einsum("i,idk,k->d", phi[sl], self.effective_weights[sl], b)
             for name, sl in self.skill.slices().items()
         }
 
     def forcing(self, x: float, phi: ArrayLike) -> FloatArray:
         """Σ_j φ_j f(x; w_j), (3,) [m · (1/τ²) / s²]; ÿ gets τ² times this."""
         phi = self._clip(phi)
-        w = phi @ self.weights.reshape(self.skill.n_phi, -1)
+        w = phi @ self.effective_weights.reshape(self.skill.n_phi, -1)
         return np.asarray(w.reshape(OUT_DIM, self.n_basis + 1) @ self.basis(x))
 
     def goal(self, phi_final: ArrayLike, y0: ArrayLike | None = None) -> FloatArray:
-        """Rest point y_∞ = y_0 + Σ_i φ_i W[i, :, K] [m] (3,) for features held at ``phi_final``."""
+        """Rest point y_∞ = y_0 + Σ_i φ_i W[i, :, K] [m] (3,) for features held at ``phi_final``
+        (W the effective weights: with a target feature, y_∞ = g + the learnt offset)."""
         y0 = self.state.y0 if y0 is None else np.asarray(y0, dtype=float)
-        return np.asarray(y0 + np.einsum("i,id->d", self._clip(phi_final), self.weights[:, :, -1]))
+        return np.asarray(y0 + np.einsum("i,id->d", self._clip(phi_final), self.effective_weights[:, :, -1]))
 
     # --- features ---------------------------------------------------------------------------
-    def phi(self, raw: Mapping[str, ArrayLike], valid: Mapping[str, bool] | None = None) -> FloatArray:
-        """φ from raw state values with this DMP's goals (see :meth:`Skill.phi`)."""
-        return self.skill.phi(raw, self.goals, valid)
+    def phi(
+        self,
+        raw: Mapping[str, ArrayLike],
+        valid: Mapping[str, bool] | None = None,
+        y: ArrayLike | None = None,
+        y0: ArrayLike | None = None,
+    ) -> FloatArray:
+        """φ from raw state values with this DMP's goals (see :meth:`Skill.phi`); y defaults to
+        the DMP's position, y0 to its attractor."""
+        y = self.state.y if y is None else y
+        y0 = self.state.y0 if y0 is None else y0
+        return self.skill.phi(raw, self.goals, valid, y, y0)
 
     def phi_from_state(self, state: BlendingState, mask: AblationMask | None = None) -> FloatArray:
-        """φ (n_phi,) from the blending state; invalid or masked-out entries give zero features."""
+        """φ (n_phi,) from the blending state. A briefly invalid entry is held at its last valid
+        value (:class:`FeatureHold`, ages in ``self.hold.age_s``); one invalid for longer than
+        its hold limit, or masked out, gives a zero feature. y is the state's ``p_ee_m`` (the
+        position d was computed with), else the DMP's."""
         mask = mask or AblationMask()
-        raw = {src: state[src].value for src in self.skill.sources}
-        valid = {src: state[src].valid and src in mask.enabled for src in self.skill.sources}
-        return self.phi(raw, valid)
+        srcs = [s for s in self.skill.sources if s in mask.enabled]
+        y = self.state.y if state.p_ee_m is None else np.asarray(state.p_ee_m, dtype=float)
+        raw, valid = self.hold.update(
+            state.time_s,
+            {s: state[s].value for s in srcs},
+            {s: state[s].valid for s in srcs},
+            y,
+            {s: state[s].age_s for s in srcs},
+        ) if srcs else ({}, {})  # fmt: skip
+        for s in self.skill.sources:
+            if s not in mask.enabled:
+                raw[s], valid[s] = np.zeros(SIZES[s]), False
+        return self.phi(raw, valid, y, self.state.y0)
+
+    def demo_phi(self, demo: Demonstration, y0: ArrayLike | None = None) -> FloatArray:
+        """φ (N, n_phi) along a demonstration as the closed loop would see it: its validity
+        flags applied with a fresh :class:`FeatureHold` (same limits and priors), y_0 = y(0)."""
+        hold = FeatureHold(self.skill, self.targets)
+        y0 = demo.y[0] if y0 is None else np.asarray(y0, dtype=float)
+        valid = {s: demo.valid(s) for s in self.skill.sources}
+        out = np.empty((demo.y.shape[0], self.skill.n_phi))
+        for n, t in enumerate(demo.t):
+            raw, ok = hold.update(
+                float(t), {s: demo.features[s][n] for s in self.skill.sources},
+                {s: bool(valid[s][n]) for s in self.skill.sources}, demo.y[n],
+            )  # fmt: skip
+            out[n] = self.skill.phi(raw, self.goals, ok, demo.y[n], y0)
+        return out
 
     # --- integration ------------------------------------------------------------------------
     def reset(self, y0: ArrayLike, yd: ArrayLike | None = None, x: float = 1.0, y: ArrayLike | None = None) -> None:
         """Restart: attractor y_0 [m] (3,), position y [m] (default y_0), velocity [m/s] (default 0),
         phase x (default 1; eq. 6–7 blend it)."""
         y0 = np.asarray(y0, dtype=float).reshape(OUT_DIM).copy()
+        self.hold.clear()
         self.state = DMPState(
             y=y0.copy() if y is None else np.asarray(y, dtype=float).reshape(OUT_DIM).copy(),
             yd=np.zeros(OUT_DIM) if yd is None else np.asarray(yd, dtype=float).reshape(OUT_DIM).copy(),
@@ -499,15 +696,19 @@ class DMP:
         ridge: float = 1e-8,
         goals: Mapping[str, ArrayLike] | None = None,
         hold_T: float = 3.0,
+        targets: Mapping[str, ArrayLike] | None = None,
         **kwargs: float,
     ) -> DMP:
         """Weights by ridge linear regression of eq. 1–2 over all demonstrations.
 
-        Goals (b_g, f_g, p_g) are the mean over demonstrations of the final recorded values
-        unless given. Per demonstration y_0 = y(0) and x(t) = exp(−τ t); the regression target
-        is (ÿ − α_z(β_z τ²(y_0 − y) − τ ẏ)) / τ², the regressors φ_i(t) · basis(x(t)), the same
-        for every output dimension, solved jointly over all samples of all demonstrations with
-        a Tikhonov term ``ridge`` × mean(diag AᵀA).
+        Goals (b_g, f_g, p_g) are the mean over demonstrations of each one's final value
+        (:meth:`Demonstration.final_value`: at the ending event where recorded, else the last
+        valid sample) unless given; target priors the mean sensed target y + d over all valid
+        samples. Per demonstration y_0 = y(0), x(t) = exp(−τ t) and φ as the closed loop sees it
+        (:meth:`demo_phi`). The regression target is the residual
+        (ÿ − α_z(β_z τ²(y_0 − y) − τ ẏ)) / τ² − (fixed attractor-gain term), the regressors
+        φ_i(t) · basis(x(t)), the same for every output dimension, solved jointly over all samples
+        of all demonstrations with a Tikhonov term ``ridge`` × mean(diag AᵀA).
 
         Args:
             skill: The skill.
@@ -518,6 +719,7 @@ class DMP:
                 last position and features for hold_T × T (velocity and acceleration zero), so
                 that the x-weighted part of the forcing is fitted to vanish and the rest point
                 (x → 0) is the demonstration's end point. 0 disables.
+            targets: Override the target priors.
             **kwargs: Passed to the constructor (n_basis, alpha_z, width, ...).
         """
         if not demos:
@@ -527,27 +729,42 @@ class DMP:
             if missing:
                 raise ConfigError(f"dmp.fit.demos[{i}]", f"missing features {missing}")
         if goals is None:
-            goals = {s: np.mean([d.features[s][-1] for d in demos], axis=0) for s in skill.goal_sources}
-        dmp = cls(skill, goals=goals, **kwargs)  # type: ignore[arg-type]
-        rows, targets = [], []
+            goals = {}
+            for s in skill.goal_sources:
+                finals = []
+                for d in demos:
+                    f = d.final_value(s)
+                    if f is None:
+                        raise ConfigError(f"dmp.fit.{skill.name}", f"a demonstration has no valid {s} sample")
+                    finals.append(f)
+                goals[s] = np.mean(finals, axis=0)
+        if targets is None:
+            targets = {}
+            for s in skill.target_sources:
+                g = np.concatenate([(d.y + d.features[s])[d.valid(s)] for d in demos])
+                if len(g):
+                    targets[s] = np.mean(g, axis=0)
+        dmp = cls(skill, goals=goals, targets=targets, **kwargs)  # type: ignore[arg-type]
+        rows, targets_f = [], []
+        t2 = dmp.tau**2
         for d in demos:
             yd, ydd = d.derivatives()
-            y, feats, t = d.y, d.features, d.t
+            y = d.y
+            phi = dmp._clip(dmp.demo_phi(d))
             nh = round(hold_T * skill.duration_s / d.dt_s) if hold_T > 0 else 0
             if nh:
                 y = np.concatenate([y, np.repeat(y[-1:], nh, axis=0)])
                 yd = np.concatenate([yd, np.zeros((nh, OUT_DIM))])
                 ydd = np.concatenate([ydd, np.zeros((nh, OUT_DIM))])
-                feats = {k: np.concatenate([v, np.repeat(v[-1:], nh, axis=0)]) for k, v in feats.items()}
-                t = np.arange(len(y), dtype=float) * d.dt_s
-            x = dmp.phase(t)
-            t2 = dmp.tau**2
-            f_target = (ydd - dmp.alpha_z * (dmp.beta_z * t2 * (y[0] - y) - dmp.tau * yd)) / t2
-            phi = dmp._clip(dmp.phi(feats))
-            rows.append((phi[:, :, None] * dmp.basis(x)[:, None, :]).reshape(len(x), -1))
-            targets.append(f_target)
+                phi = np.concatenate([phi, np.repeat(phi[-1:], nh, axis=0)])
+            x = dmp.phase(np.arange(len(y), dtype=float) * d.dt_s)
+            basis = dmp.basis(x)
+            fixed = np.einsum("ni,idk,nk->nd", phi, dmp.prior_weights, basis)
+            f_target = (ydd - dmp.alpha_z * (dmp.beta_z * t2 * (y[0] - y) - dmp.tau * yd)) / t2 - fixed
+            rows.append((phi[:, :, None] * basis[:, None, :]).reshape(len(x), -1))
+            targets_f.append(f_target)
         A = np.concatenate(rows)
-        B = np.concatenate(targets)
+        B = np.concatenate(targets_f)
         AtA = A.T @ A
         lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300)
         W = np.linalg.solve(AtA + lam * np.eye(AtA.shape[0]), A.T @ B)  # (n_phi (K+1), 3)

@@ -5,10 +5,21 @@ Fitting (:func:`fit_skill`). One :class:`pbhw.dmp.DMP` per skill by the ridge re
 :meth:`pbhw.dmp.DMP.fit` over that skill's segment of every successful demonstration
 (:mod:`pbhw.demonstrator`), sampled at the policy period. The regression target is the
 operator's commanded acceleration (the DMP's output is the desired acceleration handed to the
-OSC, see :mod:`pbhw.demonstrator`). Goals (b_g, f_g, p_g) are the mean final *valid* values
-over the demonstrations; samples where a feature's entry was invalid are neutralised exactly as
-the closed loop neutralises them (:meth:`pbhw.dmp.DMP.phi_from_state` gives a zero feature):
-a state feature (d^f, d^n) is set to 0 and a goal-error feature's raw value to its goal.
+OSC, see :mod:`pbhw.demonstrator`; by default its free-drive equivalent ÿ − Λ⁻¹ f_c). Goals
+(b_g, f_g, p_g) are the mean over the demonstrations of the value at the tick that ended the
+skill (for contact the touch tick: f_g ≈ 5 N, where the last 10 ms sample before it read
+~0.6 N); invalid samples are held / neutralised exactly as the closed loop does
+(:class:`pbhw.dmp.FeatureHold`, :meth:`pbhw.dmp.DMP.demo_phi`). Reach and adjust are
+goal-relative: their distance feature moves the attractor to the sensed target
+(:mod:`pbhw.dmp`).
+
+Measured (10 scripted demonstrations, seed 0; 10 trials, seeds 1000–1009; 2-core CPU):
+baseline-1 success 3/10 on open_cap (was 0/10 with the attractor at y_0), durations of the
+successes 5.57–5.68 s, peak low-passed accelerations 0.8–1.1 / 0.4–0.6 / 1.6–1.8 m/s² (x/y/z),
+largest commanded |ÿ| 4–12 m/s². Reach and adjust now end within ~1 cm of the press point from
+every start; the failures are the final press: it drifts 2–3 cm in −x off the tab and is
+stopped at 35 N contact force (the regressed equivalent action carries the tab's lateral
+reaction force as a −x push).
 
 Baseline 1 (:func:`run_baseline1`). Order reach → adjust → contact → final skill, with fixed
 durations (by default the mean demonstrated duration of each skill, :func:`mean_durations`).
@@ -19,8 +30,7 @@ the *measured* end-effector position and velocity; the phase advances by exp(−
 control tick the held ÿ goes through the OSC and the safety layer. Success is read from the
 reward sensor (:class:`pbhw.demonstrator.SuccessMonitor`, held), as in the demonstrations.
 
-Closed-loop stability of the fitted weights: see ``stabilise`` in :func:`fit_skill` and the
-report in :func:`closed_loop_check`.
+Closed-loop stability of the fitted weights: tests/test_dmp.py (fed-back reach from new starts).
 """
 
 from __future__ import annotations
@@ -58,33 +68,19 @@ POLICY_PERIOD_S = 0.01
 # --------------------------------------------------------------------------------- fitting
 
 
-def _neutralised(demo: Demonstration, skill: Skill, goals: Mapping[str, FloatArray]) -> Demonstration:
-    """The demonstration with the skill's features only, invalid samples neutralised."""
-    feats: dict[str, FloatArray] = {}
-    for f in skill.features:
-        if f.source is None or f.source in feats:
-            continue
-        v = np.array(demo.features[f.source], dtype=float)
-        valid = demo.features.get(f"{f.source}_valid")
-        if valid is not None:
-            bad = np.asarray(valid).reshape(-1) < 0.5
-            v[bad] = goals[f.source] if f.kind == "goal_error" else 0.0
-        feats[f.source] = v
-    return Demonstration(demo.dt_s, demo.y, feats, demo.yd, demo.ydd)
-
-
 def skill_goals(skill: Skill, demos: Sequence[Demonstration]) -> dict[str, FloatArray]:
-    """Goal values per goal source: mean over demonstrations of the last valid sample [unit of
-    the entry]; ConfigError if a demonstration never has a valid one."""
+    """Goal values per goal source: mean over demonstrations of the value at the event that
+    ended the skill (:meth:`Demonstration.final_value`: the switch tick, e.g. the touch tick for
+    f_g, else the last valid sample) [unit of the entry]; ConfigError if a demonstration never
+    has a valid one."""
     goals: dict[str, FloatArray] = {}
     for src in skill.goal_sources:
         finals = []
         for i, d in enumerate(demos):
-            valid = d.features.get(f"{src}_valid")
-            ok = np.flatnonzero(np.asarray(valid).reshape(-1) > 0.5) if valid is not None else np.arange(len(d.y))
-            if not ok.size:
+            v = d.final_value(src)
+            if v is None:
                 raise ConfigError(f"fit.{skill.name}.demos[{i}]", f"no valid {src} sample")
-            finals.append(d.features[src][ok[-1]])
+            finals.append(v)
         goals[src] = np.mean(finals, axis=0)
     return goals
 
@@ -128,8 +124,7 @@ def fit_skill(
     if not demos:
         raise ConfigError(f"fit.{spec.name}", "no demonstrations")
     goals = skill_goals(spec, demos)
-    clean = [_neutralised(d, spec, goals) for d in demos]
-    return DMP.fit(spec, clean, ridge=ridge, goals=goals, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s)
+    return DMP.fit(spec, demos, ridge=ridge, goals=goals, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s)
 
 
 def fit_skills(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> dict[str, DMP]:
@@ -142,9 +137,9 @@ def fit_skills(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> dict
 
 def reproduction_rmse(dmp: DMP, demo: Demonstration) -> tuple[float, float]:
     """Open-loop reproduction of a demonstration: the DMP integrated from its start with its
-    recorded (neutralised) features and velocity; returns (RMSE [m], RMSE / amplitude)."""
-    clean = _neutralised(demo, dmp.skill, dmp.goals)
-    phi = dmp.phi(clean.features)
+    recorded features (held / neutralised as online, :meth:`DMP.demo_phi`) and velocity;
+    returns (RMSE [m], RMSE / amplitude)."""
+    phi = dmp.demo_phi(demo)
     yd0 = None if demo.yd is None else demo.yd[0]
     _, y, _ = dmp.integrate(phi, demo.t[-1], demo.dt_s, y0=demo.y[0], yd0=yd0)
     rmse = float(np.sqrt(np.mean(np.sum((y - demo.y) ** 2, axis=1))))

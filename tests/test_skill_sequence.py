@@ -13,7 +13,6 @@ from pbhw.demonstrator import RecordedDemonstration, load_demonstrations, record
 from pbhw.dmp import DMP
 from pbhw.rig import open_rig
 from pbhw.skill_sequence import (
-    _neutralised,
     fit_skill,
     fit_skills,
     mean_durations,
@@ -38,8 +37,9 @@ def dmps(recorded: list[RecordedDemonstration]) -> dict[str, DMP]:
 
 
 # Open-loop trajectory reproduction (recorded features, RMSE / amplitude). Measured with
-# 2 demonstrations; these bounds document the current fit (issue 4 asks < 1 %, not reached:
-# see pbhw.skill_sequence), they are not the target.
+# 2 demonstrations (10: reach mean 7 % / max 18 %, adjust 7 / 13 %, contact 4.5 / 7.6 %: the
+# scripted operator's random bows, pauses and paces are carried by no feature); these bounds
+# document the current fit (issue 4 asks < 1 %, not reached), they are not the target.
 FREE_SPACE_BOUND = {"reach": 0.25, "adjust": 0.15, "contact": 0.10}
 
 
@@ -60,8 +60,7 @@ def test_final_skill_reproduces_the_pressing_action(recorded: list[RecordedDemon
     demos = skill_demonstrations(recorded, "open_cap")
     dmp = fit_skill("open_cap", demos)
     for d in demos:
-        c = _neutralised(d, dmp.skill, dmp.goals)
-        phi, x = dmp.phi(c.features), dmp.phase(d.t)
+        phi, x = dmp.demo_phi(d), dmp.phase(d.t)
         dmp.reset(d.y[0])
         assert d.yd is not None and d.ydd is not None
         pred = np.array([dmp.acceleration(phi[i], d.y[i], d.yd[i], x[i]) for i in range(len(x))])
@@ -86,3 +85,10 @@ def test_baseline1_nominal_run_is_finite_bounded_and_never_stops(
     assert not result.safety_stopped and not result.reflex, result.stop_cause
     assert "contact_force" not in result.interventions and "watchdog" not in result.interventions
     assert set(result.skill_end_m) == set(task_skills("open_cap"))
+
+
+def test_force_goal_is_taken_at_the_touch_tick(recorded: list[RecordedDemonstration]) -> None:
+    """f_g is the force at the tick that ended contact (the touch), not the last 10 ms sample
+    before it (~0.1–2 N): a few N, as the operator's touch threshold."""
+    dmp = fit_skill("contact", skill_demonstrations(recorded, "contact"))
+    assert np.linalg.norm(dmp.goals["f_c"]) >= 2.5
