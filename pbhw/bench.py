@@ -20,6 +20,9 @@ from pbhw.rig import Rig, open_rig
 from pbhw.safety import SafetyLayer
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# SCHED_FIFO priority of the measured inner loop, as libfranka's control thread runs (the
+# bare-Pinocchio baseline runs at the same priority, inside the same block).
+RT_PRIORITY = 80
 
 
 def _percentiles_us(samples_s: list[float], prefix: str) -> dict[str, float]:
@@ -67,31 +70,45 @@ def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float
         tick = _hold_loop(rig)
         for _ in range(500):
             tick()
-        compute, full = [0.0] * ticks, [0.0] * ticks
-        with realtime_loop():
+        compute, full, bare = [0.0] * ticks, [0.0] * ticks, [0.0] * ticks
+        kin = rig.kinematics
+        model, data, fid = kin.model, kin.data, kin.ee_id
+        dq = np.full(7, 0.1)
+        zero = np.zeros(7)
+        # Both loops under the same process settings (GC paused, SCHED_FIFO when permitted).
+        with realtime_loop(fifo_priority=RT_PRIORITY) as got_rt:
             for i in range(ticks):
                 t0, t1, t2 = tick()
                 compute[i] = t2 - t1
                 full[i] = t2 - t0
-        kin = rig.kinematics
-        model, data, fid = kin.model, kin.data, kin.ee_id
-        q = rig.arm.read_state().q
-        dq = np.full(7, 0.1)
-        zero = np.zeros(7)
-        bare = []
-        for _ in range(ticks):
-            t0 = time.perf_counter()
-            pin.computeAllTerms(model, data, q, dq)
-            pin.computeMinverse(model, data, q)
-            pin.updateFramePlacement(model, data, fid)
-            pin.getFrameJacobian(model, data, fid, _LWA)
-            pin.forwardKinematics(model, data, q, dq, zero)
-            pin.getFrameClassicalAcceleration(model, data, fid, _LWA)
-            bare.append(time.perf_counter() - t0)
+            q = rig.arm.read_state().q
+            for i in range(ticks):
+                t0 = time.perf_counter()
+                pin.computeAllTerms(model, data, q, dq)
+                pin.computeMinverse(model, data, q)
+                pin.updateFramePlacement(model, data, fid)
+                pin.getFrameJacobian(model, data, fid, _LWA)
+                pin.forwardKinematics(model, data, q, dq, zero)
+                pin.getFrameClassicalAcceleration(model, data, fid, _LWA)
+                bare[i] = time.perf_counter() - t0
+            # The machine's own jitter: a fixed NumPy workload of about the tick's length.
+            # Its tail (interrupts, the hypervisor) bounds what any tick here can reach.
+            jitter = [0.0] * ticks
+            A, v = np.full((7, 7), 0.1), np.ones(7)
+            for i in range(ticks):
+                t0 = time.perf_counter()
+                x = v
+                for _ in range(20):
+                    x = A @ x
+                    x /= np.abs(x).max()
+                jitter[i] = time.perf_counter() - t0
     out = _percentiles_us(compute, "tick")
     out.update(_percentiles_us(full, "tick_with_sim_step"))
     out.update(_percentiles_us(bare, "bare_pinocchio"))
     out["tick_to_bare_pinocchio_ratio"] = out["tick_us_median"] / out["bare_pinocchio_us_median"]
+    out.update(_percentiles_us(jitter, "jitter_baseline"))
+    out["tick_p999_to_jitter_baseline_p999_ratio"] = out["tick_us_p999"] / out["jitter_baseline_us_p999"]
+    out["realtime_priority"] = float(got_rt)
     out["ticks"] = float(ticks)
     return out
 

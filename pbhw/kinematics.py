@@ -16,7 +16,7 @@ import pinocchio as pin
 
 from pbhw.errors import PbhwError
 from pbhw.franka_constants import DOF, EE_SITE, Q_MAX_RAD, Q_MIN_RAD, Q_READY_RAD
-from pbhw.osc_kernel import symmetric_from_upper, task_space_inertia
+from pbhw.osc_kernel import dynamics_terms, symmetric_from_upper
 from pbhw.samples import FloatArray
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -105,9 +105,10 @@ class ArmKinematics:
         # J_dot dq: the frame's classical acceleration with zero joint acceleration.
         pin.forwardKinematics(model, data, q, dq, self._zero)
         acc = pin.getFrameClassicalAcceleration(model, data, self.ee_id, _LWA)
-        M = symmetric_from_upper(data.M)
-        Minv = symmetric_from_upper(pin.computeMinverse(model, data, q))
-        g = np.array(data.g)
+        g = data.g
+        M, Minv, Lambda, c = dynamics_terms(
+            data.M, pin.computeMinverse(model, data, q), J, data.nle, g, self.task_damping
+        )
         return ArmDynamics(
             q=q,
             dq=dq,
@@ -116,9 +117,9 @@ class ArmKinematics:
             dJ_dq=acc.vector,  # [linear; angular]
             M=M,
             Minv=Minv,
-            Lambda=task_space_inertia(J, Minv, self.task_damping),
-            c=data.nle - g,
-            g=g,
+            Lambda=Lambda,
+            c=c,
+            g=np.array(g),
         )
 
     def inverse_kinematics(

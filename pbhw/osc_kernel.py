@@ -146,3 +146,33 @@ def consistent_force(
     """The force part (3,) of F = Lambda J M^-1 tau_ext, the dynamically consistent inverse of
     tau_ext = J^T F."""
     return (Lambda @ (J @ (Minv @ tau_ext)))[:3]
+
+
+@njit(cache=True)
+def dynamics_terms(
+    M_upper: FloatArray, Minv_upper: FloatArray, J: FloatArray, nle: FloatArray, g: FloatArray, damping: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
+    """(M, M^-1, Lambda, c) from Pinocchio's upper-triangular M and M^-1, the end-effector
+    Jacobian, the nonlinear effects and gravity: c = nle - g."""
+    M = symmetric_from_upper(M_upper)
+    Minv = symmetric_from_upper(Minv_upper)
+    return M, Minv, task_space_inertia(J, Minv, damping), nle - g
+
+
+@njit(cache=True)
+def torque_command_violation(
+    tau: FloatArray, tau_prev: FloatArray, rate_max: float, tau_max: FloatArray
+) -> int:  # pragma: no cover - compiled
+    """The first joint breaking the torque contract, encoded: -1 none, j (0..6) a rate
+    violation at joint j, 100 + j a torque-limit violation at joint j; NaN/Inf is 200 + j."""
+    n = tau.shape[0]
+    for j in range(n):
+        if not math.isfinite(tau[j]):
+            return 200 + j
+    for j in range(n):
+        if abs(tau[j] - tau_prev[j]) > rate_max:
+            return j
+    for j in range(n):
+        if abs(tau[j]) > tau_max[j]:
+            return 100 + j
+    return -1

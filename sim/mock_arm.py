@@ -44,6 +44,7 @@ from pbhw.franka_constants import (
 )
 from pbhw.interfaces import Arm, requires_connection
 from pbhw.interfaces.arm import validate_torque
+from pbhw.osc_kernel import torque_command_violation
 from pbhw.rig_config import ArmConfig, FaultConfig
 from pbhw.samples import FloatArray, Health, RobotMode, RobotState
 from pbhw.sim.faults import FaultInjector
@@ -135,24 +136,29 @@ class MockArm(Arm):
 
     @requires_connection
     def write_torque(self, tau_Nm: ArrayLike) -> None:
-        tau = validate_torque(tau_Nm)
+        if isinstance(tau_Nm, np.ndarray) and tau_Nm.shape == (DOF,) and tau_Nm.dtype == np.float64:
+            tau = tau_Nm
+        else:
+            tau = validate_torque(tau_Nm)
+        code = torque_command_violation(tau, self._tau_cmd, TAU_RATE_MAX_NM_PER_TICK + _RATE_EPS_NM, TAU_MAX_NM)
+        if code >= 200:
+            validate_torque(tau)  # raises InvalidCommandError naming the joints; never applied
         if self._error is not None:
             raise type(self._error)(f"arm is stopped ({self._error}); call recover() first")
-        step = np.abs(tau - self._tau_cmd)
-        if (step > TAU_RATE_MAX_NM_PER_TICK + _RATE_EPS_NM).any():
-            j = int(np.argmax(step))
+        if 0 <= code < 100:
+            step = abs(tau[code] - self._tau_cmd[code])
             raise self._stop(
                 TorqueDiscontinuityError(
-                    f"joint {j + 1} torque jumped {step[j]:.3f} Nm in one tick "
+                    f"joint {code + 1} torque jumped {step:.3f} Nm in one tick "
                     f"(limit {TAU_RATE_MAX_NM_PER_TICK} Nm per tick)"
                 )
             )
-        over = np.abs(tau) > TAU_MAX_NM
-        if over.any():
-            j = int(np.flatnonzero(over)[0])
+        if code >= 100:
+            j = code - 100
             raise self._stop(
                 TorqueLimitError(f"joint {j + 1} torque {tau[j]:.2f} Nm beyond its limit ±{TAU_MAX_NM[j]} Nm")
             )
+        tau = tau.copy()
         self._tau_cmd = tau
         self.world.data.ctrl[self.world.arm_ctrl] = tau
         self._written = True
