@@ -341,12 +341,20 @@ class ColorCueDetector(Detector):
         max_area = p.max_area_fraction * rgb.shape[0] * rgb.shape[1]
         touching: set[int] | None = None  # labels of the components next to the required colour
         if self._require_bounds is not None:
-            required = self._mask(hsv, self._require_bounds)
+            # Only the cue region grown by the margin can hold required pixels that touch a
+            # component: threshold and dilate that window, not the whole frame.
+            m = p.require_margin_px
+            H, W = hsv.shape[:2]
+            wx0, wy0 = max(0, ox - m), max(0, oy - m)
+            wx1, wy1 = min(W, ox + rw + m), min(H, oy + rh + m)
+            required = self._mask(hsv[wy0:wy1, wx0:wx1], self._require_bounds)
             if cv2.countNonZero(required) < p.require_min_px:
                 return None
             if self._require_grow is not None:
                 required = cv2.dilate(required, self._require_grow)
-            touching = {int(v) for v in np.unique(labels[required[oy : oy + rh, ox : ox + rw] > 0])}
+            inner = required[oy - wy0 : oy - wy0 + rh, ox - wx0 : ox - wx0 + rw]
+            hit = np.bincount(labels[inner > 0].ravel(), minlength=n)
+            touching = {int(v) for v in np.flatnonzero(hit)}
         for idx in order:
             area = int(areas[idx])
             if area < p.min_area_px:
@@ -392,7 +400,8 @@ class ColorCueDetector(Detector):
         rx0, ry0, rx1, ry1 = max(0, x0 - g), max(0, y0 - g), min(width, x1 + g), min(height, y1 + g)
         roi = labels[ry0:ry1, rx0:rx1]
         grown = cv2.dilate((roi == seed + 1).astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8))
-        for label in np.unique(roi[(grown > 0) & (roi > 0)]):
+        near = np.bincount(roi[(grown > 0) & (roi > 0)].ravel(), minlength=len(stats) + 1)
+        for label in np.flatnonzero(near):
             i = int(label) - 1
             piece = int(stats[i, cv2.CC_STAT_AREA])
             if i == seed or piece < p.merge_min_area_px or piece > stats[seed, cv2.CC_STAT_AREA]:

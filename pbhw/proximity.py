@@ -140,12 +140,16 @@ def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
     rgb = np.asarray(frame.rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8 or rgb.size == 0:
         return f"frame {frame.seq}: not an (H, W, 3) uint8 image"
-    sub = rgb[::4, ::4]
-    if float(sub.mean()) < config.black_level_counts:
+    img = np.ascontiguousarray(rgb)
+    if sum(cv2.mean(img)[:3]) / 3.0 < config.black_level_counts:
         return f"frame {frame.seq}: black"
-    if float(np.all(sub == 255, axis=2).mean()) > config.saturated_fraction:
+    white = cv2.countNonZero(cv2.inRange(img, _WHITE, _WHITE))
+    if white > config.saturated_fraction * img.shape[0] * img.shape[1]:
         return f"frame {frame.seq}: saturated"
     return ""
+
+
+_WHITE = np.array([255, 255, 255], dtype=np.uint8)
 
 
 def proximity_score(
