@@ -6,40 +6,21 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import os
-import shutil
 import statistics
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from pbsim_harness import FirmwareBuild
 
 from pbhw.drivers import board_protocol as bp
 
-FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
-APT = "apt-get install gcc make gcc-avr avr-libc simavr libsimavr-dev"
-
-
-def _require_tools() -> None:
-    missing = [t for t in ("avr-gcc", "gcc", "make") if shutil.which(t) is None]
-    if not Path("/usr/include/simavr/sim_avr.h").exists():
-        missing.append("libsimavr-dev headers")
-    if not Path("/usr/include/simavr/avr/avr_mcu_section.h").exists():
-        missing.append("simavr's avr_mcu_section.h")
-    if missing:
-        msg = f"firmware tests need {', '.join(missing)}; install the Debian packages: {APT}"
-        if os.environ.get("CI"):
-            pytest.fail(msg)
-        pytest.skip(msg)
-
 
 @pytest.fixture(scope="module")
-def built() -> tuple[Path, Path]:
-    _require_tools()
-    out = subprocess.run(["make", "-s", "-C", str(FIRMWARE), "firmware", "simavr"], capture_output=True, text=True)
-    assert out.returncode == 0, out.stdout + out.stderr
-    return FIRMWARE / "build" / "avr" / "sensor_board.elf", FIRMWARE / "build" / "simavr" / "pbsim"
+def built(firmware_build: FirmwareBuild) -> tuple[Path, Path]:
+    """The firmware ELF and the simavr harness (built by conftest's firmware_build)."""
+    return firmware_build.elf, firmware_build.pbsim
 
 
 class Board:
