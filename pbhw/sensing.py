@@ -64,11 +64,6 @@ class SensingCounters:
     unmatched_pairs: int = 0
 
 
-def cfg_led_period(rig: Rig) -> float:
-    """The LED blink period [s] the rig is configured for."""
-    return rig.config.board.led_period_s
-
-
 def calibration_paths(directory: str | Path) -> tuple[Path, Path]:
     """The finger and fixed camera calibration files in ``directory``."""
     from pbhw.sim.ground_truth_calibration import calibration_path
@@ -91,6 +86,11 @@ class SensingPipeline:
         self.rig = rig
         cfg = rig.config
         self.rates = cfg.sensing
+        self._image_period_s = 1.0 / self.rates.images_Hz
+        self._force_period_s = 1.0 / self.rates.force_Hz
+        self._image_limit_s = self.rates.stale_after_periods * self._image_period_s
+        # p_c is renewed once per LED period (an on frame needs off frames on both sides).
+        self._p_c_limit_s = self.rates.stale_after_periods * max(self._image_period_s, 0.5 * cfg.board.led_period_s)
         finger_path, fixed_path = calibration_paths(calibration_dir)
         if rig.world is not None and not (finger_path.exists() and fixed_path.exists()):
             from pbhw.sim.ground_truth_calibration import write_ground_truth_calibrations
@@ -215,8 +215,7 @@ class SensingPipeline:
         """s_t at the time of ``state`` (call it every control tick or every policy step)."""
         now = state.time
         self._q_history.append((now, state.q))
-        image_period = 1.0 / self.rates.images_Hz
-        force_period = 1.0 / self.rates.force_Hz
+        image_period, force_period = self._image_period_s, self._force_period_s
         if now >= self._next_force_s:
             self._next_force_s = now + force_period
             J = self.rig.kinematics.jacobian(state.q)
@@ -227,7 +226,7 @@ class SensingPipeline:
             self._next_image_s = now + image_period
             self._image_step(now)
 
-        image_limit = self.rates.stale_after_periods * image_period
+        image_limit = self._image_limit_s
         force_age = now - self._f_c_time
         entries = {
             "b_f": self._box_entry(self._finger.boxes["far"], self._finger.time_s, now, image_limit),
@@ -236,8 +235,7 @@ class SensingPipeline:
         }
         prox = self.proximity.latest_at(now)
         p_age = now - prox.time if np.isfinite(prox.time) else float("inf")
-        # p_c is renewed once per LED period (an on frame needs off frames on both sides).
-        p_limit = self.rates.stale_after_periods * max(image_period, 0.5 * cfg_led_period(self.rig))
+        p_limit = self._p_c_limit_s
         if prox.p_c is not None:
             entries["p_c"] = Entry(np.array(prox.p_c), p_age, p_age <= p_limit)
         else:
