@@ -15,6 +15,7 @@ import numpy as np
 import pinocchio as pin
 
 from pbhw.osc import CartesianAccelerationController
+from pbhw.osc_kernel import pd_acceleration
 from pbhw.realtime import realtime_loop
 from pbhw.rig import Rig, open_rig
 from pbhw.safety import SafetyLayer
@@ -50,7 +51,7 @@ def _hold_loop(rig: Rig) -> Callable[[], tuple[float, float, float]]:
         s = arm.read_state()
         t1 = clock()
         dyn = kin.compute(s.q, s.dq)
-        a = kp * (target - dyn.O_T_EE[:3, 3]) - kd * (dyn.J[:3] @ s.dq)
+        a = pd_acceleration(target, dyn.O_T_EE, dyn.J, s.dq, kp, kd)  # the policy's stand-in
         cmd = ctrl.compute(s, a, dyn)
         arm.write_torque(safety.filter(s, cmd.tau_Nm, dynamics=dyn).tau_Nm)
         t2 = clock()
@@ -61,7 +62,7 @@ def _hold_loop(rig: Rig) -> Callable[[], tuple[float, float, float]]:
 
 def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float]:
     """Inner-loop tick: read state -> OSC -> safety -> write, against the bare Pinocchio calls
-    the tick needs (computeAllTerms, computeMinverse, frame placement, Jacobian, J_dot dq)."""
+    the tick needs (computeAllTerms, frame placement, frame Jacobian and its time variation)."""
     with open_rig("sim", task=task, seed=0) as rig:
         # The inner loop alone: no camera renders in the ticks (on the bench they run in
         # another process).
@@ -74,7 +75,6 @@ def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float
         kin = rig.kinematics
         model, data, fid = kin.model, kin.data, kin.ee_id
         dq = np.full(7, 0.1)
-        zero = np.zeros(7)
         # Both loops under the same process settings (GC paused, SCHED_FIFO when permitted).
         with realtime_loop(fifo_priority=RT_PRIORITY) as got_rt:
             for i in range(ticks):
@@ -85,11 +85,9 @@ def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float
             for i in range(ticks):
                 t0 = time.perf_counter()
                 pin.computeAllTerms(model, data, q, dq)
-                pin.computeMinverse(model, data, q)
                 pin.updateFramePlacement(model, data, fid)
                 pin.getFrameJacobian(model, data, fid, _LWA)
-                pin.forwardKinematics(model, data, q, dq, zero)
-                pin.getFrameClassicalAcceleration(model, data, fid, _LWA)
+                pin.getFrameJacobianTimeVariation(model, data, fid, _LWA)
                 bare[i] = time.perf_counter() - t0
             # The machine's own jitter: a fixed NumPy workload of about the tick's length.
             # Its tail (interrupts, the hypervisor) bounds what any tick here can reach.

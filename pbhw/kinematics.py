@@ -64,7 +64,6 @@ class ArmKinematics:
         self.ee_frame = ee_frame
         self.ee_id = self.model.getFrameId(ee_frame)
         self.damping = np.array(self.model.damping, dtype=float)
-        self._zero = np.zeros(self.model.nv)
         self.task_damping = task_damping
 
     def frame_id(self, name: str) -> int:
@@ -99,27 +98,15 @@ class ArmKinematics:
     def compute(self, q: FloatArray, dq: FloatArray) -> ArmDynamics:
         """All terms at (q, dq) in one pass (the controller's per-tick call)."""
         model, data = self.model, self.data
-        pin.computeAllTerms(model, data, q, dq)  # M (upper), nle, g, joint Jacobians, kinematics
+        # M (upper), nle, g, joint Jacobians and their time variation, kinematics.
+        pin.computeAllTerms(model, data, q, dq)
         oMf = pin.updateFramePlacement(model, data, self.ee_id)
         J = pin.getFrameJacobian(model, data, self.ee_id, _LWA)
-        # J_dot dq: the frame's classical acceleration with zero joint acceleration.
-        pin.forwardKinematics(model, data, q, dq, self._zero)
-        acc = pin.getFrameClassicalAcceleration(model, data, self.ee_id, _LWA)
-        g = data.g
-        M, Minv, Lambda, c = dynamics_terms(
-            data.M, pin.computeMinverse(model, data, q), J, data.nle, g, self.task_damping
-        )
+        # d/dt(J_LWA) dq is the frame's classical acceleration at zero joint acceleration.
+        dJ = pin.getFrameJacobianTimeVariation(model, data, self.ee_id, _LWA)
+        M, Minv, Lambda, c, dJ_dq, g = dynamics_terms(data.M, J, dJ, dq, data.nle, data.g, self.task_damping)
         return ArmDynamics(
-            q=q,
-            dq=dq,
-            O_T_EE=oMf.homogeneous,
-            J=J,
-            dJ_dq=acc.vector,  # [linear; angular]
-            M=M,
-            Minv=Minv,
-            Lambda=Lambda,
-            c=c,
-            g=np.array(g),
+            q=q, dq=dq, O_T_EE=oMf.homogeneous, J=J, dJ_dq=dJ_dq, M=M, Minv=Minv, Lambda=Lambda, c=c, g=g
         )
 
     def inverse_kinematics(

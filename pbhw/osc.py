@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 
 from pbhw.errors import InvalidCommandError
 from pbhw.kinematics import ArmDynamics, ArmKinematics
-from pbhw.osc_kernel import osc_torque
+from pbhw.osc_kernel import all_finite, osc_torque
 from pbhw.rig_config import ControlConfig
 from pbhw.samples import FloatArray, RobotState
 
@@ -72,7 +72,7 @@ class CartesianAccelerationController:
         """Torques (7,) tracking ``a_des_m_s2`` (3,) at ``state``; ``dynamics`` are the
         model terms at that state if the caller already computed them."""
         a_des = np.asarray(a_des_m_s2, dtype=float)
-        if a_des.shape != (3,) or not np.isfinite(a_des).all():
+        if a_des.shape != (3,) or not all_finite(a_des):
             raise InvalidCommandError(f"desired acceleration must be 3 finite values, got {a_des!r}")
         cfg = self.config
         dyn = dynamics if dynamics is not None else self.kin.compute(state.q, state.dq)

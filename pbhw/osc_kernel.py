@@ -17,6 +17,32 @@ from numba import njit
 from pbhw.samples import FloatArray
 
 
+@njit(cache=True, inline="always")
+def _mv(A: FloatArray, x: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """A @ x as a plain loop (numba's @ goes through BLAS, whose call costs more than the
+    arithmetic at these sizes)."""
+    n, m = A.shape
+    out = np.zeros(n)
+    for i in range(n):
+        s = 0.0
+        for k in range(m):
+            s += A[i, k] * x[k]
+        out[i] = s
+    return out
+
+
+@njit(cache=True, inline="always")
+def _mtv(A: FloatArray, x: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """A.T @ x as a plain loop."""
+    n, m = A.shape
+    out = np.zeros(m)
+    for k in range(n):
+        xk = x[k]
+        for i in range(m):
+            out[i] += A[k, i] * xk
+    return out
+
+
 @njit(cache=True)
 def symmetric_from_upper(A_upper: FloatArray) -> FloatArray:  # pragma: no cover - compiled
     """A copy of the square matrix with its lower triangle filled from its upper one."""
@@ -29,12 +55,65 @@ def symmetric_from_upper(A_upper: FloatArray) -> FloatArray:  # pragma: no cover
 
 
 @njit(cache=True)
+def spd_inverse(A: FloatArray) -> FloatArray:  # pragma: no cover - compiled
+    """The inverse of a symmetric positive-definite matrix by its Cholesky factor A = L L^T
+    (a plain loop: for 6x6 / 7x7 it is several times cheaper than a LAPACK call through numba).
+    Only the lower triangle of A is read. A matrix that is not positive definite gives NaN."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return np.full((n, n), np.nan)
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    # W = L^-1 (lower triangular), then A^-1 = W^T W.
+    W = np.zeros((n, n))
+    for i in range(n):
+        W[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * W[k, j]
+            W[i, j] = s / L[i, i]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(i, n):
+                s += W[k, i] * W[k, j]
+            out[i, j] = s
+            out[j, i] = s
+    return out
+
+
+@njit(cache=True)
 def task_space_inertia(J: FloatArray, Minv: FloatArray, damping: float) -> FloatArray:  # pragma: no cover
     """Lambda = (J M^-1 J^T + damping I)^-1, the operational-space inertia (6, 6)."""
-    L = J @ Minv @ J.T
-    for i in range(L.shape[0]):
-        L[i, i] += damping
-    return np.linalg.inv(L).astype(np.float64)
+    n, m = J.shape
+    JMinv = np.zeros((n, m))
+    for i in range(n):
+        for k in range(m):
+            s = 0.0
+            for j in range(m):
+                s += J[i, j] * Minv[j, k]
+            JMinv[i, k] = s
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(m):
+                s += JMinv[i, k] * J[j, k]
+            A[i, j] = s
+            A[j, i] = s
+        A[i, i] += damping
+    return spd_inverse(A)
 
 
 @njit(cache=True)
@@ -94,12 +173,13 @@ def osc_torque(
         for j in range(3):
             R_err[i, j] = R_ref[i, 0] * O_T_EE[j, 0] + R_ref[i, 1] * O_T_EE[j, 1] + R_ref[i, 2] * O_T_EE[j, 2]
     e_rot = rotation_log(R_err)
-    w = J[3:] @ dq
+    Jdq = _mv(J, dq)
     qdd0 = gains[2] * (q_posture - q) - gains[3] * dq
-    y = -(dJ_dq + J @ qdd0)
-    y[:3] += a
-    y[3:] += gains[0] * e_rot - gains[1] * w
-    tau = J.T @ (Lambda @ y) + M @ qdd0 + c + joint_damping * dq
+    y = -(dJ_dq + _mv(J, qdd0))
+    for i in range(3):
+        y[i] += a[i]
+        y[3 + i] += gains[0] * e_rot[i] - gains[1] * Jdq[3 + i]
+    tau = _mtv(J, _mv(Lambda, y)) + _mv(M, qdd0) + c + joint_damping * dq
     return tau, a
 
 
@@ -140,23 +220,63 @@ def outside(x: FloatArray, lo: FloatArray, hi: FloatArray) -> bool:  # pragma: n
 
 
 @njit(cache=True)
+def all_finite(x: FloatArray) -> bool:  # pragma: no cover - compiled
+    """Whether every entry of the 1-D array x is finite."""
+    for i in range(x.shape[0]):  # noqa: SIM110 - a plain loop compiles; a generator does not
+        if not math.isfinite(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def state_outside(
+    q: FloatArray, O_T_EE: FloatArray, dq: FloatArray, lo: FloatArray, hi: FloatArray
+) -> bool:  # pragma: no cover - compiled
+    """Whether the state leaves the nominal box: lo/hi stack the joint positions (7), the
+    end-effector position (3, the translation of O_T_EE) and the joint velocities (7). NaN
+    counts as outside."""
+    n = q.shape[0]
+    for i in range(n):
+        if not (lo[i] <= q[i] <= hi[i]) or not (lo[n + 3 + i] <= dq[i] <= hi[n + 3 + i]):
+            return True
+    for i in range(3):
+        if not (lo[n + i] <= O_T_EE[i, 3] <= hi[n + i]):
+            return True
+    return False
+
+
+@njit(cache=True)
+def pd_acceleration(
+    target_m: FloatArray, O_T_EE: FloatArray, J: FloatArray, dq: FloatArray, kp_per_s2: float, kd_per_s: float
+) -> FloatArray:  # pragma: no cover - compiled
+    """kp (target - p) - kd v, with p the translation of O_T_EE and v = J[:3] dq: a Cartesian
+    PD acceleration towards ``target_m`` [m/s^2]."""
+    v = _mv(J[:3], dq)
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = kp_per_s2 * (target_m[i] - O_T_EE[i, 3]) - kd_per_s * v[i]
+    return out
+
+
+@njit(cache=True)
 def consistent_force(
     Lambda: FloatArray, J: FloatArray, Minv: FloatArray, tau_ext: FloatArray
 ) -> FloatArray:  # pragma: no cover - compiled
     """The force part (3,) of F = Lambda J M^-1 tau_ext, the dynamically consistent inverse of
     tau_ext = J^T F."""
-    return (Lambda @ (J @ (Minv @ tau_ext)))[:3]
+    return _mv(Lambda, _mv(J, _mv(Minv, tau_ext)))[:3]
 
 
 @njit(cache=True)
 def dynamics_terms(
-    M_upper: FloatArray, Minv_upper: FloatArray, J: FloatArray, nle: FloatArray, g: FloatArray, damping: float
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
-    """(M, M^-1, Lambda, c) from Pinocchio's upper-triangular M and M^-1, the end-effector
-    Jacobian, the nonlinear effects and gravity: c = nle - g."""
+    M_upper: FloatArray, J: FloatArray, dJ: FloatArray, dq: FloatArray, nle: FloatArray, g: FloatArray, damping: float
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:  # pragma: no cover - compiled
+    """(M, M^-1, Lambda, c, J_dot dq, g) from Pinocchio's upper-triangular M, the end-effector
+    Jacobian and its time variation, the joint velocities, the nonlinear effects and gravity:
+    c = nle - g. All outputs are fresh arrays (Pinocchio's buffers are reused every call)."""
     M = symmetric_from_upper(M_upper)
-    Minv = symmetric_from_upper(Minv_upper)
-    return M, Minv, task_space_inertia(J, Minv, damping), nle - g
+    Minv = spd_inverse(M)
+    return M, Minv, task_space_inertia(J, Minv, damping), nle - g, _mv(dJ, dq), g.copy()
 
 
 @njit(cache=True)

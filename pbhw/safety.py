@@ -34,7 +34,7 @@ from pbhw.force_estimation import wrench_from_joint_torques
 from pbhw.franka_constants import DOF, DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
 from pbhw.kinematics import ArmDynamics, ArmKinematics
-from pbhw.osc_kernel import consistent_force, limit_torque, outside
+from pbhw.osc_kernel import all_finite, consistent_force, limit_torque, state_outside
 from pbhw.rig_config import SafetyConfig
 from pbhw.samples import FloatArray, RobotState
 
@@ -200,8 +200,13 @@ class SafetyLayer:
             requested = np.zeros(DOF)
         else:
             try:
-                if isinstance(tau_Nm, np.ndarray) and tau_Nm.shape == (DOF,) and np.isfinite(tau_Nm).all():
-                    requested = tau_Nm.astype(float, copy=False)
+                if (
+                    isinstance(tau_Nm, np.ndarray)
+                    and tau_Nm.dtype == np.float64
+                    and tau_Nm.shape == (DOF,)
+                    and all_finite(tau_Nm)
+                ):
+                    requested = tau_Nm
                 else:
                     requested = validate_torque(tau_Nm)
             except InvalidCommandError as exc:
@@ -231,10 +236,10 @@ class SafetyLayer:
             details["watchdog"] = f"command age {age} > {cfg.watchdog_timeout_s} s"
             tau = -cfg.stop_damping_Nm_s_per_rad * state.dq
         else:
-            tau = requested.copy()
+            tau = requested  # not modified in place below (the push-back works on a copy)
 
-        if outside(np.concatenate((state.q, state.O_T_EE[:3, 3], state.dq)), self._nominal_lo, self._nominal_hi):
-            tau = self._push_back(state, J, tau, kinds, details)
+        if state_outside(state.q, state.O_T_EE, state.dq, self._nominal_lo, self._nominal_hi):
+            tau = self._push_back(state, J, tau.copy(), kinds, details)
         tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
         if torque_hit:
             kinds.append("torque_limit")

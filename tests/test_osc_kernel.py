@@ -5,7 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from pbhw.osc_kernel import limit_torque, outside, rotation_log, symmetric_from_upper, task_space_inertia
+from pbhw.osc_kernel import (
+    all_finite,
+    limit_torque,
+    outside,
+    pd_acceleration,
+    rotation_log,
+    spd_inverse,
+    state_outside,
+    symmetric_from_upper,
+    task_space_inertia,
+)
 
 
 def test_rotation_log_matches_pinocchio() -> None:
@@ -44,3 +54,41 @@ def test_linear_algebra_kernels() -> None:
     assert not outside(np.array([0.5, 0.0, 1.0]), lo, hi)
     assert outside(np.array([0.5, -1e-9, 0.5]), lo, hi)
     assert outside(np.array([np.nan, 0.5, 0.5]), lo, hi)
+
+
+def test_spd_inverse_matches_numpy_and_refuses_indefinite_matrices() -> None:
+    """Well and badly conditioned SPD matrices of the tick's sizes; an indefinite one is NaN."""
+    rng = np.random.default_rng(3)
+    for n in (6, 7):
+        for scale in (1e-4, 1.0, 1e3):
+            A = rng.normal(size=(n, n))
+            S = scale * (A @ A.T + 1e-3 * np.eye(n))
+            inv = spd_inverse(S)
+            np.testing.assert_allclose(inv, np.linalg.inv(S), rtol=1e-7, atol=1e-9 * np.abs(np.linalg.inv(S)).max())
+            np.testing.assert_array_equal(inv, inv.T)
+    assert np.isnan(spd_inverse(np.diag([1.0, -1.0, 1.0]))).all()
+
+
+def test_state_checks_match_numpy_references() -> None:
+    """The safety layer's nominal-path checks against plain NumPy, including NaN anywhere."""
+    rng = np.random.default_rng(4)
+    lo, hi = -np.ones(17), np.ones(17)
+    for _ in range(500):
+        q, p, dq = rng.uniform(-1.2, 1.2, 7), rng.uniform(-1.2, 1.2, 3), rng.uniform(-1.2, 1.2, 7)
+        if rng.random() < 0.1:
+            (q, p, dq)[rng.integers(3)][0] = np.nan
+        T = np.eye(4)
+        T[:3, 3] = p
+        x = np.concatenate((q, p, dq))
+        assert state_outside(q, T, dq, lo, hi) == (not np.all((lo <= x) & (x <= hi)))
+        assert all_finite(x) == bool(np.isfinite(x).all())
+    assert state_outside(np.zeros(7), np.eye(4), np.zeros(7), lo, hi) is False
+
+
+def test_pd_acceleration_matches_numpy() -> None:
+    rng = np.random.default_rng(5)
+    J, dq, T = rng.normal(size=(6, 7)), rng.normal(size=7), np.eye(4)
+    T[:3, 3] = rng.normal(size=3)
+    target = rng.normal(size=3)
+    expected = 100.0 * (target - T[:3, 3]) - 20.0 * (J[:3] @ dq)
+    np.testing.assert_allclose(pd_acceleration(target, T, J, dq, 100.0, 20.0), expected, rtol=1e-12)
