@@ -67,7 +67,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -80,6 +80,9 @@ OUT_DIM = 3
 """Output dimension: end-effector position / acceleration in R^3."""
 
 FeatureKind = Literal["const", "state", "goal_error", "target"]
+
+DMP_FORMAT = "pbhw.dmp/1"
+"""Format tag of :meth:`DMP.state_dict`."""
 
 ATTRACTOR_GAIN = 1.0
 """Fixed gain κ of a ``"target"`` (distance) feature on ψ_0: the spring's attractor moves from
@@ -448,6 +451,7 @@ class DMP:
         self.alpha_z = float(alpha_z)
         self.beta_z = float(beta_z) if beta_z is not None else self.alpha_z / 4.0
         self.phi_clip = float(phi_clip)
+        self.width = float(width)
         self.max_dt_s = float(max_dt_s)
         self.tau = skill.tau
         t_k = np.linspace(0.0, skill.duration_s, self.n_basis)
@@ -498,6 +502,58 @@ class DMP:
     def effective_weights(self) -> FloatArray:
         """Weights acting in eq. 2: the parameters plus the fixed attractor gains, (n_phi, 3, K + 1)."""
         return np.asarray(self.weights + self.prior_weights)
+
+    # --- persistence ------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything that defines this DMP as plain values and float64 tensors (the skill by
+        name, constructor parameters, goals, target priors, weights), loadable with
+        ``torch.load(weights_only=True)``; :meth:`from_state_dict` rebuilds it."""
+        import torch
+
+        return {
+            "format": DMP_FORMAT,
+            "skill": self.skill.name,
+            "n_basis": self.n_basis,
+            "alpha_z": self.alpha_z,
+            "beta_z": self.beta_z,
+            "width": self.width,
+            "phi_clip": self.phi_clip,
+            "max_dt_s": self.max_dt_s,
+            "attractor_gain": self.attractor_gain,
+            "goals": {k: torch.from_numpy(np.asarray(v, dtype=np.float64).copy()) for k, v in self.goals.items()},
+            "targets": {k: torch.from_numpy(np.asarray(v, dtype=np.float64).copy()) for k, v in self.targets.items()},
+            "weights": torch.from_numpy(self.weights.copy()),
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: Mapping[str, Any], where: str = "dmp") -> DMP:
+        """Inverse of :meth:`state_dict`; ConfigError naming ``where`` and the field if malformed."""
+        if state.get("format") != DMP_FORMAT:
+            raise ConfigError(f"{where}.format", f"expected {DMP_FORMAT!r}, got {state.get('format')!r}")
+        name = state.get("skill")
+        if name not in SKILLS:
+            raise ConfigError(f"{where}.skill", f"unknown skill {name!r}; valid: {sorted(SKILLS)}")
+        dmp = cls(
+            SKILLS[str(name)],
+            n_basis=int(state["n_basis"]),
+            alpha_z=float(state["alpha_z"]),
+            beta_z=float(state["beta_z"]),
+            width=float(state["width"]),
+            phi_clip=float(state["phi_clip"]),
+            max_dt_s=float(state["max_dt_s"]),
+            goals={k: np.asarray(v, dtype=float) for k, v in dict(state["goals"]).items()},
+            targets={k: np.asarray(v, dtype=float) for k, v in dict(state["targets"]).items()},
+            attractor_gain=float(state["attractor_gain"]),
+        )
+        w = np.asarray(state["weights"], dtype=float)
+        if w.shape != dmp.weights.shape:
+            raise ConfigError(f"{where}.weights", f"shape {w.shape}, expected {dmp.weights.shape} for {name}")
+        dmp.weights = w.copy()
+        return dmp
+
+    def copy(self) -> DMP:
+        """An independent DMP with the same parameters, reset (phase 1, at rest at the origin)."""
+        return DMP.from_state_dict(self.state_dict())
 
     # --- bases ------------------------------------------------------------------------------
     def phase(self, t_s: ArrayLike) -> FloatArray:
