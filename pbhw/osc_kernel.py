@@ -239,7 +239,7 @@ def state_outside(
     for i in range(n):
         if not (lo[i] <= q[i] <= hi[i]) or not (lo[n + 3 + i] <= dq[i] <= hi[n + 3 + i]):
             return True
-    for i in range(3):
+    for i in range(3):  # noqa: SIM110 - a plain loop compiles; a generator does not
         if not (lo[n + i] <= O_T_EE[i, 3] <= hi[n + i]):
             return True
     return False
