@@ -156,7 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="s_t entries the policy sees: all, 'b^f,f_c,p_c' or '-p_c' (repeatable)")  # fmt: skip
     ev.add_argument("--out", type=Path, default=None, help="new run directory (default out/eval/<fingerprint>)")
     ev.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the interrupted run in DIR")
-    ev.add_argument("--workers", type=int, default=1, help="sim worker processes (default 1)")
+    ev.add_argument("--workers", type=int, default=None,
+                    help="sim worker processes (default: one per CPU; the bench runs one trial at a time)")  # fmt: skip
     ev.add_argument("--ray", default=None, metavar="ADDRESS", help="run the sim trials on this Ray cluster")
     ev.add_argument("--time-limit", type=float, default=10.0, help="policy time limit per trial [s] (default 10)")
     ev.add_argument("--success-hold", type=float, default=0.5, help="success must hold this long [s] (default 0.5)")

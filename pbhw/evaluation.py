@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import sys
 import threading
@@ -186,9 +187,23 @@ def _quiet_safety_log() -> None:
 _WORKER_STOP: Any = None
 
 
-def _worker_init(stop: Any) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: SIGKILL this worker when the main process dies (e.g. it was SIGKILLed), so an
+    orphaned worker never finishes a trial behind the back of the run that resumes it."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def _worker_init(stop: Any, parent_pid: int) -> None:
     """Worker process setup: the main process decides about Ctrl-C and sets ``stop``."""
     global _WORKER_STOP
+    _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _quiet_safety_log()
     _WORKER_STOP = stop
@@ -254,7 +269,7 @@ def _run_pool(specs: list[TrialSpec], workers: int, on_done: ProgressFn) -> bool
     stop = ctx.Event()
     interrupted = False
     with _sigint_sets(stop), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                                 initargs=(stop,)) as pool:  # fmt: skip
+                                                 initargs=(stop, os.getpid())) as pool:  # fmt: skip
         pending: set[Future[TrialRecord | None]] = set()
         queue = list(specs)
         while queue or pending:
@@ -336,12 +351,17 @@ class _Progress:
             self._bar.update(self._task, advance=1, status=self._status(last))
 
 
+def default_workers() -> int:
+    """Sim worker processes by default: one per CPU this process may run on."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+
+
 def run_evaluation(
     config: EvalConfig | None = None,
     out_dir: str | Path | None = None,
     *,
     resume: str | Path | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     ray_address: str | None = None,
     quiet: bool = False,
     plots: bool = True,
@@ -353,7 +373,8 @@ def run_evaluation(
         config: The run (None with ``resume``: the run directory's own).
         out_dir: A new run directory (refused if it holds another run).
         resume: An existing run directory to continue; ``config``, if given, must match it.
-        workers: Sim worker processes (1: in this process).
+        workers: Sim worker processes (1: in this process; None: one per CPU this process may
+            use on the sim rig, 1 on the bench).
         ray_address: Run the trials on this Ray cluster instead.
         quiet: No progress bar.
         plots: Also write the plots.
@@ -365,7 +386,7 @@ def run_evaluation(
     from pbhw.eval_report import write_all
     from pbhw.trial_log import read_trial
 
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {workers}")
     if not logging.getLogger().isEnabledFor(logging.DEBUG):
         _quiet_safety_log()
@@ -381,6 +402,8 @@ def run_evaluation(
     config = run.config
     check_policies(config)
     bench = _rig_kind(config) != "sim"
+    if workers is None:
+        workers = 1 if bench else default_workers()
     if bench and (workers > 1 or ray_address):
         raise ConfigError("workers", "the bench rig runs one trial at a time (no --workers/--ray)")
     done = run.completed()

@@ -51,7 +51,7 @@ def _same_run(a: Path, b: Path) -> None:
 @pytest.fixture(scope="module")
 def run_one_worker(tmp_path_factory: pytest.TempPathFactory) -> EvalSummary:
     out = tmp_path_factory.mktemp("eval") / "w1"
-    assert main(["eval", *FAST_ARGS, "--out", str(out), "--quiet"]) == 0
+    assert main(["eval", *FAST_ARGS, "--workers", "1", "--out", str(out), "--quiet"]) == 0
     return EvalSummary(out, _results(out)["rows"], {}, 2, 0.0)  # type: ignore[arg-type]
 
 
@@ -86,7 +86,7 @@ def test_sigkill_then_resume_gives_the_same_results(run_one_worker: EvalSummary,
     out = tmp_path / "killed"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     cmd = [sys.executable, "-m", "pbhw.cli", "eval", *FAST_ARGS, "--quiet"]
-    proc = subprocess.Popen([*cmd, "--out", str(out)], env=env)
+    proc = subprocess.Popen([*cmd, "--workers", "1", "--out", str(out)], env=env)
     first = out / "trials/open_cap/scripted/all/trial_000.h5"
     deadline = time.monotonic() + 60
     while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
@@ -106,7 +106,7 @@ def test_sigkill_then_resume_gives_the_same_results(run_one_worker: EvalSummary,
 
 def test_injected_reflex_and_sensor_disconnect_fail_one_trial_each(tmp_path: Path) -> None:
     faults = (parse_fault("0:arm:reflex:2.0"), parse_fault("1:board:disconnect:1.5"))
-    summary = run_evaluation(_config(faults=faults), tmp_path / "faults", quiet=True, plots=False)  # type: ignore[arg-type]
+    summary = run_evaluation(_config(faults=faults), tmp_path / "faults", workers=1, quiet=True, plots=False)  # type: ignore[arg-type]
     (row,) = summary.rows
     assert row["trials"] == 2 and row["successes"] == 0
     assert row["failures"] == {"reflex": 1, "sensor_fault": 1}
