@@ -184,6 +184,19 @@ def _number(v: dict[str, Any], key: str, where: str) -> float:
     return float(x)
 
 
+def monotonic_sign(poly: Any, counts_range: tuple[float, float], n: int = 512) -> int:
+    """+1 if ``poly`` (angle of counts) strictly rises over ``counts_range``, -1 if it strictly
+    falls, 0 if it is not monotonic there (its derivative checked at ``n`` points)."""
+    lo, hi = counts_range
+    x = np.linspace(lo, hi, n)
+    slope = np.polyval(np.polyder(np.asarray(poly.coef if hasattr(poly, "coef") else poly, dtype=float)[::-1]), x)
+    if np.all(slope > 0.0):
+        return 1
+    if np.all(slope < 0.0):
+        return -1
+    return 0
+
+
 def _poly(v: Any, where: str) -> SensorPolynomial:
     if not isinstance(v, dict):
         raise CalibrationError(f"{where}: must be an object with poly_rad_of_counts and counts_range")
@@ -197,6 +210,11 @@ def _poly(v: Any, where: str) -> SensorPolynomial:
     lo, hi = (_number({"c": x}, "c", f"{where}.counts_range") for x in rng)
     if not 0 <= lo < hi <= 4095:
         raise CalibrationError(f"{where}: counts_range [{lo}, {hi}] must satisfy 0 <= lo < hi <= 4095")
+    if len(c) > 1 and monotonic_sign(c, (lo, hi)) == 0:
+        raise CalibrationError(
+            f"{where}: poly_rad_of_counts is not monotonic over counts_range [{lo}, {hi}] (one reading would map "
+            "to two angles); recalibrate (pbhw calibrate reward)"
+        )
     return SensorPolynomial(tuple(c), (lo, hi))
 
 
