@@ -34,7 +34,10 @@ streaming", or the firmware's boot log) also re-establishes the session.
 
 Staleness: :meth:`read_reward` raises :class:`~pbhw.errors.StaleDataError` while the session
 is down and whenever the newest sample is older than its limit on the host clock; the host
-intervals during which the session was down are kept in :meth:`outages`.
+intervals during which the readings were missing because a session was lost are kept in
+:meth:`outages`. An outage starts at the last sample received before the loss, not when the
+loss was noticed: a board that went silent (powered off, in its bootloader) is noticed only at
+its boot log or after the missed heartbeats, but its readings were missing from its last sample.
 
 Times: ``RewardSample.time`` and ``LedEdge.time`` are board time in [s] (unwrapped across the
 u32 µs wrap; it restarts at 0 after a board reset); ``host_time`` is the host clock when the
@@ -108,7 +111,8 @@ class FrameTransport(ABC):
 
 @dataclass(frozen=True, slots=True)
 class Outage:
-    """A stretch of host time [s] during which the session was down (``end_s`` None: ongoing)."""
+    """A stretch of host time [s] without readings because the session was lost: from the last
+    sample before the loss to the new session (``end_s`` None: ongoing); ``reason`` says why."""
 
     start_s: float
     end_s: float | None
@@ -221,8 +225,19 @@ class LinkedSensorBoard(SensorBoard):
         self._last_error = ""
         self.counters: dict[str, int] = dict.fromkeys(
             (
-                "samples", "samples_lost", "edges", "stale_reads", "sessions", "disconnects", "link_dead",
-                "board_resets", "heartbeats", "time_syncs", "time_syncs_rejected", "out_of_range", "logs",
+                "samples",
+                "samples_lost",
+                "edges",
+                "stale_reads",
+                "sessions",
+                "disconnects",
+                "link_dead",
+                "board_resets",
+                "heartbeats",
+                "time_syncs",
+                "time_syncs_rejected",
+                "out_of_range",
+                "logs",
                 "version_errors",
             ),
             0,
@@ -318,6 +333,12 @@ class LinkedSensorBoard(SensorBoard):
     def session_up(self) -> bool:
         """Whether a session is established now."""
         return self._session_up
+
+    @property
+    def auto_reconnect(self) -> bool:
+        """Whether lost sessions are re-established in the background: then a caller that finds
+        the link down should wait for it rather than close and reopen the driver."""
+        return self._auto_reconnect
 
     # ---------------------------------------------------------------- readings
     @requires_connection
@@ -497,12 +518,22 @@ class LinkedSensorBoard(SensorBoard):
             o = self._outages[-1]
             self._outages[-1] = Outage(o.start_s, self._clock.now(), o.reason)
 
+    def _outage_start(self) -> float:
+        """When the readings of a session being lost now stopped: its last sample's receipt,
+        or, if it had none, when it began (now, for the first session)."""
+        now = self._clock.now()
+        last = self._latest
+        previous_end = self._outages[-1].end_s if self._outages else None
+        if last is None or (previous_end is not None and last.host_time < previous_end):
+            return now if previous_end is None else min(now, previous_end)
+        return min(now, last.host_time)
+
     def _lose_session(self, reason: str) -> None:
         with self._lock:
             if self._session_up:
                 self._session_up = False
                 self.counters["disconnects"] += 1
-                self._outages.append(Outage(self._clock.now(), None, reason))
+                self._outages.append(Outage(self._outage_start(), None, reason))
                 log.warning("%s: session lost: %s", self.name, reason)
             self._last_error = reason
         self._transport.close()
@@ -593,7 +624,7 @@ class LinkedSensorBoard(SensorBoard):
         # Re-run the session set-up from the reader thread; its INFO shows the reset.
         self._session_up = False
         self.counters["disconnects"] += 1
-        self._outages.append(Outage(self._clock.now(), None, f"board reset ({why})"))
+        self._outages.append(Outage(self._outage_start(), None, f"board reset ({why})"))
         self._last_error = f"board reset ({why})"
         log.warning("%s: board reset detected: %s", self.name, why)
 

@@ -10,6 +10,10 @@ A pulled cable shows as a failing read (pyserial's ``SerialException``; a pty wh
 closed reads EIO) or, for a stalled link, as missing heartbeats; either way the port is closed
 and reopened by name until the board answers again, so give a stable name (a udev symlink such
 as ``/dev/serial/by-id/...``, or the harness's ``-L`` link in simulation).
+
+A board that resets restarts its frame sequence at 0 mid-stream (its boot log arrives before
+the host can start a new session): a frame with sequence 0 after a gap is counted as a
+``sequence_restarts``, not as lost frames (a real wrap from 0xFFFF to 0 has no gap).
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ class SerialTransport(FrameTransport):
         self._ser: serial.Serial | None = None
         self.opens = 0
         self.skipped_bytes = 0
+        self.sequence_restarts = 0
+        self._last_seq: int | None = None
         self._skip_to_delimiter = True
 
     def open(self) -> None:
@@ -97,22 +103,41 @@ class SerialTransport(FrameTransport):
                 return []
             self._skip_to_delimiter = False
             data = data[z:]
-        return self.parser.feed(data) if data else []
+        if not data:
+            return []
+        frames = self.parser.feed(data)
+        st = self.parser.stats
+        for f in frames:
+            gap = 0 if self._last_seq is None else (f.seq - self._last_seq - 1) & 0xFFFF
+            if f.seq == 0 and gap:  # the board restarted: the parser counted the restart as a gap
+                st.seq_gaps -= 1
+                st.lost_frames -= gap
+                self.sequence_restarts += 1
+            self._last_seq = f.seq
+        return frames
 
     def foreign_version(self) -> int | None:
         return self.parser.stats.last_foreign_version
 
     def restart(self) -> None:
         self.parser.reset()
+        self._last_seq = None
         self._skip_to_delimiter = True
         self.parser.stats.last_foreign_version = None
 
     def counters(self) -> dict[str, int]:
         st = self.parser.stats
         return {
-            "frames": st.frames, "crc_errors": st.crc_errors, "framing_errors": st.framing_errors,
-            "foreign_version_frames": st.version_errors, "seq_gaps": st.seq_gaps, "lost_frames": st.lost_frames,
-            "rx_bytes": st.bytes, "port_opens": self.opens, "skipped_bytes_at_open": self.skipped_bytes,
+            "frames": st.frames,
+            "crc_errors": st.crc_errors,
+            "framing_errors": st.framing_errors,
+            "foreign_version_frames": st.version_errors,
+            "seq_gaps": st.seq_gaps,
+            "lost_frames": st.lost_frames,
+            "rx_bytes": st.bytes,
+            "port_opens": self.opens,
+            "skipped_bytes_at_open": self.skipped_bytes,
+            "sequence_restarts": self.sequence_restarts,
         }
 
 
@@ -144,6 +169,11 @@ class SerialSensorBoard(LinkedSensorBoard):
             calibration = load_reward_calibration(calibration, device=name)
         self.transport = SerialTransport(port, baudrate)
         super().__init__(
-            self.transport, calibration, name=name, sample_rate_Hz=sample_rate_Hz, led_pattern=led_pattern,
-            clock=clock, **kwargs,  # type: ignore[arg-type]
+            self.transport,
+            calibration,
+            name=name,
+            sample_rate_Hz=sample_rate_Hz,
+            led_pattern=led_pattern,
+            clock=clock,
+            **kwargs,  # type: ignore[arg-type]
         )

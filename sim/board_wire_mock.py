@@ -23,15 +23,24 @@ instead, which the tests hold byte-for-byte equal to the C code.
 The mock runs in its own thread on the host's monotonic clock (not in lockstep with the world:
 a pty and a reader thread are not deterministic), with the board clock
 ``board = (host − boot) · (1 + drift_ppm·1e-6)``. Faults: ``corrupt_ppm`` (bit flips in the
-output), :meth:`WireBoardMock.pull_cable` (the pty closes; a new one appears behind the same
-link after a while) and :meth:`WireBoardMock.reset_board` (a power cycle: stops streaming, clock
-and counters restart, boot log).
+output), :meth:`WireBoardMock.pull_cable` (the pty closes and the link vanishes, as a USB
+device's ``/dev/serial/by-id`` name does; a new pty appears behind the same link after a while,
+or at :meth:`WireBoardMock.plug_cable`), :meth:`WireBoardMock.reset_board` (a power cycle: stops
+streaming, clock and counters restart, boot log) and :meth:`WireBoardMock.power_off` /
+:meth:`WireBoardMock.power_on` (the same with the board dead in between: the port stays, as
+behind a USB-serial bridge, but nothing answers and what the host sends is lost).
+
+Thread safety: ``read_angle_rad`` is called from the mock's thread. Do not hand it a function
+that reads a live ``MjData`` (MuJoCo releases the GIL while stepping, so such a read can see a
+step half done); the sim rig hands it a snapshot that the lockstep loop publishes after each
+tick (:class:`pbhw.sim.wire_board_rig.PublishedWorldState`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import math
 import os
 import random
 import select
@@ -54,20 +63,28 @@ from pbhw.drivers.board_calibration import (
 )
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
-_JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
+JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
+"""Which sensor channel each task object's joint drives."""
 
 
 class _Frame(ctypes.Structure):
     _fields_ = [
-        ("version", ctypes.c_uint8), ("type", ctypes.c_uint8), ("seq", ctypes.c_uint16),
-        ("len", ctypes.c_uint8), ("payload", ctypes.c_uint8 * bp.MAX_PAYLOAD),
+        ("version", ctypes.c_uint8),
+        ("type", ctypes.c_uint8),
+        ("seq", ctypes.c_uint16),
+        ("len", ctypes.c_uint8),
+        ("payload", ctypes.c_uint8 * bp.MAX_PAYLOAD),
     ]
 
 
 class _Rx(ctypes.Structure):
     _fields_ = [
-        ("buf", ctypes.c_uint8 * bp.MAX_ENCODED), ("n", ctypes.c_uint8), ("overflow", ctypes.c_uint8),
-        ("ok", ctypes.c_uint16), ("crc_errors", ctypes.c_uint16), ("framing_errors", ctypes.c_uint16),
+        ("buf", ctypes.c_uint8 * bp.MAX_ENCODED),
+        ("n", ctypes.c_uint8),
+        ("overflow", ctypes.c_uint8),
+        ("ok", ctypes.c_uint16),
+        ("crc_errors", ctypes.c_uint16),
+        ("framing_errors", ctypes.c_uint16),
         ("version_errors", ctypes.c_uint16),
     ]
 
@@ -90,6 +107,10 @@ class PbProto:
         self._frame = _Frame()
         self.lib.pb_rx_init(ctypes.byref(self._rx))
 
+    def reset(self) -> None:
+        """Forget partial input (the receiver after a power-up)."""
+        self.lib.pb_rx_init(ctypes.byref(self._rx))
+
     def build(self, msg_type: int, seq: int, payload: bytes) -> bytes:
         out = ctypes.create_string_buffer(bp.MAX_ENCODED + 2)
         n = self.lib.pb_build(msg_type, seq, payload, len(payload), out)
@@ -109,6 +130,9 @@ class _PyProto:
 
     def __init__(self) -> None:
         self._parser = bp.StreamParser()
+
+    def reset(self) -> None:
+        self._parser.reset()
 
     def build(self, msg_type: int, seq: int, payload: bytes) -> bytes:
         return bp.encode_frame(msg_type, seq, payload)
@@ -159,14 +183,17 @@ class WireBoardMock:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._pull_until = 0.0
+        self._powered = True
         self.tx_bytes = self.corrupted = 0
+        self.cable_pulls = self.power_cycles = 0
         self._boot()
 
     @classmethod
     def from_world(cls, world: object, **kwargs: object) -> WireBoardMock:
-        """A mock measuring ``world``'s task object (a :class:`pbhw.sim.world.SimWorld`)."""
+        """A mock measuring ``world``'s task object (a :class:`pbhw.sim.world.SimWorld`) live:
+        only while nothing steps the world (see the module docstring on thread safety)."""
         joint = world.task.joint  # type: ignore[attr-defined]
-        return cls(world.object_angle_rad, _JOINT_SENSOR[joint], **kwargs)  # type: ignore[attr-defined,arg-type]
+        return cls(world.object_angle_rad, JOINT_SENSOR[joint], **kwargs)  # type: ignore[attr-defined,arg-type]
 
     # ---------------------------------------------------------------- lifecycle
     @property
@@ -175,6 +202,8 @@ class WireBoardMock:
         return str(self.link) if self.link else self._slave_path
 
     def start(self) -> WireBoardMock:
+        """Open the pty (and the link) and start the board's thread."""
+        self._stop.clear()
         self._open_pty()
         self._thread = threading.Thread(target=self._run, name="wire-board-mock", daemon=True)
         self._thread.start()
@@ -188,15 +217,50 @@ class WireBoardMock:
         if self.link:
             self.link.unlink(missing_ok=True)
 
-    def pull_cable(self, duration_s: float = 0.5) -> None:
-        """Close the pty now; a new one opens behind the link after ``duration_s`` [s]."""
+    @property
+    def cable_in(self) -> bool:
+        """Whether the pty is open (the cable plugged in)."""
+        return self._master >= 0
+
+    @property
+    def powered(self) -> bool:
+        """Whether the board is powered (running its firmware)."""
+        return self._powered
+
+    def pull_cable(self, duration_s: float | None = 0.5) -> None:
+        """Close the pty and remove the link now; a new pty opens behind the link after
+        ``duration_s`` [s] (None: at :meth:`plug_cable`). The board keeps running meanwhile."""
         with self._lock:
             self._close_pty()
-            self._pull_until = time.monotonic() + duration_s
+            if self.link:
+                self.link.unlink(missing_ok=True)
+            self._pull_until = math.inf if duration_s is None else time.monotonic() + duration_s
+            self.cable_pulls += 1
+
+    def plug_cable(self) -> None:
+        """End a cable pull now: the mock's thread opens a new pty behind the link."""
+        with self._lock:
+            self._pull_until = 0.0
 
     def reset_board(self) -> None:
         """Power-cycle the board: streaming stops, clock and counters restart."""
+        self.power_off()
+        self.power_on()
+
+    def power_off(self) -> None:
+        """Cut the board's power: it stops sending and ignores (loses) what the host sends."""
         with self._lock:
+            self._powered = False
+
+    def power_on(self) -> None:
+        """Power the board up (no-op if it is on): it boots with its clock and counters at
+        zero, not streaming, and says so in a boot log."""
+        with self._lock:
+            if self._powered:
+                return
+            self._powered = True
+            self.power_cycles += 1
+            self._proto.reset()
             self._boot()
             self._send(bp.MsgType.LOG, bp.pack_log(1, "boot"))
 
@@ -287,12 +351,14 @@ class WireBoardMock:
                     data = b""  # the driver's side is closed
                 if data:
                     with self._lock:
-                        for f in self._proto.feed(data):
-                            self._handle(f)
+                        if self._powered:
+                            for f in self._proto.feed(data):
+                                self._handle(f)
             else:
                 time.sleep(0.001)
             with self._lock:
-                self._tick(self.board_us())
+                if self._powered:
+                    self._tick(self.board_us())
 
     def _handle(self, f: bp.Frame) -> None:
         self._rx_ok += 1
