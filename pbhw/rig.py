@@ -8,7 +8,10 @@ with the bench config file. Callers use the same attributes either way:
   (:class:`~pbhw.interfaces.RgbdCamera`), ``rig.board``
   (:class:`~pbhw.interfaces.SensorBoard`: reward sensors and finger LED);
 * ``rig.clock``, ``rig.config``, ``rig.kinematics`` (Pinocchio, from the arm's MJCF);
-* ``rig.world``: the :class:`~pbhw.sim.world.SimWorld` on the sim rig, ``None`` on the bench.
+* ``rig.world``: the :class:`~pbhw.sim.world.SimWorld` on the sim rig, ``None`` on the bench;
+* ``rig.backends``: what the devices talk to that is not a device itself (the sim's wire-level
+  board mock behind ``rig.board`` with ``[board] transport = "wire"``): connected before the
+  devices, closed after them.
 
 Builders register by rig kind (:func:`register_rig`); there is no if/elif factory.
 """
@@ -45,6 +48,7 @@ class Rig:
     fixed_camera: RgbdCamera
     board: SensorBoard
     world: SimWorld | None = None
+    backends: tuple[Device, ...] = ()
     _opened: list[Device] = field(default_factory=list, repr=False)
 
     @property
@@ -53,7 +57,7 @@ class Rig:
 
     def connect(self) -> None:
         try:
-            for dev in self.devices:
+            for dev in (*self.backends, *self.devices):
                 dev.connect()
                 self._opened.append(dev)
         except BaseException:

@@ -19,7 +19,11 @@ from pbhw.franka_constants import TAU_MAX_NM
 TASKS = ("open_cap", "turn_dial", "turn_breaker")
 RIG_KINDS = ("sim", "bench")
 FAULT_DEVICES = ("arm", "finger_camera", "fixed_camera", "board")
-FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex")
+FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex", "board_reset", "cable_pull")
+BOARD_TRANSPORTS = ("lockstep", "wire")
+"""How the sim rig serves ``rig.board``: ``lockstep`` (the sample-level mock, stepped with the
+world, bit-reproducible) or ``wire`` (the real serial driver on a pty to the wire-level mock,
+which runs in its own thread on the host clock: not reproducible; see pbhw.sim.wire_board_rig)."""
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,16 @@ class BoardConfig:
     led_jitter_frac: float = param(
         0.0, bounds=(0.0, 0.5), doc="sim: each LED half period perturbed uniformly by +-this fraction"
     )
+    transport: str = param(
+        "lockstep", choices=BOARD_TRANSPORTS, doc="sim: lockstep sample mock, or the serial driver on a pty (wire)"
+    )
+    wire_codec: str = param("c", choices=("c", "python"), doc="sim wire: frames by the firmware's C code or Python")
+
+    def __post_init__(self) -> None:
+        # The wire protocol's START carries a whole rate of 1..200 Hz (firmware/PROTOCOL.md).
+        rate = self.sample_rate_Hz
+        if self.transport == "wire" and not (float(rate).is_integer() and 1 <= rate <= 200):
+            raise ConfigError("board.sample_rate_Hz", f"{rate} Hz: the wire transport needs a whole rate of 1..200 Hz")
 
 
 @dataclass(frozen=True)
@@ -132,7 +146,9 @@ class FaultConfig:
 
     kinds: drop (samples lost with ``probability``), late (samples delayed by ``delay_s``),
     freeze (a camera repeats its last frame), disconnect (the device goes away), reflex (the
-    arm's reflex fires).
+    arm's reflex fires); on the wire board only (``[board] transport = "wire"``): board_reset
+    (the board is powered off for ``duration_s``, then boots: clock and counters restart) and
+    cable_pull (the pty and its link vanish for ``duration_s``, then a new one appears).
     """
 
     device: str = param(choices=FAULT_DEVICES)

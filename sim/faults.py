@@ -3,7 +3,8 @@
 A :class:`FaultInjector` holds the faults of one device (``FaultConfig.device`` equal to its
 name) and answers, for a simulation time ``t_s``, whether a fault of a given kind applies. It
 is generic: the cameras and the sensor board use ``drop``, ``late``, ``freeze`` and
-``disconnect``; the arm uses ``reflex``.
+``disconnect``; the arm uses ``reflex``; the wire-level board (``[board] transport = "wire"``,
+:mod:`pbhw.sim.wire_board_rig`) uses ``board_reset`` and ``cable_pull``.
 
 Each fault is active in its window ``start_s <= t_s < start_s + duration_s`` (simulation time
 in [s]). What ``probability`` means depends on the kind:
@@ -11,8 +12,9 @@ in [s]). What ``probability`` means depends on the kind:
 * **per-event kinds** (``drop``, ``late``): every sample inside the window is affected
   independently with ``probability`` (one Bernoulli draw per :meth:`FaultInjector.fires`
   call, i.e. per sample);
-* **episode kinds** (``freeze``, ``disconnect``, ``reflex``): the whole window happens, or
-  not, with ``probability``, drawn once per fault when the injector is built.
+* **episode kinds** (``freeze``, ``disconnect``, ``reflex``, ``board_reset``, ``cable_pull``):
+  the whole window happens, or not, with ``probability``, drawn once per fault when the
+  injector is built.
 
 Randomness comes only from the ``numpy.random.Generator`` passed in (a device's own stream
 of :attr:`pbhw.sim.world.SimWorld.rngs`, or a child of it), and no draw is made when the
@@ -41,7 +43,7 @@ if TYPE_CHECKING:
 EVENT_KINDS = ("drop", "late")
 """Kinds whose ``probability`` applies per sample."""
 
-EPISODE_KINDS = ("freeze", "disconnect", "reflex")
+EPISODE_KINDS = ("freeze", "disconnect", "reflex", "board_reset", "cable_pull")
 """Kinds whose ``probability`` applies once per fault window."""
 
 T = TypeVar("T")

@@ -1,7 +1,14 @@
-"""Build the sim rig: one SimWorld, a mock of every device on it."""
+"""Build the sim rig: one SimWorld, a mock of every device on it.
+
+``[board] transport`` picks the board: ``lockstep`` (default) is the sample-level mock stepped
+with the world (:mod:`pbhw.sim.mock_board`, bit-reproducible); ``wire`` is the real serial
+driver on a pty to the wire-level mock (:mod:`pbhw.sim.wire_board_rig`; not reproducible,
+reward readings only).
+"""
 
 from __future__ import annotations
 
+from pbhw.interfaces import Device, SensorBoard
 from pbhw.kinematics import ArmKinematics
 from pbhw.rig import Rig
 from pbhw.rig_config import RigConfig
@@ -9,13 +16,23 @@ from pbhw.sim.mock_arm import MockArm
 from pbhw.sim.mock_board import MockSensorBoard
 from pbhw.sim.mock_camera import MockRgbCamera, MockRgbdCamera
 from pbhw.sim.scene import arm_xml_path
+from pbhw.sim.wire_board_rig import build_wire_board, check_board_faults
 from pbhw.sim.world import SimWorld
 
 
 def build_sim_rig(config: RigConfig) -> Rig:
-    """The MuJoCo rig of ``config.task``, deterministic for ``config.seed``."""
+    """The MuJoCo rig of ``config.task``, deterministic for ``config.seed`` (with the lockstep
+    board)."""
+    check_board_faults(config)
     world = SimWorld(config)
     faults = config.faults
+    board: SensorBoard
+    backends: tuple[Device, ...] = ()
+    if config.board.transport == "wire":
+        board, backend = build_wire_board(world, config)
+        backends = (backend,)
+    else:
+        board = MockSensorBoard(world, config.board)
     return Rig(
         config=config,
         clock=world.clock,
@@ -23,6 +40,7 @@ def build_sim_rig(config: RigConfig) -> Rig:
         arm=MockArm(world, config.arm, faults),
         finger_camera=MockRgbCamera(world, config.finger_camera, "finger_cam", "finger_camera"),
         fixed_camera=MockRgbdCamera(world, config.fixed_camera, "fixed_cam", "fixed_camera"),
-        board=MockSensorBoard(world, config.board),
+        board=board,
         world=world,
+        backends=backends,
     )
