@@ -124,7 +124,11 @@ class BlendablePrimitive(Protocol):
 
     x: float
     y0: FloatArray
-    tau: float
+
+    @property
+    def tau(self) -> float:
+        """τ [1/s], read only."""
+        ...
 
     def acceleration(self, y: FloatArray, yd: FloatArray, state: Any) -> FloatArray:
         """Desired acceleration (3,) [m/s²] at the current phase ``x`` and start ``y0``."""

@@ -49,6 +49,7 @@ from pbhw.samples import FloatArray
 __all__ = ["SAC", "BlendEnv", "QNetwork", "ReplayBuffer", "SACConfig", "TrainStats"]
 
 _SAC_FORMAT = "pbhw.sac/1"
+_BUFFER_FIELDS = ("obs", "action", "reward", "next_obs", "done")
 
 
 class BlendEnv(Protocol):
@@ -134,6 +135,31 @@ class ReplayBuffer:
         self.done[i] = float(done)
         self._next = (i + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The stored transitions, write position and sampler state (tensors, numbers and a
+        JSON-able dict; loadable with ``weights_only=True``), to resume learning exactly."""
+        n = self._size
+        return {
+            "capacity": self.capacity,
+            "next": self._next,
+            "size": n,
+            **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in _BUFFER_FIELDS},
+            "rng": self._rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`state_dict`; the capacity and array widths must match."""
+        if int(state["capacity"]) != self.capacity:
+            raise BlendingCheckpointError(f"replay buffer capacity {state['capacity']}, this one {self.capacity}")
+        n = int(state["size"])
+        for k in _BUFFER_FIELDS:
+            arr = np.asarray(state[k], dtype=np.float32)
+            if arr.shape[1:] != getattr(self, k).shape[1:]:
+                raise BlendingCheckpointError(f"replay buffer field {k} has shape {arr.shape}")
+            getattr(self, k)[:n] = arr
+        self._size, self._next = n, int(state["next"])
+        self._rng.bit_generator.state = state["rng"]
 
     def sample(self, batch_size: int) -> tuple[torch.Tensor, ...]:
         """(s (B, D), a (B, M), r (B,), s' (B, D), done (B,)) as float32 tensors."""
@@ -244,9 +270,11 @@ class SAC:
 
     # learning ------------------------------------------------------------------------
 
-    def update(self) -> dict[str, float]:
+    def update(self, update_actor: bool = True) -> dict[str, float]:
         """One gradient step of critics, actor and temperature, then the Polyak update.
 
+        ``update_actor=False`` steps the critics (and their targets) only: a warm-up that fits
+        Q to the buffer before it steers an actor initialised otherwise (e.g. by imitation).
         Returns the losses and α as floats (critic, actor, alpha, entropy estimate)."""
         cfg = self.config
         obs, act, rew, nxt, done = self.buffer.sample(cfg.batch_size)
@@ -267,16 +295,16 @@ class SAC:
         a_new, logp = self.actor.sample(obs, self._gen)
         q_new = torch.min(self.q1(n_obs, a_new), self.q2(n_obs, a_new))
         actor_loss = (alpha * logp - q_new).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-        # The actor step also left gradients on the critics; they are cleared by the next
-        # critic step's zero_grad before they could be applied.
-
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
+        if update_actor:
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            # The actor step also left gradients on the critics; they are cleared by the next
+            # critic step's zero_grad before they could be applied.
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
 
         with torch.no_grad():
             for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
@@ -361,6 +389,8 @@ class SAC:
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "alpha_opt": self.alpha_opt.state_dict(),
+            "noise_rng": self._gen.get_state(),
+            "np_rng": self._np_rng.bit_generator.state,
         }
 
     def save(self, path: str | Path) -> None:
@@ -393,6 +423,9 @@ class SAC:
         self.critic_opt.load_state_dict(ckpt["critic_opt"])
         self.alpha_opt.load_state_dict(ckpt["alpha_opt"])
         self.updates = int(ckpt["updates"])
+        if "noise_rng" in ckpt:  # exploration and target-noise streams continue where they were
+            self._gen.set_state(ckpt["noise_rng"])
+            self._np_rng.bit_generator.state = ckpt["np_rng"]
 
     @classmethod
     def load(cls, path: str | Path) -> SAC:

@@ -1,0 +1,566 @@
+"""Training the two blending strategies over fixed skills (paper section III-D).
+
+Both learners run their episodes through the evaluation's trial protocol
+(:class:`pbhw.training_episode.EpisodeRunner`: :class:`~pbhw.eval_protocol.TrialRunner` on a
+fresh seeded sim rig, with a :class:`pbhw.blend_policy.BlendPolicy`), so training and evaluation
+share one control loop. Both checkpoint after every episode (JSON for REPS; a torch file,
+``weights_only``-loadable, for SAC) and resume from it bit for bit, and both record a
+:class:`~pbhw.training_curve.TrainingCurve`.
+
+**Time-dependent strategy** (:func:`train_time_blending`, eq. 4): episodic REPS
+(:class:`pbhw.reps.REPS`) over θ (L·M values) on the episode return
+(:class:`~pbhw.training_episode.RewardConfig`). The search starts at the *sequential prior*
+(:func:`sequential_theta`): at each basis centre the skill that a fixed schedule of the skill
+durations (baseline 1's order and durations) would be running gets logit ``prior_logit``, the
+others 0 — REPS then learns where to overlap, shorten or hold skills.
+
+**State-dependent strategy** (:func:`train_state_blending`, eq. 5): SAC (:class:`pbhw.sac.SAC`)
+on s_t through :class:`TrialBlendEnv`, a :class:`pbhw.sac.BlendEnv` whose episodes are trials:
+the trial runs in a worker thread and its policy asks the agent for the ratios every
+``decision_every`` policy steps (action repeat, so that γ spans the several seconds of a task),
+holding them in between. The step reward is the episode return spread over time
+(:class:`~pbhw.training_episode.StepReward`). A timeout ends the episode as terminal: the time
+limit belongs to the task as the evaluation scores it. The agent's actor is first fitted by
+cross-entropy to a teacher's ratios (the trained time strategy: the states its rollouts visit
+and the ratios it chose there, also put in the replay buffer as actions), the critics are
+warmed up on those transitions with the actor held, then SAC runs on its own episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pbhw.blend_policy import BlendPolicy
+from pbhw.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy
+from pbhw.blending_state import AblationMask, BlendingState
+from pbhw.dmp import DMP
+from pbhw.errors import ConfigError, PbhwError
+from pbhw.eval_protocol import TrialInterruptedError
+from pbhw.reps import REPS
+from pbhw.sac import SAC, SACConfig
+from pbhw.samples import FloatArray
+from pbhw.training_curve import TrainingCurve, read_checkpoint, write_checkpoint
+from pbhw.training_episode import EpisodeResult, EpisodeRunner, StepReward
+
+__all__ = [
+    "Progress",
+    "StateBlendConfig",
+    "TimeBlendConfig",
+    "TrainedBlend",
+    "TrialBlendEnv",
+    "ratios_to_action",
+    "run_reps",
+    "sequential_theta",
+    "time_strategy",
+    "train_state_blending",
+    "train_time_blending",
+]
+
+Progress = Callable[[int, int, EpisodeResult | None], None]
+"""Called as (episodes done, episodes total, last result) after every episode."""
+
+
+@dataclass
+class TrainedBlend:
+    """What a blending trainer returns: the policy, its curve and summary figures."""
+
+    policy: BlendPolicy
+    curve: TrainingCurve
+    episodes: int
+    wall_s: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _no_progress(done: int, total: int, result: EpisodeResult | None) -> None:
+    return None
+
+
+# --------------------------------------------------------------------------- time blending
+
+
+def sequential_theta(strategy: TimeBlendingStrategy, durations_s: Sequence[float], prior_logit: float) -> FloatArray:
+    """θ (L·M,) that reproduces a fixed schedule: at basis centre c_l the skill m whose slot
+    [Σ_{<m} T, Σ_{≤m} T) holds c_l (the last skill beyond the end) gets ``prior_logit``."""
+    if len(durations_s) != strategy.n_primitives:
+        raise ConfigError("train.durations", f"{len(durations_s)} durations for {strategy.n_primitives} skills")
+    ends = np.cumsum(np.asarray(durations_s, dtype=float))
+    theta = np.zeros((strategy.n_bases, strategy.n_primitives))
+    for i_basis, c in enumerate(strategy.centres_s):
+        m = min(int(np.searchsorted(ends, c, side="right")), strategy.n_primitives - 1)
+        theta[i_basis, m] = prior_logit
+    return theta.reshape(-1)
+
+
+@dataclass(frozen=True)
+class TimeBlendConfig:
+    """REPS over the time-blending parameters.
+
+    Attributes:
+        n_bases: L, time bases over the schedule.
+        iterations: REPS updates.
+        samples: Episodes per update.
+        epsilon: KL bound per update [nats].
+        init_std: Initial search standard deviation of every θ_{l,m}.
+        min_std: Floor of the search standard deviation.
+        prior_logit: Logit of the scheduled skill in the initial mean (:func:`sequential_theta`).
+        horizon_scale: The bases span this multiple of the summed skill durations.
+    """
+
+    n_bases: int = 8
+    iterations: int = 6
+    samples: int = 8
+    epsilon: float = 0.5
+    init_std: float = 1.5
+    min_std: float = 0.05
+    prior_logit: float = 4.0
+    horizon_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.n_bases < 1 or self.iterations < 1 or self.samples < 2:
+            raise ConfigError("train.blend-time", "need n_bases >= 1, iterations >= 1 and samples >= 2")
+
+
+def time_strategy(durations_s: Sequence[float], cfg: TimeBlendConfig) -> TimeBlendingStrategy:
+    """The time strategy over the schedule of ``durations_s`` [s], at its sequential prior."""
+    horizon = float(np.sum(durations_s)) * cfg.horizon_scale
+    strategy = TimeBlendingStrategy(len(durations_s), cfg.n_bases, horizon)
+    strategy.theta = sequential_theta(strategy, durations_s, cfg.prior_logit)
+    return strategy
+
+
+def run_reps(
+    kind: str,
+    task: str,
+    policy: BlendPolicy,
+    apply: Callable[[FloatArray], None],
+    reps: REPS,
+    iterations: int,
+    samples: int,
+    runner: EpisodeRunner,
+    *,
+    config: Mapping[str, Any] | None = None,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: Progress = _no_progress,
+) -> TrainedBlend:
+    """Episodic REPS over whatever ``apply(θ)`` sets in ``policy``: ``iterations`` updates of
+    ``samples`` episodes each, episode ``i·samples + j`` (iteration i, sample j) being trial
+    index ``i·samples + j`` of ``runner``. The JSON ``checkpoint`` (kind, task, REPS state, the
+    current batch and its returns, the curve) is written after every episode; with ``resume``
+    an existing one is continued from its last finished episode, bit for bit. At the end
+    ``apply`` gets the search mean."""
+    curve = TrainingCurve(kind, task)
+    batch: list[list[float]] = []
+    returns: list[float] = []
+    kls: list[float] = []
+    wall0, wall_before = time.perf_counter(), 0.0
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        doc = read_checkpoint(checkpoint, kind, task)
+        reps = REPS.from_state_dict(doc["reps"])
+        curve = TrainingCurve.from_json(doc["curve"])
+        batch, returns, kls, wall_before = doc["batch"], doc["returns"], doc["kl"], float(doc["wall_s"])
+    total = iterations * samples
+
+    def save() -> None:
+        if checkpoint is not None:
+            write_checkpoint(
+                checkpoint,
+                {
+                    "kind": kind, "task": task, "config": dict(config or {}), "reps": reps.state_dict(),
+                    "curve": curve.to_json(), "batch": batch, "returns": returns, "kl": kls,
+                    "wall_s": wall_before + time.perf_counter() - wall0,
+                },
+            )  # fmt: skip
+
+    progress(len(curve.rows), total, None)
+    while reps.iteration < iterations:
+        if not batch:
+            batch = reps.ask(samples).tolist()
+            returns = []
+        for j in range(len(returns), samples):
+            apply(np.asarray(batch[j]))
+            result = runner.run(policy, reps.iteration * samples + j)
+            returns.append(result.ret)
+            curve.add(reps.iteration, result)
+            save()
+            progress(len(curve.rows), total, result)
+        kls.append(reps.tell(np.asarray(batch), np.asarray(returns)).kl)
+        batch, returns = [], []
+        save()
+    apply(reps.mean)
+    return TrainedBlend(
+        policy, curve, len(curve.rows), wall_before + time.perf_counter() - wall0,
+        {"kl_per_update": kls, "final_std_mean": float(np.mean(reps.std)), "reps_iterations": reps.iteration},
+    )  # fmt: skip
+
+
+def train_time_blending(
+    task: str,
+    dmps: Mapping[str, DMP],
+    durations_s: Mapping[str, float],
+    runner: EpisodeRunner,
+    cfg: TimeBlendConfig | None = None,
+    *,
+    seed: int = 0,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: Progress = _no_progress,
+) -> TrainedBlend:
+    """REPS on θ of the time strategy over ``dmps``, from the sequential prior of
+    ``durations_s`` (module docstring; episodes, checkpoints and resume as in :func:`run_reps`)."""
+    cfg = cfg or TimeBlendConfig()
+    strategy = time_strategy([durations_s[s] for s in dmps], cfg)
+    policy = BlendPolicy("blend-time", task, dmps, strategy)
+    reps = REPS(strategy.theta, cfg.init_std, epsilon=cfg.epsilon, min_std=cfg.min_std, seed=seed)
+
+    def apply(theta: FloatArray) -> None:
+        strategy.theta = theta
+
+    return run_reps(
+        "blend-time", task, policy, apply, reps, cfg.iterations, cfg.samples, runner,
+        config=asdict(cfg), checkpoint=checkpoint, resume=resume, progress=progress,
+    )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- state blending
+
+
+def ratios_to_action(ratios: FloatArray, logit_scale: float, limit: float = 0.995) -> FloatArray:
+    """A squashed action a ∈ (−limit, limit)^M with softmax(k·a) ≈ ``ratios`` (exact while the
+    centred log-ratios fit in the box): a = (log β − mean log β) / k, clipped."""
+    logr = np.log(np.clip(np.asarray(ratios, dtype=float), 1e-12, 1.0))
+    a = (logr - logr.mean()) / logit_scale
+    out: FloatArray = np.clip(a, -limit, limit)
+    return out
+
+
+class _AgentRatios(BlendingStrategy):
+    """The ratios come from outside (the agent, through :class:`TrialBlendEnv`); every
+    ``decision_every`` calls it hands the state to ``exchange`` and holds its answer."""
+
+    def __init__(self, n_primitives: int, decision_every: int, exchange: Callable[[float, BlendingState], FloatArray]):
+        self._m = n_primitives
+        self.decision_every = decision_every
+        self.exchange = exchange
+        self._calls = 0
+        self._held: FloatArray = np.full(n_primitives, 1.0 / n_primitives)
+
+    @property
+    def n_primitives(self) -> int:
+        return self._m
+
+    def reset(self) -> None:
+        self._calls = 0
+
+    def ratios(self, t_s: float, state: BlendingState | FloatArray | None = None) -> FloatArray:
+        if self._calls % self.decision_every == 0:
+            if not isinstance(state, BlendingState):
+                raise PbhwError("the agent's blending strategy needs the BlendingState s_t")
+            self._held = self.exchange(t_s, state)
+        self._calls += 1
+        return self._held
+
+
+_STOP = object()
+
+
+class TrialBlendEnv:
+    """:class:`pbhw.sac.BlendEnv` whose episodes are evaluation trials (module docstring).
+
+    :meth:`reset` starts trial ``next_index`` of ``runner`` in a worker thread and returns the
+    first decision's s_t (D,) (masked by ``mask``); :meth:`step` hands the ratios to the trial
+    and returns the next decision's state, the reward since the last decision and whether the
+    trial ended. After an episode, :attr:`last_result` is its
+    :class:`~pbhw.training_episode.EpisodeResult` and :attr:`last_t_s` the time [s] into the
+    policy phase of the last decision (what a time-based teacher needs).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        dmps: Mapping[str, DMP],
+        runner: EpisodeRunner,
+        decision_every: int = 10,
+        mask: AblationMask | None = None,
+        first_index: int = 0,
+    ) -> None:
+        self.task = task
+        self.runner = runner
+        self.mask = mask or AblationMask()
+        self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange)
+        self.policy = BlendPolicy("blend-state", task, dmps, self.strategy)
+        self.next_index = first_index
+        self.last_result: EpisodeResult | None = None
+        self.last_t_s = 0.0
+        self._to_agent: queue.Queue[tuple[str, Any, float]] = queue.Queue()
+        self._to_trial: queue.Queue[Any] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._reward = StepReward(task, runner.reward)
+        self._last_obs: FloatArray = np.zeros(BlendingState.size())
+        self._last_decision_t = 0.0
+
+    # trial side (worker thread) ---------------------------------------------------------
+    def _exchange(self, t_s: float, state: BlendingState) -> FloatArray:
+        r = self._reward.step(t_s - self._last_decision_t)
+        self._last_decision_t = t_s
+        self._to_agent.put(("obs", (state.vector(self.mask), t_s), r))
+        answer = self._to_trial.get()
+        if answer is _STOP:
+            raise TrialInterruptedError("training environment closed")
+        return np.asarray(answer, dtype=float)
+
+    def _run(self, index: int) -> None:
+        try:
+            result = self.runner.run(self.policy, index, on_reward=self._reward.observe)
+            self._to_agent.put(("done", result, 0.0))
+        except BaseException as exc:  # handed to the agent side, re-raised there
+            self._to_agent.put(("error", exc, 0.0))
+
+    # agent side -------------------------------------------------------------------------
+    def _receive(self) -> tuple[FloatArray, float, bool]:
+        kind, payload, r = self._to_agent.get()
+        if kind == "obs":
+            obs, t_s = payload
+            self._last_obs, self.last_t_s = obs, float(t_s)
+            return obs, r, False
+        self._join()
+        if kind == "error":
+            raise payload
+        self.last_result = payload
+        dt = max(0.0, payload.duration_s - self._last_decision_t)
+        return self._last_obs, self._reward.final(payload, dt), True
+
+    def reset(self) -> FloatArray:
+        """Start the next episode; its first state s_0 (D,)."""
+        self.close()
+        self._reward = StepReward(self.task, self.runner.reward)
+        self._last_decision_t = 0.0
+        self.last_result = None
+        index = self.next_index
+        self.next_index += 1
+        self._thread = threading.Thread(target=self._run, args=(index,), name=f"trial-{index}", daemon=True)
+        self._thread.start()
+        obs, _, done = self._receive()
+        if done:
+            cause = self.last_result.cause if self.last_result else "?"
+            raise PbhwError(f"training episode {index} ended before its first policy step ({cause})")
+        return obs
+
+    def step(self, ratios: FloatArray) -> tuple[FloatArray, float, bool]:
+        """Apply β (M,) until the next decision: (s_next (D,), reward, episode over)."""
+        self._to_trial.put(np.asarray(ratios, dtype=float))
+        return self._receive()
+
+    def _join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def close(self) -> None:
+        """Stop a trial still running (the arm is braked, its log discarded)."""
+        if self._thread is not None and self._thread.is_alive():
+            self._to_trial.put(_STOP)
+            while self._thread.is_alive():
+                try:
+                    self._to_agent.get(timeout=0.1)
+                except queue.Empty:
+                    pass
+                else:
+                    self._to_trial.put(_STOP)
+        self._join()
+        self._to_agent = queue.Queue()
+        self._to_trial = queue.Queue()
+
+
+@dataclass(frozen=True)
+class StateBlendConfig:
+    """SAC over the state-blending network.
+
+    Attributes:
+        teacher_episodes: Rollouts of the teacher (time strategy) for imitation and replay.
+        episodes: SAC's own episodes after that.
+        decision_every: Policy steps per agent decision (action repeat).
+        bc_steps: Gradient steps of the imitation fit (batch 256).
+        bc_lr: Its Adam step size.
+        bc_log_std: Exploration log σ the imitation fit sets (the actor's log-σ head bias).
+        critic_warmup: Critic-only updates on the teacher's transitions before SAC.
+        updates_per_step: SAC updates per agent decision (run after each episode).
+        sac: SAC hyper-parameters (its seed is set from the training seed).
+    """
+
+    teacher_episodes: int = 6
+    episodes: int = 18
+    decision_every: int = 10
+    bc_steps: int = 1500
+    bc_lr: float = 1e-3
+    bc_log_std: float = -1.5
+    critic_warmup: int = 1000
+    updates_per_step: int = 1
+    sac: SACConfig = field(
+        default_factory=lambda: SACConfig(
+            gamma=0.98, batch_size=128, lr_actor=1e-4, init_alpha=0.02, buffer_size=50_000
+        )
+    )
+
+    def __post_init__(self) -> None:
+        if self.teacher_episodes < 1 or self.episodes < 0 or self.decision_every < 1:
+            raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
+
+
+def _imitate(agent: SAC, states: FloatArray, ratios: FloatArray, cfg: StateBlendConfig, seed: int) -> float:
+    """Fit the actor's deterministic blend to the teacher's ratios (cross-entropy); returns the
+    final mean total-variation distance between the two."""
+    actor = agent.actor
+    obs = torch.as_tensor(states, dtype=torch.float32)
+    target = torch.as_tensor(ratios, dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam([*actor.trunk.parameters(), *actor.mean.parameters()], lr=cfg.bc_lr)
+    for _ in range(cfg.bc_steps):
+        idx = torch.randint(0, len(obs), (min(256, len(obs)),), generator=gen)
+        logits = actor.logit_scale * actor.deterministic(obs[idx])
+        loss = -(target[idx] * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        torch.nn.init.zeros_(actor.log_std.weight)
+        torch.nn.init.constant_(actor.log_std.bias, cfg.bc_log_std)
+        tv = 0.5 * (actor.blend(obs) - target).abs().sum(-1).mean()
+    return float(tv)
+
+
+def _run_sac_episode(
+    env: TrialBlendEnv, agent: SAC, choose: Callable[[FloatArray], tuple[FloatArray, FloatArray]]
+) -> tuple[EpisodeResult, int, list[FloatArray], list[FloatArray]]:
+    """One episode: ``choose(obs) -> (action, ratios)`` each decision; transitions go to the
+    buffer. Returns the result, the decisions taken and the (states, ratios) visited."""
+    obs = env.reset()
+    n = 0
+    states, chosen = [], []
+    while True:
+        action, ratios = choose(obs)
+        states.append(obs)
+        chosen.append(ratios)
+        nxt, reward, done = env.step(ratios)
+        agent.buffer.add(obs, action, reward, nxt, done)
+        n += 1
+        obs = nxt
+        if done:
+            assert env.last_result is not None
+            return env.last_result, n, states, chosen
+
+
+def train_state_blending(
+    task: str,
+    dmps: Mapping[str, DMP],
+    teacher: TimeBlendingStrategy,
+    runner: EpisodeRunner,
+    cfg: StateBlendConfig | None = None,
+    *,
+    seed: int = 0,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: Progress = _no_progress,
+) -> TrainedBlend:
+    """Imitation of ``teacher`` then SAC on s_t (see the module docstring). Teacher episodes
+    are trial indices 0.., SAC's follow; ``checkpoint`` (a torch file) is written after every
+    episode and, with ``resume``, continued from."""
+    cfg = cfg or StateBlendConfig()
+    sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": seed})
+    agent = SAC(BlendingState.size(), len(dmps), sac_cfg)
+    curve = TrainingCurve("blend-state", task)
+    teacher_states: list[FloatArray] = []
+    teacher_ratios: list[FloatArray] = []
+    phase, done_eps, wall_before, bc_tv = "teacher", 0, 0.0, float("nan")
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        ck = torch.load(Path(checkpoint), map_location="cpu", weights_only=True)
+        if ck.get("kind") != "blend-state" or ck.get("task") != task:
+            raise ConfigError("train.resume", f"{checkpoint} is not a blend-state checkpoint for {task!r}")
+        agent.load_state_dict(ck["sac"], source=str(checkpoint))
+        agent.buffer.load_state_dict(ck["buffer"])
+        curve = TrainingCurve.from_json(ck["curve"])
+        teacher_states = list(np.asarray(ck["teacher_states"]))
+        teacher_ratios = list(np.asarray(ck["teacher_ratios"]))
+        phase, done_eps, wall_before, bc_tv = ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"]
+    wall0 = time.perf_counter()
+    total = cfg.teacher_episodes + cfg.episodes
+    env = TrialBlendEnv(task, dmps, runner, cfg.decision_every, first_index=done_eps)
+
+    def save() -> None:
+        if checkpoint is None:
+            return
+        Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(checkpoint).with_suffix(".tmp")
+        torch.save(
+            {
+                "kind": "blend-state", "task": task, "phase": phase, "episodes_done": done_eps,
+                "sac": agent.state_dict(), "buffer": agent.buffer.state_dict(), "curve": curve.to_json(),
+                "teacher_states": torch.as_tensor(np.asarray(teacher_states).reshape(-1, BlendingState.size())),
+                "teacher_ratios": torch.as_tensor(np.asarray(teacher_ratios).reshape(-1, len(dmps))),
+                "wall_s": wall_before + time.perf_counter() - wall0, "bc_tv": bc_tv,
+            },
+            tmp,
+        )  # fmt: skip
+        tmp.replace(checkpoint)
+
+    def teacher_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        r = teacher.ratios(env.last_t_s)
+        return ratios_to_action(r, agent.actor.logit_scale), r
+
+    def agent_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        a = agent.act(obs)
+        return a, agent.ratios(a)
+
+    progress(done_eps, total, None)
+    try:
+        while done_eps < cfg.teacher_episodes:
+            result, _, states, ratios = _run_sac_episode(env, agent, teacher_choice)
+            teacher_states += states
+            teacher_ratios += ratios
+            curve.add(0, result)
+            done_eps += 1
+            save()
+            progress(done_eps, total, result)
+        if phase == "teacher":
+            st = np.asarray(teacher_states)
+            agent.set_normalization(st.mean(axis=0), np.maximum(st.std(axis=0), 1e-2))
+            bc_tv = _imitate(agent, st, np.asarray(teacher_ratios), cfg, seed)
+            for _ in range(cfg.critic_warmup):
+                agent.update(update_actor=False)
+            phase = "sac"
+            save()
+        while done_eps < total:
+            result, n, _, _ = _run_sac_episode(env, agent, agent_choice)
+            for _ in range(n * cfg.updates_per_step):
+                agent.update()
+            curve.add(1, result)
+            done_eps += 1
+            save()
+            progress(done_eps, total, result)
+    finally:
+        env.close()
+    strategy = agent.strategy()
+    policy = BlendPolicy("blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask))
+    return TrainedBlend(
+        policy, curve, done_eps, wall_before + time.perf_counter() - wall0,
+        {"imitation_tv": bc_tv, "sac_updates": agent.updates, "alpha": agent.alpha},
+    )  # fmt: skip
+
+
+def evaluate_policy(policy: BlendPolicy, runner: EpisodeRunner, indices: Sequence[int]) -> list[EpisodeResult]:
+    """Episodes of ``policy`` (deterministic) at the given trial indices of ``runner``."""
+    return [runner.run(policy, i) for i in indices]
+
+
+def success_rate(results: Sequence[EpisodeResult]) -> float:
+    return float(np.mean([r.success for r in results])) if results else math.nan

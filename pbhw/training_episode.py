@@ -1,0 +1,209 @@
+"""Training episodes through the evaluation's own trial protocol, and their reward.
+
+Every training episode of every learned method is one trial of :mod:`pbhw.eval_protocol`
+(seeded start in the start cube, safe move, reset check, the policy until success is held or
+the time limit, retract), run by the same :class:`~pbhw.eval_protocol.TrialRunner` on a fresh
+sim rig seeded for it, so what is trained is exactly what is evaluated. Training starts are
+drawn with run seed ``TRAIN_SEED_OFFSET + seed``, disjoint from the evaluation's (run seed 0 by
+default): a policy is never scored on a start it was trained on.
+
+Reward (:class:`RewardConfig`), from the reward sensor and the measured motion:
+
+    R = success_bonus · success + progress_weight · progress − time_cost_per_s · duration
+        − accel_cost_per_m_s2 · mean_xyz(peak |ÿ|)
+
+``progress`` is the highest task reading of the trial (cap / dial angle, breaker on) over the
+success threshold, clipped to [0, 1]; ``duration`` is the time to success (or the whole policy
+phase), ``peak |ÿ|`` the trial's filtered peak end-effector acceleration per axis (the
+metrics of Table II). The time and acceleration costs are what make a learner prefer short,
+smooth motions (Table II: blending shorter and smoother). :class:`StepReward` spreads the same
+return over policy steps (progress increments and time cost as they happen, success and
+acceleration terms at the end) for SAC; the per-step rewards of an episode sum to R.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pbhw.demonstrator import SUCCESS_THRESHOLD
+from pbhw.errors import ConfigError, PbhwError
+from pbhw.eval_protocol import ProtocolConfig, TrialRecord, TrialRunner, TrialSpec, task_value
+from pbhw.policy import Policy
+from pbhw.samples import RewardSample
+
+__all__ = ["TRAIN_SEED_OFFSET", "EpisodeResult", "EpisodeRunner", "RewardConfig", "StepReward"]
+
+TRAIN_SEED_OFFSET = 10_000
+"""Training episodes use run seed ``TRAIN_SEED_OFFSET + seed`` (evaluation: the run's seed)."""
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Weights of the episode return (see the module docstring).
+
+    Attributes:
+        success_bonus: For a held success [-].
+        progress_weight: For the best reading over the success threshold, in [0, 1] [-].
+        time_cost_per_s: Per second of the policy phase (to success) [1/s].
+        accel_cost_per_m_s2: Per m/s² of the mean over x, y, z of the peak acceleration [s²/m].
+    """
+
+    success_bonus: float = 1.0
+    progress_weight: float = 1.0
+    time_cost_per_s: float = 0.05
+    accel_cost_per_m_s2: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"reward.{name}", f"must be finite and >= 0, got {value}")
+
+    def episode_return(self, success: bool, progress: float, duration_s: float, peak_accel_m_s2: Any) -> float:
+        """R for one episode."""
+        peak = float(np.mean(np.asarray(peak_accel_m_s2, dtype=float)))
+        return float(
+            self.success_bonus * float(success)
+            + self.progress_weight * float(np.clip(progress, 0.0, 1.0))
+            - self.time_cost_per_s * float(duration_s)
+            - self.accel_cost_per_m_s2 * peak
+        )
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One training episode.
+
+    Attributes:
+        index: Episode index (the trial index of its start).
+        success: Held success read from the reward sensor.
+        progress: Best reading / success threshold, in [0, 1].
+        duration_s: Policy phase until success (or its end) [s].
+        max_accel_m_s2: Filtered peak end-effector acceleration per axis (3,) [m/s²].
+        cause: Why it failed ("" on success).
+        ret: The return R.
+        wall_s: Wall-clock time of the trial [s].
+    """
+
+    index: int
+    success: bool
+    progress: float
+    duration_s: float
+    max_accel_m_s2: tuple[float, float, float]
+    cause: str
+    ret: float
+    wall_s: float
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _ObservedTrialRunner(TrialRunner):
+    """The protocol's TrialRunner, unchanged, that also hands every reward reading it takes
+    (as the task value) to ``on_reward`` and keeps the best one."""
+
+    def __init__(self, *args: Any, on_reward: Callable[[float], None] | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.on_reward = on_reward
+        self.best_value = -math.inf
+
+    def _read_reward(self, now_s: float) -> RewardSample | None:
+        sample = super()._read_reward(now_s)
+        if sample is not None and self.phase == "policy":
+            value = task_value(self.spec.task, sample)
+            self.best_value = max(self.best_value, value)
+            if self.on_reward is not None:
+                self.on_reward(value)
+        return sample
+
+
+def progress_of(task: str, value: float) -> float:
+    """A task reading (cap / dial angle [rad], breaker 1/0) as progress in [0, 1]."""
+    return float(np.clip(value / SUCCESS_THRESHOLD[task], 0.0, 1.0)) if math.isfinite(value) else 0.0
+
+
+@dataclass
+class EpisodeRunner:
+    """Runs training episodes of one task as evaluation trials (see the module docstring).
+
+    Attributes:
+        task: The task.
+        seed: Training seed; episode i starts where evaluation trial i of run seed
+            ``TRAIN_SEED_OFFSET + seed`` would.
+        reward: The return's weights.
+        protocol: The trial protocol (the evaluation's defaults).
+        rig: ``"sim"`` or a sim rig config file.
+        log_dir: Where the episodes' trial logs go (default: a temporary folder, deleted).
+    """
+
+    task: str
+    seed: int = 0
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    rig: str = "sim"
+    log_dir: str | None = None
+
+    def spec(self, index: int, method: str, log_path: str) -> TrialSpec:
+        """The trial spec of episode ``index``."""
+        return TrialSpec(
+            task=self.task, method=method, ablation="all", index=index, run_seed=TRAIN_SEED_OFFSET + self.seed,
+            rig=self.rig, log_path=log_path, protocol=self.protocol,
+        )  # fmt: skip
+
+    def run(self, policy: Policy, index: int, on_reward: Callable[[float], None] | None = None) -> EpisodeResult:
+        """Episode ``index`` with ``policy`` on a fresh sim rig; ``on_reward`` sees each reward
+        reading of the policy phase (the task value) as it is taken."""
+        from pbhw.rig import open_rig, resolve_config
+
+        with tempfile.TemporaryDirectory(prefix="pbhw-train-") as tmp:
+            log_path = str(Path(self.log_dir or tmp) / f"episode_{index:05d}.h5")
+            spec = self.spec(index, policy.name, log_path)
+            config = resolve_config(spec.rig, task=spec.task, seed=spec.trial_seed)
+            if config.kind != "sim":
+                raise PbhwError(f"training runs on a sim rig, got {config.kind!r} ({self.rig})")
+            with open_rig(config=config) as rig:
+                runner = _ObservedTrialRunner(rig, spec, policy, on_reward=on_reward)
+                record: TrialRecord = runner.run()
+        out = record.outcome
+        progress = 1.0 if out.success else progress_of(self.task, runner.best_value)
+        peak = tuple(float(a) for a in np.asarray(out.max_accel_m_s2, dtype=float))
+        ret = self.reward.episode_return(out.success, progress, out.duration_s, peak)
+        return EpisodeResult(
+            index=index, success=bool(out.success), progress=progress, duration_s=float(out.duration_s),
+            max_accel_m_s2=(peak[0], peak[1], peak[2]), cause=out.cause, ret=ret, wall_s=record.wall_s,
+        )  # fmt: skip
+
+
+class StepReward:
+    """The episode return spread over policy steps (see the module docstring): each call of
+    :meth:`step` returns the progress gained since the last call minus the time cost of the
+    elapsed time; :meth:`final` the rest of R once the episode's outcome is known."""
+
+    def __init__(self, task: str, config: RewardConfig) -> None:
+        self.task = task
+        self.config = config
+        self._best = 0.0
+        self._credited = 0.0
+
+    def observe(self, value: float) -> None:
+        """A reward reading (task value) was taken."""
+        self._best = max(self._best, progress_of(self.task, value))
+
+    def step(self, dt_s: float) -> float:
+        gained = self._best - self._credited
+        self._credited = self._best
+        return float(self.config.progress_weight * gained - self.config.time_cost_per_s * dt_s)
+
+    def final(self, result: EpisodeResult, dt_s: float) -> float:
+        """The last step's reward: progress and time as in :meth:`step` (to the episode's
+        progress), plus the success bonus, minus the acceleration cost."""
+        self._best = max(self._best, result.progress)
+        r = self.step(dt_s)
+        peak = float(np.mean(result.max_accel_m_s2))
+        return float(r + self.config.success_bonus * float(result.success) - self.config.accel_cost_per_m_s2 * peak)

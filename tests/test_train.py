@@ -1,0 +1,195 @@
+"""Trained blended policies: artifacts (round trip through ``pbhw.policy.load_policy``, task
+mismatch), the training loops on a tiny budget through the real trial protocol (they run,
+change the parameters, checkpoint and resume), and the ``pbhw train`` command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pbhw.blend_policy import BlendPolicy, write_artifact
+from pbhw.blend_training import (
+    StateBlendConfig,
+    TimeBlendConfig,
+    ratios_to_action,
+    sequential_theta,
+    time_strategy,
+    train_state_blending,
+    train_time_blending,
+)
+from pbhw.blending import StateBlendingStrategy, TimeBlendingStrategy, softmax
+from pbhw.blending_state import BlendingState, Entry
+from pbhw.demonstrator import task_skills
+from pbhw.dmp import DMP, SKILLS
+from pbhw.eval_protocol import ProtocolConfig
+from pbhw.no_blend import monolithic_skill, no_blend_policy, policy_state_dict
+from pbhw.policy import Policy, PolicyArtifactError, PolicyContext, load_policy
+from pbhw.samples import RobotState
+from pbhw.training_episode import EpisodeRunner, RewardConfig
+
+torch.set_num_threads(1)
+TASK = "open_cap"
+# A short protocol: the whole trial (move, reset check, policy, retract) is ~2 s of sim time.
+SHORT = ProtocolConfig(time_limit_s=0.3, success_hold_s=0.1, min_move_s=0.4, settle_s=0.05, retract_s=0.2)
+
+
+def _dmps(seed: int = 0, task: str = TASK) -> dict[str, DMP]:
+    """The task's skills with small random weights and goals (not trained: for the plumbing)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name in task_skills(task):
+        dmp = DMP(SKILLS[name], goals={s: rng.normal(size=3 if s == "f_c" else 4 if s != "p_c" else 2)
+                                       for s in SKILLS[name].goal_sources})  # fmt: skip
+        dmp.set_params(0.01 * rng.standard_normal(dmp.n_params))
+        out[name] = dmp
+    return out
+
+
+def _state(t: float, rng: np.random.Generator) -> BlendingState:
+    sizes = {"b_f": 4, "b_n": 4, "f_c": 3, "p_c": 2, "d_f": 3, "d_n": 3}
+    entries = {k: Entry(rng.normal(size=n) * (50 if k.startswith("b") else 0.05), 0.0, bool(rng.random() > 0.2))
+               for k, n in sizes.items()}  # fmt: skip
+    return BlendingState(time_s=t, entries=entries, p_ee_m=np.array([0.5, 0.0, 0.3]))
+
+
+def _robot(t: float, p: np.ndarray) -> RobotState:
+    T = np.eye(4)
+    T[:3, 3] = p
+    z = np.zeros(7)
+    return RobotState(t, t, z, z, z, z, z, T)
+
+
+def _rollout(policy: Policy, n: int = 30, seed: int = 3) -> np.ndarray:
+    """Actions of ``policy`` over a fixed synthetic episode (n steps of 10 ms)."""
+    rng = np.random.default_rng(seed)
+    policy.reset(PolicyContext(TASK, 0, 0, period_s=0.01))
+    out = []
+    for i in range(n):
+        t = 0.01 * i
+        p = np.array([0.5, 0.0, 0.3]) + 0.01 * np.array([np.sin(t), np.cos(t), t])
+        action = policy.act(_robot(t, p), _state(t, rng))
+        out.append(np.concatenate([action.a_des_m_s2, list(action.ratios.values())]))
+    return np.asarray(out)
+
+
+def _policies() -> dict[str, BlendPolicy]:
+    dmps = _dmps()
+    durations = [1.0, 0.8, 0.6, 1.2]
+    time_pol = BlendPolicy("blend-time", TASK, dmps, time_strategy(durations, TimeBlendConfig(n_bases=6)))
+    state_pol = BlendPolicy("blend-state", TASK, _dmps(), StateBlendingStrategy.create(n_primitives=4, seed=5))
+    mono = DMP(monolithic_skill(3.6), goals={"b_f": np.ones(4), "b_n": np.ones(4), "f_c": np.ones(3),
+                                             "p_c": np.ones(2)})  # fmt: skip
+    mono.set_params(0.01 * np.random.default_rng(1).standard_normal(mono.n_params))
+    return {"blend-time": time_pol, "blend-state": state_pol, "no-blend": no_blend_policy(TASK, mono)}
+
+
+@pytest.mark.parametrize("method", ["blend-time", "blend-state", "no-blend"])
+def test_artifact_round_trip_through_load_policy(tmp_path: Path, method: str) -> None:
+    policy = _policies()[method]
+    payload = policy_state_dict(policy) if method == "no-blend" else policy.state_dict()
+    pt, meta = write_artifact(tmp_path, method, TASK, payload, {"seed": 7, "command": "test"})
+    assert json.loads(meta.read_text())["seed"] == 7
+    torch.load(pt, weights_only=True)  # loadable by the safe unpickler
+    loaded = load_policy(method, TASK, tmp_path)
+    assert isinstance(loaded, Policy) and loaded.name == method
+    assert loaded.primitives == policy.primitives
+    expected = _rollout(policy)
+    got = _rollout(loaded)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-9)
+    assert np.all(np.isfinite(expected)) and np.ptp(expected[:, :3], axis=0).max() > 0  # it does move
+
+
+def test_artifact_of_another_task_is_refused(tmp_path: Path) -> None:
+    policy = _policies()["blend-time"]
+    write_artifact(tmp_path, "blend-time", TASK, policy.state_dict(), {})
+    # Filed under another task's name: the metadata names open_cap.
+    (tmp_path / "blend-time" / f"{TASK}.pt").rename(tmp_path / "blend-time" / "turn_dial.pt")
+    (tmp_path / "blend-time" / f"{TASK}.json").rename(tmp_path / "blend-time" / "turn_dial.json")
+    with pytest.raises(PolicyArtifactError, match="trained for task 'open_cap', not 'turn_dial'"):
+        load_policy("blend-time", "turn_dial", tmp_path)
+    # The .json edited to say turn_dial while the .pt still holds open_cap's policy.
+    meta = tmp_path / "blend-time" / "turn_dial.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "task": "turn_dial"}))
+    with pytest.raises(PolicyArtifactError, match="open_cap"):
+        load_policy("blend-time", "turn_dial", tmp_path)
+    # A policy object refuses a trial of another task.
+    with pytest.raises(PolicyArtifactError, match="turn_dial"):
+        policy.reset(PolicyContext("turn_dial", 0, 0))
+    with pytest.raises(PolicyArtifactError, match="payload is for"):
+        write_artifact(tmp_path, "blend-state", TASK, policy.state_dict(), {})
+
+
+def test_sequential_prior_runs_the_skills_in_order() -> None:
+    durations = [1.0, 0.5, 0.5, 1.0]
+    strategy = TimeBlendingStrategy(4, 12, 3.0)
+    strategy.theta = sequential_theta(strategy, durations, prior_logit=6.0)
+    ratios = strategy.ratios_over(np.array([0.25, 1.25, 1.75, 2.9]))
+    np.testing.assert_array_equal(ratios.argmax(axis=1), [0, 1, 2, 3])
+    assert ratios.max(axis=1).min() > 0.9
+
+
+def test_ratios_to_action_inverts_the_environment_softmax() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        beta = softmax(rng.normal(size=4))
+        a = ratios_to_action(beta, 5.0)
+        assert np.all(np.abs(a) < 1)
+        np.testing.assert_allclose(softmax(5.0 * a), beta, atol=1e-9)
+
+
+def test_reward_prefers_short_and_smooth() -> None:
+    reward = RewardConfig()
+    fast = reward.episode_return(True, 1.0, 3.0, [1.0, 1.0, 1.0])
+    slow = reward.episode_return(True, 1.0, 6.0, [1.0, 1.0, 1.0])
+    jerky = reward.episode_return(True, 1.0, 3.0, [5.0, 5.0, 5.0])
+    fail = reward.episode_return(False, 0.3, 3.0, [1.0, 1.0, 1.0])
+    assert fast > slow and fast > jerky and slow > fail and jerky > fail
+
+
+def test_time_blending_trains_through_the_trial_protocol_and_resumes(tmp_path: Path) -> None:
+    runner = EpisodeRunner(TASK, seed=0, protocol=SHORT)
+    durations = dict(zip(task_skills(TASK), [1.0, 0.8, 0.6, 1.2], strict=True))
+    cfg = TimeBlendConfig(n_bases=4, iterations=1, samples=2)
+    prior = time_strategy(list(durations.values()), cfg).theta
+    ck = tmp_path / "time.json"
+    seen: list[int] = []
+    out = train_time_blending(TASK, _dmps(), durations, runner, cfg, seed=1, checkpoint=ck,
+                              progress=lambda d, n, r: seen.append(d))  # fmt: skip
+    assert out.episodes == 2 and seen == [0, 1, 2]
+    assert len(out.curve.rows) == 2 and all(r["cause"] == "timeout" for r in out.curve.rows)
+    theta = out.policy.strategy.theta  # type: ignore[attr-defined]
+    assert np.abs(theta - prior).max() > 1e-3  # REPS moved the mean
+    assert len({r["return"] for r in out.curve.rows}) == 2  # the samples' returns differ (their accelerations)
+    assert out.extra["kl_per_update"][0] == pytest.approx(cfg.epsilon, abs=1e-3)
+    # Resume into a longer run: the finished iteration is kept, one more is added.
+    more = train_time_blending(TASK, _dmps(), durations, runner, TimeBlendConfig(n_bases=4, iterations=2, samples=2),
+                               seed=1, checkpoint=ck, resume=True)  # fmt: skip
+    assert more.curve.rows[:2] == out.curve.rows and len(more.curve.rows) == 4
+    paths = more.curve.save(tmp_path / "curve")
+    assert [p.suffix for p in paths] == [".csv", ".json", ".png"] and all(p.stat().st_size > 0 for p in paths)
+
+
+def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Path) -> None:
+    runner = EpisodeRunner(TASK, seed=0, protocol=SHORT)
+    teacher = TimeBlendingStrategy(4, 4, 1.0, theta=np.tile([3.0, 0.0, 0.0, 0.0], 4))
+    cfg = StateBlendConfig(teacher_episodes=1, episodes=1, decision_every=5, bc_steps=40, critic_warmup=5)
+    ck = tmp_path / "state.pt"
+    out = train_state_blending(TASK, _dmps(), teacher, runner, cfg, seed=0, checkpoint=ck)
+    assert out.episodes == 2 and [r["group"] for r in out.curve.rows] == [0, 1]
+    assert out.extra["sac_updates"] > 0
+    strategy = out.policy.strategy
+    assert isinstance(strategy, StateBlendingStrategy)
+    fresh = StateBlendingStrategy.create(n_primitives=4, seed=0)
+    w_new = torch.cat([p.detach().flatten() for p in strategy.actor.parameters()])
+    w_old = torch.cat([p.detach().flatten() for p in fresh.actor.parameters()])
+    assert float((w_new - w_old).abs().max()) > 1e-3  # imitation + SAC changed the network
+    # Imitation learnt the teacher: primitive 0 dominates on the states it visited.
+    ck_doc = torch.load(ck, weights_only=True)
+    states = np.asarray(ck_doc["teacher_states"])
+    assert len(states) > 3
+    ratios = np.array([strategy.ratios(0.0, s) for s in states])
+    assert ratios[:, 0].mean() > 0.6
