@@ -17,6 +17,14 @@
 5. **retract**: up by ``retract_m`` along a minimum-jerk path;
 6. **record**: the trial log (:mod:`pbhw.trial_log`) is closed durably with the outcome.
 
+Reward readings that go missing (a stale stream; the link down while the board driver
+reconnects after a cable pull or a board reset) are waited out for up to ``stale_reward_s``:
+the trial goes on, a success hold in progress restarts (success is never credited across a
+gap the sensor did not see), and the gap is logged (``reward:error`` ... ``reward:restored``;
+a driver that keeps link outages adds them as ``board:outage`` events, and the board's
+counters go to the log's ``board_counters``). A longer gap, or a phase that ends (time limit,
+reset check) while the readings are missing, is a sensor fault: the outcome could not be read.
+
 A reflex (or any arm error), a latched safety stop or a reward-sensor fault ends the trial as
 a failure with its cause (``reflex``, ``arm_error``, ``safety_stop``, ``sensor_fault``;
 ``timeout`` and ``reset_failed`` otherwise) and detail recorded; the arm is then recovered
@@ -86,7 +94,9 @@ class ProtocolConfig:
         retract_m: Lift after the policy phase.
         retract_s: Duration of the lift.
         reset_timeout_s: Bench: how long to wait for the operator to reset the object.
-        stale_reward_s: A reward-sensor stream older than this is a sensor fault.
+        stale_reward_s: How long the reward readings may be missing (stale, or the link down
+            while the driver reconnects) before it is a sensor fault; long enough for a board
+            to boot or a cable to be re-plugged, short against a trial.
         brake_s: Longest braking phase.
         kp_per_s2, kd_per_s: Path-tracking gains of the move and retract phases.
     """
@@ -100,7 +110,7 @@ class ProtocolConfig:
     retract_m: float = 0.05
     retract_s: float = 0.5
     reset_timeout_s: float = 120.0
-    stale_reward_s: float = 0.1
+    stale_reward_s: float = 1.0
     brake_s: float = 1.0
     kp_per_s2: float = 100.0
     kd_per_s: float = 20.0
@@ -284,6 +294,7 @@ class TrialRunner:
         self._ctrl: CartesianAccelerationController | None = None
         self._last_state: RobotState | None = None
         self._reward_fault_since: float | None = None
+        self._reward_error = ""
         self._last_reward: RewardSample | None = None
         self._q_posture = np.zeros(7)
         self._R_ref = np.eye(3)
@@ -388,17 +399,26 @@ class TrialRunner:
         return lambda state, dyn, p, v: kp * (p_hold - p) - kd * v
 
     def _read_reward(self, now_s: float) -> RewardSample | None:
-        """The newest reward reading; a disconnect, or staleness beyond ``stale_reward_s``, is a
-        sensor fault (a single stale read is tolerated and logged)."""
+        """The newest reward reading, or None while the readings are missing (stale, link down);
+        missing for longer than ``stale_reward_s`` is a sensor fault."""
         try:
             sample = self.rig.board.read_reward()
         except DeviceError as exc:
+            self._reward_error = f"{type(exc).__name__}: {exc}"
             if self._reward_fault_since is None:
                 self._reward_fault_since = now_s
-                self.log.event(now_s, "reward:error", f"{type(exc).__name__}: {exc}")
-            if not self.rig.board.health().connected or now_s - self._reward_fault_since > self.cfg.stale_reward_s:
-                raise _TrialAbortError("sensor_fault", f"reward sensor: {type(exc).__name__}: {exc}") from exc
+                self.log.event(now_s, "reward:error", self._reward_error)
+            missing_s = now_s - self._reward_fault_since
+            if missing_s > self.cfg.stale_reward_s:
+                raise _TrialAbortError(
+                    "sensor_fault",
+                    f"reward sensor: readings missing for {missing_s:.3f} s (limit {self.cfg.stale_reward_s} s): "
+                    f"{self._reward_error}",
+                ) from exc
             return None
+        if self._reward_fault_since is not None:
+            gap_s = now_s - self._reward_fault_since
+            self.log.event(now_s, "reward:restored", f"after {gap_s:.3f} s without readings")
         self._reward_fault_since = None
         self._last_reward = sample
         self.log.append(
@@ -444,7 +464,22 @@ class TrialRunner:
                     self.log.event(state.time, "reset:ok", f"reading {task_value(task, sample):.3f}")
                     return
         value = "none" if sample is None else f"{task_value(task, sample):.3f}"
-        raise _TrialAbortError("reset_failed", f"the reward sensor never read the reset state (last reading {value})")
+        raise self._unless_missing(
+            _TrialAbortError("reset_failed", f"the reward sensor never read the reset state (last reading {value})")
+        )
+
+    def _unless_missing(self, abort: _TrialAbortError) -> _TrialAbortError:
+        """``abort``, or a sensor fault if the reward readings are missing now (the phase ended
+        without a reading to judge it by)."""
+        since = self._reward_fault_since
+        if since is None or self._last_state is None:
+            return abort
+        missing_s = self._last_state.time - since
+        return _TrialAbortError(
+            "sensor_fault",
+            f"reward sensor: readings missing for the last {missing_s:.3f} s when the phase ended ({abort.cause}): "
+            f"{self._reward_error}",
+        )
 
     def _policy_phase(self) -> tuple[bool, float, str]:
         """Step 4; returns (success, duration [s], detail)."""
@@ -484,6 +519,9 @@ class TrialRunner:
             now = state.time
             if n % reward_every == 0:
                 sample = self._read_reward(now)
+                if sample is None and success_since is not None:
+                    self.log.event(now, "success:lost", "reward readings missing")
+                    success_since = None
                 if sample is not None:
                     if is_success(spec.task, sample):
                         if success_since is None:
@@ -496,7 +534,7 @@ class TrialRunner:
                         self.log.event(now, "success:lost", f"reading {task_value(spec.task, sample):.3f}")
                         success_since = None
             if now - t0 >= cfg.time_limit_s:
-                raise _TrialAbortError("timeout", f"no held success within {cfg.time_limit_s} s")
+                raise self._unless_missing(_TrialAbortError("timeout", f"no held success within {cfg.time_limit_s} s"))
 
     def _recover(self, cause: str) -> None:
         """After a failure: recover the arm, brake to rest, clear the safety stop."""
@@ -508,7 +546,11 @@ class TrialRunner:
             self.log.event(self._last_state.time, "arm:recovered", "")
         self._brake()
         self.safety.reset()
-        if cause == "sensor_fault" and not self.rig.board.health().ok:
+        board = self.rig.board
+        if cause == "sensor_fault" and not board.health().ok and getattr(board, "auto_reconnect", False):
+            # The driver re-establishes the link itself (cable back, board booted); closing it would lose that.
+            self.log.event(self._last_state.time, "board:reconnecting", board.health().detail)
+        elif cause == "sensor_fault" and not board.health().ok:
             try:
                 self.rig.board.close()
                 self.rig.board.connect()
@@ -620,11 +662,25 @@ class TrialRunner:
             "max_accel_m_s2": outcome.max_accel_m_s2.tolist(),
             "safety_counts": dict(self.safety.counts),
             "sim_s": float(self._last_state.time - sim0),
+            "board_counters": self._board_report(),
         }
         path = self.log.close(**record_attrs)
         return TrialRecord(
             spec.key, outcome, detail, str(path), time.perf_counter() - wall0, self._last_state.time - sim0
         )
+
+    def _board_report(self) -> dict[str, int]:
+        """The board's counters now; a driver's link outages (``outages()``) go to the events."""
+        board = self.rig.board
+        try:
+            counters = board.health().counters
+        except DeviceError:
+            return {}
+        outages = getattr(board, "outages", None)
+        for o in outages() if callable(outages) else ():
+            back = "not yet" if o.end_s is None else f"at {o.end_s:.3f} s"
+            self.log.event(o.start_s, "board:outage", f"{o.reason}; readings back {back}")
+        return {k: int(v) for k, v in counters.items()}
 
     def _max_accel(self, t_policy: float | None) -> FloatArray:
         """Max |EE acceleration| per axis [m/s^2] over the policy phase (zeros if too short)."""

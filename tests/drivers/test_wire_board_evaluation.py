@@ -1,0 +1,146 @@
+"""The sim rig with ``[board] transport = "wire"``: the real serial driver on the wire-level
+board mock, a board reset and a cable pull injected on the simulation clock, during direct
+reads and during a sim evaluation.
+
+Truth: the fault windows come from the config, the readings are checked against the world's
+own joint angle, and the driver's outages against the windows. The firmware's C protocol code
+is used where gcc and make are installed (apt-get install gcc make), the Python codec (held
+byte-for-byte equal to it by tests/drivers/test_board_protocol.py) where not; nothing skips.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pbhw.drivers.sensor_board_serial import SerialSensorBoard
+from pbhw.errors import ConfigError, StaleDataError
+from pbhw.eval_protocol import ProtocolConfig
+from pbhw.evaluation import make_config, parse_fault, run_evaluation
+from pbhw.rig import open_rig, resolve_config
+from pbhw.rig_config import FaultConfig, RigConfig, default_config_path
+from pbhw.sim.wire_board_rig import WireBoardBackend
+from pbhw.trial_log import read_trial
+
+CODEC = "c" if shutil.which("gcc") and shutil.which("make") else "python"
+
+
+def wire_config(*faults: FaultConfig) -> RigConfig:
+    base = resolve_config("sim")
+    board = dataclasses.replace(base.board, transport="wire", wire_codec=CODEC)
+    return base.replace(board=board, faults=faults)
+
+
+def test_readings_stale_during_the_outages_and_fresh_after() -> None:
+    pull = FaultConfig(device="board", kind="cable_pull", start_s=0.2, duration_s=0.2)
+    reset = FaultConfig(device="board", kind="board_reset", start_s=1.0, duration_s=0.2)
+    reads: list[tuple[float, bool]] = []
+    with open_rig(config=wire_config(pull, reset)) as rig:
+        board, world = rig.board, rig.world
+        assert isinstance(board, SerialSensorBoard) and world is not None
+        (backend,) = rig.backends
+        assert isinstance(backend, WireBoardBackend)
+        tick = 0
+        while rig.clock.now() < 1.8:
+            state = rig.arm.read_state()
+            rig.arm.write_torque(state.tau_J_d)
+            tick += 1
+            if tick % 10 == 0:  # the trial runner's reward rate
+                try:
+                    s = board.read_reward()
+                except StaleDataError:
+                    reads.append((state.time, False))
+                else:
+                    reads.append((state.time, True))
+                    assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
+        counters = board.health().counters
+        outages = board.outages()
+        applied = backend.faults.applied
+    # The fault edges were applied at the first tick of each window edge.
+    assert [(round(t, 3), what.split()[1]) for t, what in applied] == [
+        (0.2, "pulled"), (0.4, "plugged"), (1.0, "powered"), (1.2, "powered")
+    ]  # fmt: skip
+    # Every read inside a window (after the 3-period staleness limit) was stale, ...
+    for w in (pull, reset):
+        inside = [ok for t, ok in reads if w.start_s + 0.035 <= t < w.start_s + w.duration_s]
+        assert inside and not any(inside), (w.kind, inside)
+    # ... and every read from shortly after each window was fresh again.
+    for lo, hi in ((0.8, 1.0), (1.6, 1.8)):
+        after = [ok for t, ok in reads if lo <= t < hi]
+        assert after and all(after), (lo, after)
+    # The driver reconnected by itself: three sessions, one board reset, both outages closed,
+    # each starting at its window's start (the last sample before it) and ending after it.
+    assert counters["sessions"] == 3 and counters["disconnects"] == 2 and counters["board_resets"] == 1, counters
+    # A clean pty: no damaged frames; the reset's restarted sequence is not counted as lost frames.
+    assert counters["crc_errors"] == counters["lost_frames"] == 0 and counters["sequence_restarts"] == 1, counters
+    assert len(outages) == 2, outages
+    for o, w in zip(outages, (pull, reset), strict=True):
+        assert o.end_s is not None and w.start_s - 0.02 <= o.start_s <= w.start_s + 0.005, (o, w)
+        assert o.end_s >= w.start_s + w.duration_s, (o, w)
+    assert "link failed" in outages[0].reason and "board reset" in outages[1].reason
+
+
+def test_wire_faults_need_the_wire_transport() -> None:
+    base = resolve_config("sim")
+    with pytest.raises(ConfigError, match='transport = "wire"'):
+        open_rig(config=base.replace(faults=(FaultConfig(device="board", kind="cable_pull"),)))
+    with pytest.raises(ConfigError, match=r"board\.transport"):
+        base.replace(board=dataclasses.replace(base.board, transport="usb"))
+    with pytest.raises(ConfigError, match="whole rate"):
+        base.replace(board=dataclasses.replace(base.board, transport="wire", sample_rate_Hz=250.0))
+    with pytest.raises(ConfigError, match="valid kinds"):
+        open_rig(config=wire_config(FaultConfig(device="board", kind="drop")))
+
+
+FAST = ProtocolConfig(
+    time_limit_s=1.5, success_hold_s=0.2, move_speed_m_s=0.6, min_move_s=0.3, settle_s=0.05, retract_s=0.1,
+    retract_m=0.01,
+)  # fmt: skip
+
+
+def test_evaluation_survives_a_board_reset_and_a_cable_pull(tmp_path: Path) -> None:
+    rig_file = tmp_path / "sim_wire.toml"
+    text = default_config_path("sim").read_text()
+    rig_file.write_text(text.replace("[board]", f'[board]\ntransport = "wire"\nwire_codec = "{CODEC}"', 1))
+    # Trial 0: the board is off for 0.3 s (shorter than stale_reward_s: waited out); trial 1:
+    # the cable is out for 3 s (longer: a sensor fault); trial 2: no fault. Both start inside
+    # the policy phase (it starts at 1.0-1.3 s with these starts and speeds).
+    faults = (parse_fault("0:board:board_reset:1.5:0.3"), parse_fault("1:board:cable_pull:1.5:3.0"))
+    config = make_config(rig=str(rig_file), methods=["scripted"], trials=3, seed=3, protocol=FAST, faults=faults)
+    summary = run_evaluation(config, tmp_path / "run", workers=1, quiet=True, plots=False)
+    (row,) = summary.rows
+    assert row["trials"] == 3 and summary.ran == 3
+    logs = [read_trial(tmp_path / f"run/trials/open_cap/scripted/all/trial_00{i}.h5") for i in range(3)]
+    attrs = [log["attrs"] for log in logs]
+    events = [[(t, k, d) for t, k, d in log["events"]] for log in logs]
+    kinds = [[k for _, k, _ in ev] for ev in events]
+    for i in range(3):
+        policy_t = next(t for t, k, _ in events[i] if k == "phase:policy")
+        assert policy_t < 1.5, (i, policy_t)  # the faults hit the policy phase
+    # Trial 0: readings went stale at the power-off, came back after the boot; the trial went on.
+    # (The board is not in lockstep: an odd stale read elsewhere is possible, and tolerated.)
+    errors = [(t, d) for t, k, d in events[0] if k == "reward:error" and 1.5 <= t <= 1.8]
+    assert errors and "StaleDataError" in errors[0][1], events[0]
+    assert any(k == "reward:restored" and t >= 1.8 for t, k, _ in events[0]), events[0]
+    assert attrs[0]["cause"] != "sensor_fault", attrs[0]
+    c0 = attrs[0]["board_counters"]
+    assert c0["board_resets"] == 1 and c0["sessions"] == 2, c0
+    (outage,) = [(t, d) for t, k, d in events[0] if k == "board:outage"]
+    assert 1.48 <= outage[0] <= 1.505 and "board reset" in outage[1], outage
+    # Trial 1: readings missing beyond the limit: a sensor fault, with the cause in the results.
+    assert attrs[1]["cause"] == "sensor_fault" and "readings missing" in attrs[1]["cause_detail"], attrs[1]
+    assert "fail:sensor_fault" in kinds[1] and "board:reconnecting" in kinds[1] and "phase:retract" in kinds[1]
+    c1 = attrs[1]["board_counters"]
+    assert c1["disconnects"] == 1 and c1["board_resets"] == 0, c1
+    (outage,) = [(t, d) for t, k, d in events[1] if k == "board:outage"]
+    assert 1.48 <= outage[0] <= 1.505 and "link failed" in outage[1], outage
+    # Trial 2 ran normally: one session throughout, no outage, a regular outcome.
+    c2 = attrs[2]["board_counters"]
+    assert attrs[2]["cause"] in ("", "timeout") and "board:outage" not in kinds[2], (attrs[2], kinds[2])
+    assert c2["sessions"] == 1 and c2["disconnects"] == 0 and c2["samples"] > 100, c2
+    # Every trial is accounted for in the results.
+    assert sum(row["failures"].values()) + row["successes"] == 3, row
+    assert (tmp_path / "run/results.json").exists()
