@@ -99,6 +99,7 @@ from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera, requires_co
 from pbhw.rig_config import CameraConfig
 from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, RgbdSample
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.image_noise import expose_frame
 from pbhw.sim.mock_board import led_on_fraction
 from pbhw.sim.world import SimWorld
 
@@ -575,21 +576,10 @@ class MockRgbCamera(RgbCamera):
         std = self._config.noise_std
         if std <= 0.0 and light is None and self._config.image_gain == 1.0:
             return rgb
-        if std > 0.0:
-            noise = self._rng.standard_normal(rgb.shape, dtype=np.float32)
-            noise *= np.float32(std)
-        else:
-            noise = np.zeros(rgb.shape, dtype=np.float32)
-        if light is not None:
-            noise[..., 0] += light
-            gb = light * np.float32(LED_GREEN_BLUE_FRACTION)
-            noise[..., 1] += gb
-            noise[..., 2] += gb
-        gain = self._config.image_gain
-        noise += rgb if gain == 1.0 else rgb.astype(np.float32) * np.float32(gain)
-        np.clip(noise, 0.0, 255.0, out=noise)
-        noise += np.float32(0.5)  # round half up on the way to uint8
-        return noise.astype(np.uint8)
+        return expose_frame(
+            rgb, self._rng, noise_std=std, gain=self._config.image_gain, light=light,
+            green_blue_fraction=LED_GREEN_BLUE_FRACTION,
+        )  # fmt: skip
 
     def _publish(self, frame: _Frame, host_time_s: float) -> None:
         if self._latest_frame is not None and frame.seq <= self._latest_frame.seq:
