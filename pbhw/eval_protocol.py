@@ -488,7 +488,10 @@ class TrialRunner:
         assert self._last_state is not None
         spec, cfg = self.spec, self.cfg
         with tempfile.TemporaryDirectory(prefix="pbhw-calib-") as tmp:
-            sensing = SensingPipeline(self.rig, spec.calibration_dir or tmp)
+            try:
+                sensing = SensingPipeline(self.rig, spec.calibration_dir or tmp)
+            except DeviceError as exc:  # e.g. the board did not acknowledge its LED pattern (reset, cable out)
+                raise _TrialAbortError("sensor_fault", f"sensing set-up: {type(exc).__name__}: {exc}") from exc
         policy_every = max(1, round(cfg.policy_period_s / self.dt))
         reward_every = max(1, round(self.rig.board.sample_period_s / self.dt))
         self.policy.reset(

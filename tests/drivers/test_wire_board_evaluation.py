@@ -12,16 +12,19 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+import time
 from pathlib import Path
 
 import pytest
 
 from pbhw.drivers.sensor_board_serial import SerialSensorBoard
-from pbhw.errors import ConfigError, StaleDataError
+from pbhw.errors import ConfigError, DeviceTimeoutError, StaleDataError
 from pbhw.eval_protocol import ProtocolConfig
 from pbhw.evaluation import make_config, parse_fault, run_evaluation
+from pbhw.interfaces import LedPattern
 from pbhw.rig import open_rig, resolve_config
 from pbhw.rig_config import FaultConfig, RigConfig, default_config_path
+from pbhw.samples import LedEdge
 from pbhw.sim.wire_board_rig import WireBoardBackend
 from pbhw.trial_log import read_trial
 
@@ -81,6 +84,25 @@ def test_readings_stale_during_the_outages_and_fresh_after() -> None:
         assert o.end_s is not None and w.start_s - 0.02 <= o.start_s <= w.start_s + 0.005, (o, w)
         assert o.end_s >= w.start_s + w.duration_s, (o, w)
     assert "link failed" in outages[0].reason and "board reset" in outages[1].reason
+
+
+def test_led_pattern_set_while_the_board_is_off_is_applied_after_it_boots() -> None:
+    with open_rig(config=wire_config()) as rig:
+        board = rig.board
+        (backend,) = rig.backends
+        assert isinstance(board, SerialSensorBoard) and isinstance(backend, WireBoardBackend)
+        backend.mock.power_off()
+        with pytest.raises(DeviceTimeoutError, match="LED_CONFIG"):
+            board.set_led_pattern(LedPattern(period_s=0.04))
+        assert board.led_edges() == []
+        backend.mock.power_on()
+        deadline = time.monotonic() + 5.0
+        edges: list[LedEdge] = []
+        while len(edges) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+            edges += board.led_edges()
+        assert len(edges) >= 4 and board.health().counters["board_resets"] == 1, edges
+        assert [e.on for e in edges[:4]] == [True, False, True, False]  # LED on first, as configured
 
 
 def test_wire_faults_need_the_wire_transport() -> None:
