@@ -159,6 +159,80 @@ class FaultConfig:
     delay_s: float = param(0.0, bounds=(0.0, 10.0))
 
 
+FRANKA_BACKENDS = ("pylibfranka", "panda-python")
+"""Vendor bindings of the bench arm: ``pylibfranka`` (libfranka >= 0.10: the Franka Research 3)
+or ``panda-python`` (its bundled libfranka 0.9.2: the Panda / FER, robot server version 5)."""
+BOARD_LINKS = ("serial", "can")
+
+
+@dataclass(frozen=True)
+class BenchArmConfig:
+    """The real Franka (see pbhw.drivers.franka_arm)."""
+
+    robot_ip: str = param("", doc="the robot's FCI address (IPv4 or host name), e.g. 172.16.0.2; required on a bench")
+    backend: str = param("pylibfranka", choices=FRANKA_BACKENDS, doc="vendor binding: FR3 or Panda (FER)")
+    realtime: bool = param(True, doc="require real-time scheduling (PREEMPT_RT kernel); false only for dry runs")
+    collision_moment_threshold_Nm: float = param(25.0, bounds=(1.0, 100.0), doc="EE moment reflex, per axis")
+    load_mass_kg: float = param(0.0, bounds=(0.0, 3.0), doc="payload beyond Desk's end-effector setting")
+    load_com_m: tuple[float, ...] = param((0.0, 0.0, 0.0), bounds=(-0.5, 0.5), length=3, doc="in the flange frame")
+    load_inertia_kg_m2: tuple[float, ...] = param(
+        (0.0,) * 9, bounds=(-1.0, 1.0), length=9, doc="about the payload's centre of mass, column-major 3x3"
+    )
+    state_timeout_s: float = param(0.1, bounds=(0.002, 5.0), doc="read_state gives up waiting after this")
+
+    def __post_init__(self) -> None:
+        host = self.robot_ip
+        labels_ok = all(part and len(part) <= 63 for part in host.split("."))
+        if host and not (labels_ok and all(c.isalnum() or c in ".-" for c in host)):
+            raise ConfigError("bench.arm.robot_ip", f"{host!r} is not an IPv4 address or host name (e.g. 172.16.0.2)")
+
+
+@dataclass(frozen=True)
+class BenchFingerCameraConfig:
+    """The finger camera on V4L2 (see pbhw.drivers.uvc_camera); size, rate and exposure time
+    come from ``[finger_camera]``."""
+
+    device: str = param("/dev/video0", doc="V4L2 device (prefer a stable /dev/v4l/by-id/... name)")
+    fourcc: str = param("MJPG", choices=("MJPG", "YUYV"), doc="pixel format asked of the camera")
+    gain: float = param(1.0, bounds=(0.0, 1000.0), doc="locked analogue gain, in the driver's V4L2 units")
+    white_balance_K: float = param(4600.0, bounds=(2000.0, 10000.0), doc="locked white balance")
+    lock_exposure: bool = param(True, doc="lock exposure, gain and white balance on connect (LED calibration)")
+
+
+@dataclass(frozen=True)
+class BenchFixedCameraConfig:
+    """The Azure Kinect (see pbhw.drivers.azure_kinect); rate from ``[fixed_camera]``."""
+
+    serial: str = param("", doc="device serial number; empty: the only connected device")
+    helper_python: str = param(
+        "", doc="interpreter with pyk4a-bundle and numpy<2 (pyk4a cannot import under NumPy 2); empty: this one"
+    )
+    playback: str = param("", doc="a K4A recording (.mkv) to replay instead of the device (dry runs)")
+    color_resolution: str = param("720p", choices=("720p", "1080p", "1440p", "1536p", "2160p", "3072p"))
+    depth_mode: str = param("NFOV_UNBINNED", choices=("NFOV_2X2BINNED", "NFOV_UNBINNED", "WFOV_2X2BINNED"))
+
+
+@dataclass(frozen=True)
+class BenchBoardConfig:
+    """The sensor board link (see pbhw.drivers.sensor_board_serial / sensor_board_can)."""
+
+    link: str = param("serial", choices=BOARD_LINKS, doc="serial port or CAN bus")
+    port: str = param("/dev/ttyACM0", doc="serial: the port (prefer /dev/serial/by-id/...)")
+    can_interface: str = param("socketcan", doc="CAN: python-can interface (socketcan, pcan, ...)")
+    can_channel: str = param("can0", doc="CAN: channel of that interface")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """What only a bench rig has: device addresses and the calibration folder."""
+
+    arm: BenchArmConfig = param(BenchArmConfig())
+    finger_camera: BenchFingerCameraConfig = param(BenchFingerCameraConfig())
+    fixed_camera: BenchFixedCameraConfig = param(BenchFixedCameraConfig())
+    board: BenchBoardConfig = param(BenchBoardConfig())
+    calibration_dir: str = param("calibration/bench", doc="folder of <device>.json calibration files")
+
+
 @dataclass(frozen=True)
 class RigConfig:
     kind: str = param(choices=RIG_KINDS)
@@ -174,6 +248,13 @@ class RigConfig:
     control: ControlConfig = param(ControlConfig())
     sensing: SensingConfig = param(SensingConfig())
     faults: tuple[FaultConfig, ...] = param(())
+    bench: BenchConfig = param(BenchConfig(), doc="[bench] table: device addresses, bench rigs only")
+
+    def __post_init__(self) -> None:
+        if self.kind == "bench" and not self.bench.arm.robot_ip:
+            raise ConfigError(
+                "bench.arm.robot_ip", "missing: a bench rig needs the robot's FCI address; see pbhw/configs/bench.toml"
+            )
 
     def replace(self, **changes: Any) -> RigConfig:
         """A copy with top-level fields changed, validated again."""
