@@ -84,7 +84,7 @@ class TrainingCurve:
         """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.png``; returns the paths."""
         stem = Path(stem)
         stem.parent.mkdir(parents=True, exist_ok=True)
-        csv_path, json_path, png_path = (stem.with_suffix(s) for s in (".csv", ".json", ".png"))
+        csv_path, json_path, png_path = (stem.parent / f"{stem.name}{s}" for s in (".csv", ".json", ".png"))
         rates = self.success_rate(window)
         with csv_path.open("w", newline="") as f:
             w = csv.writer(f)

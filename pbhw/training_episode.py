@@ -33,8 +33,15 @@ from typing import Any
 import numpy as np
 
 from pbhw.demonstrator import SUCCESS_THRESHOLD
-from pbhw.errors import ConfigError, PbhwError
-from pbhw.eval_protocol import ProtocolConfig, TrialRecord, TrialRunner, TrialSpec, task_value
+from pbhw.errors import ArmError, ConfigError, PbhwError
+from pbhw.eval_protocol import (
+    ProtocolConfig,
+    TrialInterruptedError,
+    TrialRecord,
+    TrialRunner,
+    TrialSpec,
+    task_value,
+)
 from pbhw.policy import Policy
 from pbhw.samples import RewardSample
 
@@ -169,7 +176,12 @@ class EpisodeRunner:
                 raise PbhwError(f"training runs on a sim rig, got {config.kind!r} ({self.rig})")
             with open_rig(config=config) as rig:
                 runner = _ObservedTrialRunner(rig, spec, policy, on_reward=on_reward)
-                record: TrialRecord = runner.run()
+                try:
+                    record: TrialRecord = runner.run()
+                except TrialInterruptedError:
+                    raise
+                except ArmError as exc:  # the arm could not even be recovered: a failed episode
+                    return self._crashed(index, runner, exc)
         out = record.outcome
         progress = 1.0 if out.success else progress_of(self.task, runner.best_value)
         peak = tuple(float(a) for a in np.asarray(out.max_accel_m_s2, dtype=float))
@@ -178,6 +190,15 @@ class EpisodeRunner:
             index=index, success=bool(out.success), progress=progress, duration_s=float(out.duration_s),
             max_accel_m_s2=(peak[0], peak[1], peak[2]), cause=out.cause, ret=ret, wall_s=record.wall_s,
         )  # fmt: skip
+
+    def _crashed(self, index: int, runner: _ObservedTrialRunner, exc: Exception) -> EpisodeResult:
+        """An episode whose trial ended in an arm error the protocol could not recover from
+        (e.g. a reflex again and again while still pressed into the part): a failure that
+        took the whole time limit, cause ``crash``."""
+        progress = progress_of(self.task, runner.best_value)
+        duration = self.protocol.time_limit_s
+        ret = self.reward.episode_return(False, progress, duration, (0.0, 0.0, 0.0))
+        return EpisodeResult(index, False, progress, duration, (0.0, 0.0, 0.0), f"crash: {exc}", ret, 0.0)
 
 
 class StepReward:
