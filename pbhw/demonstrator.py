@@ -77,6 +77,9 @@ SKILL_CHAIN = ("reach", "adjust", "contact")
 
 NO_SKILL = -1
 
+ActionKind = Literal["commanded", "measured", "equivalent", "press"]
+"""Which acceleration a demonstration's regression target is (:meth:`RecordedDemonstration.action`)."""
+
 
 def task_skills(task: str) -> tuple[str, ...]:
     """The task's skills in order: reach, adjust, contact, its final skill."""
@@ -657,20 +660,41 @@ class RecordedDemonstration:
         """Control period of the recording [s]."""
         return float(np.median(np.diff(self.robot["time_s"])))
 
-    def action(self, kind: Literal["commanded", "equivalent"] = "commanded") -> FloatArray:
-        """The acceleration to imitate (N, 3) [m/s²]: the operator's command, or the
-        free-drive equivalent ÿ − Λ⁻¹ f_c (f_c is the force of the environment on the end
-        effector, up when pressing down; ÿ by differentiating the recorded velocity)."""
+    def action(self, kind: ActionKind = "commanded") -> FloatArray:
+        """The acceleration to imitate (N, 3) [m/s²]:
+
+        * ``"commanded"``: the operator's command (sim only);
+        * ``"measured"``: the measured ÿ (the recorded velocity differentiated) — the free-space
+          skills' target: there the equivalent's Λ⁻¹ f_c term is only the force sensor's noise
+          and bias, which, integrated twice, cost several % of the path (reach: 5 % → 0.3 %
+          RMSE / amplitude in a per-demonstration fit);
+        * ``"equivalent"``: the free-drive equivalent ÿ − Λ⁻¹ f_c (f_c is the force of the
+          environment on the end effector, up when pressing down; ÿ by differentiating the
+          recorded velocity) — what reproduces the motion *and* the contact force;
+        * ``"press"``: the equivalent along z (the push into the part) but the measured ÿ
+          laterally (x, y). Laterally the part's reaction is not something to push against: the
+          cap's tab shoves the finger +x as the lid tips, the operator's stiff hold answered with
+          a −x push, and a primitive that replays that push where the tab does not shove drifts
+          off the tab (baseline 1 failed 7/10 that way). The lateral hold comes from the
+          primitive's own spring instead (:data:`pbhw.skill_sequence.CONTACT_ALPHA_Z`)."""
         if kind == "commanded":
             return np.asarray(self.robot["a_cmd_m_s2"], dtype=float)
         ydd = np.gradient(self.robot["v_ee_m_s"], self.period_s, axis=0)
-        return np.asarray(ydd - self.robot["a_ext_m_s2"], dtype=float)
+        eq = np.asarray(ydd - self.robot["a_ext_m_s2"], dtype=float)
+        if kind == "measured":
+            return np.asarray(ydd, dtype=float)
+        if kind == "equivalent":
+            return eq
+        if kind == "press":
+            return np.concatenate([ydd[:, :2], eq[:, 2:]], axis=1)
+        valid = "commanded, measured, equivalent, press"
+        raise ConfigError("demonstration.action", f"unknown action {kind!r}; valid: {valid}")
 
     def skill_demonstration(
         self,
         skill: str,
         period_s: float = 0.01,
-        action: Literal["commanded", "equivalent"] = "commanded",
+        action: ActionKind = "commanded",
     ) -> Demonstration:
         """One skill's part as a :class:`pbhw.dmp.Demonstration` sampled every ``period_s``
         [s] (box-averaged over each period; positions and features taken at the sample).

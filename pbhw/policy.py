@@ -139,6 +139,14 @@ def train_command(method: str, task: str) -> str:
 PolicyLoader = Callable[[Path, dict[str, object]], Policy]
 """Builds a policy from an artifact file and its (already checked) metadata."""
 _LOADERS: dict[str, PolicyLoader] = {}
+_LOADER_MODULES: dict[str, str] = {
+    "baseline1": "pbhw.baselines",
+    "baseline2": "pbhw.baselines",
+    "blend-time": "pbhw.blend_policy",
+    "blend-state": "pbhw.blend_policy",
+    "no-blend": "pbhw.no_blend",
+}
+"""Module that registers a method's loader when imported (imported on first use)."""
 
 
 def register_loader(method: str, loader: PolicyLoader) -> None:
@@ -205,6 +213,10 @@ def load_policy(method: str, task: str, policies_dir: str | Path | None = None) 
         policy.check_artifact(task)
         return policy
     artifact, meta = read_artifact_metadata(policies_dir or default_policies_dir(), method, task)
+    if method not in _LOADERS and method in _LOADER_MODULES:
+        import importlib
+
+        importlib.import_module(_LOADER_MODULES[method])
     loader = _LOADERS.get(method)
     if loader is None:
         raise PolicyUnavailableError(

@@ -46,6 +46,9 @@ from pbhw.dmp import DMP
 from pbhw.errors import ConfigError
 
 SKILLSET_FORMAT = "pbhw.skillset/1"
+FREE_SPACE_SKILLS = ("reach", "adjust")
+"""Skills whose open-loop reproduction is a meaningful check (in contact the motion is the
+part's, the DMP's target is the push)."""
 """Format tag of a skill-set file."""
 
 
@@ -231,7 +234,13 @@ def train_skills(
     import tempfile
 
     from pbhw.demonstrator import load_demonstrations, record_demonstrations
-    from pbhw.skill_sequence import fit_skill, mean_durations, reproduction_rmse, skill_demonstrations
+    from pbhw.skill_sequence import (
+        fit_skill,
+        mean_durations,
+        per_demonstration_rmse,
+        reproduction_rmse,
+        skill_demonstrations,
+    )
 
     task_skills(task)  # validates the task
     if n_demos < 1:
@@ -251,12 +260,15 @@ def train_skills(
             raise ConfigError("train_skills.demos", f"no successful demonstrations of {task} in {task_dir}")
         trained = [FINAL_SKILL[task]] if base is not None else list(task_skills(task))
         dmps: dict[str, DMP] = {}
-        metrics: dict[str, Any] = {"reproduction_rel_rmse": {}}
+        metrics: dict[str, Any] = {"reproduction_rel_rmse": {}, "per_demo_fit_rel_rmse": {}}
         for name in trained:
             demos = skill_demonstrations(recorded, name)
             dmps[name] = fit_skill(name, demos)
             rel = [reproduction_rmse(dmps[name], d)[1] for d in demos]
             metrics["reproduction_rel_rmse"][name] = {"mean": float(np.mean(rel)), "max": float(np.max(rel))}
+            if name in FREE_SPACE_SKILLS:
+                one = per_demonstration_rmse(name, demos)
+                metrics["per_demo_fit_rel_rmse"][name] = {"mean": float(np.mean(one)), "max": float(np.max(one))}
         durations = mean_durations(recorded)
         n_used = len(recorded)
     if base is not None:

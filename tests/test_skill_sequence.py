@@ -1,26 +1,31 @@
-"""Skills fitted from scripted demonstrations (pbhw.skill_sequence) and baseline 1 (fixed
-order, fixed durations): reproduction of the recorded skills, and a nominal closed-loop run
-with finite, bounded commands and no safety stop."""
+"""Skills fitted from scripted demonstrations (pbhw.skill_sequence): reproduction of the
+recorded skills, the goals, and baseline 1 (fixed order, fixed durations) in one trial of the
+evaluation's protocol, checked against the simulator's press point and the reward sensor."""
 
 from __future__ import annotations
 
-import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pbhw.demonstrator import RecordedDemonstration, load_demonstrations, record_demonstrations, task_skills
+from pbhw.baselines import baseline1
+from pbhw.blending_state import BlendingState
+from pbhw.demonstrator import RecordedDemonstration, load_demonstrations, press_point, record_demonstrations
 from pbhw.dmp import DMP
-from pbhw.rig import open_rig
+from pbhw.eval_protocol import TrialRunner, TrialSpec
+from pbhw.policy import PolicyAction
+from pbhw.rig import open_rig, resolve_config
+from pbhw.samples import RobotState
 from pbhw.skill_sequence import (
     fit_skill,
     fit_skills,
     mean_durations,
+    per_demonstration_rmse,
     reproduction_rmse,
-    run_baseline1,
     skill_demonstrations,
 )
-from pbhw.workspace import start_configuration
+from pbhw.task_skills import SkillSet
 
 
 @pytest.fixture(scope="module")
@@ -36,21 +41,29 @@ def dmps(recorded: list[RecordedDemonstration]) -> dict[str, DMP]:
     return fit_skills(recorded)
 
 
-# Open-loop trajectory reproduction (recorded features, RMSE / amplitude). Measured with
-# 2 demonstrations (10: reach mean 7 % / max 18 %, adjust 7 / 13 %, contact 4.5 / 7.6 %: the
-# scripted operator's random bows, pauses and paces are carried by no feature); these bounds
-# document the current fit (issue 4 asks < 1 %, not reached), they are not the target.
-FREE_SPACE_BOUND = {"reach": 0.25, "adjust": 0.15, "contact": 0.10}
+# Open-loop reproduction after regression on each demonstration alone (issue 4: < 1 % RMSE /
+# amplitude; measured on the 10 shipped demonstrations: reach 0.28 % mean / 0.69 % max, adjust
+# 0.36 / 0.44 %). The fit over all demonstrations is their mean behaviour and cannot follow each
+# one's random bows and pauses (no feature carries them): reach 5 % / 11 %, adjust 7 / 13 %,
+# contact 4.4 / 7.9 % over 10; the bounds below document that, they are not the target.
+ALL_DEMOS_BOUND = {"reach": 0.25, "adjust": 0.15, "contact": 0.10}
 
 
-@pytest.mark.parametrize("skill", list(FREE_SPACE_BOUND))
-def test_fitted_dmp_reproduces_recorded_trajectory(recorded: list[RecordedDemonstration], skill: str) -> None:
+@pytest.mark.parametrize("skill", ["reach", "adjust"])
+def test_dmp_reproduces_each_demonstration_within_1_percent(recorded: list[RecordedDemonstration], skill: str) -> None:
+    demos = skill_demonstrations(recorded, skill)
+    rel = per_demonstration_rmse(skill, demos)
+    assert max(rel) < 0.01, rel
+
+
+@pytest.mark.parametrize("skill", list(ALL_DEMOS_BOUND))
+def test_dmp_fitted_on_all_demonstrations_follows_each(recorded: list[RecordedDemonstration], skill: str) -> None:
     demos = skill_demonstrations(recorded, skill)
     dmp = fit_skill(skill, demos)
     for d in demos:
         rmse_m, rel = reproduction_rmse(dmp, d)
         assert np.isfinite(rmse_m)
-        assert rel < FREE_SPACE_BOUND[skill], (skill, rmse_m, rel)
+        assert rel < ALL_DEMOS_BOUND[skill], (skill, rmse_m, rel)
 
 
 def test_final_skill_reproduces_the_pressing_action(recorded: list[RecordedDemonstration]) -> None:
@@ -69,22 +82,30 @@ def test_final_skill_reproduces_the_pressing_action(recorded: list[RecordedDemon
         assert np.mean(pred[:, 2]) < 0.0  # it presses down
 
 
-def test_baseline1_nominal_run_is_finite_bounded_and_never_stops(
-    recorded: list[RecordedDemonstration], dmps: dict[str, DMP]
+def test_baseline1_through_the_trial_protocol_presses_where_the_operator_did(
+    recorded: list[RecordedDemonstration], dmps: dict[str, DMP], tmp_path: Path
 ) -> None:
-    durations = mean_durations(recorded)
-    assert set(durations) == set(task_skills("open_cap"))
-    with open_rig("sim", task="open_cap", seed=5) as rig, tempfile.TemporaryDirectory() as calib:
-        assert rig.world is not None
-        _, q0 = start_configuration(rig.config, rig.kinematics, np.random.default_rng(5))
-        rig.world.reset(q0)
-        result = run_baseline1(rig, dmps, durations, calibration_dir=calib, settle_s=0.2)
-    assert result.finite
-    assert result.max_a_cmd_m_s2 < 30.0
-    assert np.all(np.abs(result.peak_acc_m_s2) < 30.0)
-    assert not result.safety_stopped and not result.reflex, result.stop_cause
-    assert "contact_force" not in result.interventions and "watchdog" not in result.interventions
-    assert set(result.skill_end_m) == set(task_skills("open_cap"))
+    """Baseline 1 (skills from 2 demonstrations) in one evaluation trial: the contact skill
+    ends within 1 cm laterally of the press point (simulator ground truth), nothing stops the
+    arm, and the cap opens (reward sensor)."""
+    skills = SkillSet("open_cap", dmps, mean_durations(recorded))
+    policy = baseline1(skills)
+    ends: dict[str, np.ndarray] = {}
+    act = policy.act
+
+    def spy(state: RobotState, s_t: BlendingState) -> PolicyAction:
+        out = act(state, s_t)
+        ends[str(policy.active_skill)] = state.O_T_EE[:3, 3].copy()
+        return out
+
+    policy.act = spy  # type: ignore[method-assign]
+    spec = TrialSpec("open_cap", "baseline1", "all", 0, 5, "sim", str(tmp_path / "trial.h5"))
+    with open_rig(config=resolve_config("sim", task="open_cap", seed=spec.trial_seed)) as rig:
+        target = press_point(rig)
+        record = TrialRunner(rig, spec, policy).run()
+    assert record.outcome.cause not in ("safety_stop", "reflex", "arm_error"), record.detail
+    assert np.linalg.norm((ends["contact"] - target)[:2]) < 0.01, ends["contact"] - target
+    assert record.outcome.success, record.detail
 
 
 def test_force_goal_is_taken_at_the_touch_tick(recorded: list[RecordedDemonstration]) -> None:

@@ -1,0 +1,203 @@
+"""Training entry points for the skills and the two baselines, as functions and as
+sub-commands for ``pbhw train``.
+
+``pbhw train`` is assembled in :mod:`pbhw.cli`; this module contributes its sub-commands with
+:func:`add_parsers` (``subparsers`` is the ``train`` parser's sub-parser action; each parser
+sets ``func(args) -> int``)::
+
+    pbhw train skills    --task T [--seed S] [--demos DIR] [--from-task open_cap]
+    pbhw train baseline1 --task T [--seed S]
+    pbhw train baseline2 --task T [--seed S] [--iterations N] [--samples N] [--resume]
+
+It also runs on its own: ``python -m pbhw.train_skills_cli skills --task open_cap``.
+
+* :func:`train_skill_set` records (or reuses) demonstrations and fits the task's skill set into
+  ``pbhw/policies/skills/<task>.pt`` + ``.json``. For ``turn_dial`` and ``turn_breaker`` it
+  transfers by default (paper Fig. 3): reach / adjust / contact come unchanged from the
+  open_cap skill set and only the final skill is fitted (to that task's demonstrations).
+* :func:`train_baseline1_artifact` writes baseline 1 (the skill set at its demonstrated
+  durations) to ``pbhw/policies/baseline1/<task>.pt``.
+* :func:`train_baseline2_artifact` learns baseline 2's trigger times with REPS (training
+  episodes through the evaluation's trial protocol, :class:`pbhw.training_episode.EpisodeRunner`)
+  and writes ``pbhw/policies/baseline2/<task>.pt`` plus its training curve and checkpoint under
+  ``out/train/baseline2/<task>``.
+
+Every artifact's JSON carries the command, seed, commit, the skill set's provenance and the
+final metrics; every step prints progress on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from pbhw.policy import default_policies_dir
+
+DEFAULT_DEMOS_DIR = Path("out/demonstrations")
+DEFAULT_TRAIN_DIR = Path("out/train")
+TRANSFER_SOURCE = "open_cap"
+"""The task whose reach / adjust / contact the other tasks reuse (paper Fig. 3)."""
+
+
+def _progress(label: str) -> Any:
+    t0 = time.perf_counter()
+
+    def show(done: int, total: int, result: Any) -> None:
+        width = 24
+        fill = round(width * done / max(total, 1))
+        tail = (
+            "" if result is None else f" last: {'ok' if result.success else result.cause or 'fail'} R={result.ret:.2f}"
+        )
+        end = "\n" if done >= total else ""
+        bar = f"[{'#' * fill}{'.' * (width - fill)}]"
+        print(f"\r{label} {bar} {done}/{total} {time.perf_counter() - t0:.0f}s{tail}   ", end=end, file=sys.stderr)
+
+    return show
+
+
+def train_skill_set(
+    task: str,
+    *,
+    seed: int = 0,
+    demos_dir: str | Path = DEFAULT_DEMOS_DIR,
+    n_demos: int = 10,
+    from_task: str | None = "auto",
+    skills_dir: str | Path | None = None,
+) -> Path:
+    """Fit and write the skill set of ``task``; returns its .pt path. ``from_task="auto"``
+    transfers from open_cap for the other tasks; None fits every skill."""
+    from pbhw.task_skills import load_shipped_skills, shipped_skills_dir, train_skills
+
+    out = Path(skills_dir or shipped_skills_dir())
+    src = (TRANSFER_SOURCE if task != TRANSFER_SOURCE else None) if from_task == "auto" else from_task
+    base = load_shipped_skills(src, out) if src else None
+    skills = train_skills(task, seed=seed, out_dir=out, n_demos=n_demos, demos_dir=demos_dir, base=base)
+    m = skills.provenance["metrics"]["reproduction_rel_rmse"]
+    print(f"[pbhw train skills] {task}: wrote {out / (task + '.pt')}; reproduction RMSE/amplitude {m}", file=sys.stderr)
+    return out / f"{task}.pt"
+
+
+def train_baseline1_artifact(
+    task: str, *, seed: int = 0, skills_dir: str | Path | None = None, policies_dir: str | Path | None = None
+) -> Path:
+    """Baseline 1 from the task's skill set; returns the artifact path."""
+    from pbhw.baselines import baseline1, provenance, save_baseline
+    from pbhw.task_skills import load_shipped_skills
+
+    skills = load_shipped_skills(task, skills_dir)
+    policy = baseline1(skills)
+    prov = provenance(seed=seed, skills=skills.provenance, metrics={"switch_s": policy.switch_s})
+    path = save_baseline(policy, policies_dir or default_policies_dir(), prov)
+    print(f"[pbhw train baseline1] {task}: wrote {path} (durations {policy.switch_s})", file=sys.stderr)
+    return path
+
+
+def train_baseline2_artifact(
+    task: str,
+    *,
+    seed: int = 0,
+    iterations: int = 6,
+    samples: int = 6,
+    resume: bool = False,
+    skills_dir: str | Path | None = None,
+    policies_dir: str | Path | None = None,
+    train_dir: str | Path = DEFAULT_TRAIN_DIR,
+) -> Path:
+    """Baseline 2: REPS on the trigger times; writes the artifact, curve and checkpoint."""
+    from pbhw.baselines import Baseline2Config, provenance, save_baseline, train_baseline2
+    from pbhw.task_skills import load_shipped_skills
+    from pbhw.training_episode import EpisodeRunner
+
+    skills = load_shipped_skills(task, skills_dir)
+    work = Path(train_dir) / "baseline2" / task
+    cfg = Baseline2Config(iterations=iterations, samples=samples)
+    runner = EpisodeRunner(task, seed=seed)
+    trained = train_baseline2(
+        skills, runner, cfg, seed=seed, checkpoint=work / "checkpoint.json", resume=resume,
+        progress=_progress(f"[pbhw train baseline2] {task}"),
+    )  # fmt: skip
+    curve_files = trained.curve.save(work / "curve")
+    last = trained.curve.rows[-cfg.samples :]
+    metrics = {
+        "switch_s": trained.policy.switch_s,
+        "episodes": trained.episodes,
+        "last_iteration_success_rate": sum(r["success"] for r in last) / max(len(last), 1),
+        "last_iteration_mean_return": sum(r["return"] for r in last) / max(len(last), 1),
+        **trained.stats,
+    }
+    prov = provenance(
+        seed=seed, config=cfg.__dict__, skills=skills.provenance, metrics=metrics, train_wall_s=trained.wall_s,
+        curve=[str(p) for p in curve_files],
+    )  # fmt: skip
+    path = save_baseline(trained.policy, policies_dir or default_policies_dir(), prov)
+    print(f"[pbhw train baseline2] {task}: wrote {path} (trigger durations {trained.policy.switch_s})", file=sys.stderr)
+    return path
+
+
+# --------------------------------------------------------------------------------- CLI
+
+
+def _tasks(value: str) -> list[str]:
+    from pbhw.rig_config import TASKS
+
+    if value == "all":
+        return list(TASKS)
+    if value not in TASKS:
+        raise argparse.ArgumentTypeError(f"unknown task {value!r}; valid: {list(TASKS)} or all")
+    return [value]
+
+
+def _run_skills(args: argparse.Namespace) -> int:
+    for task in args.task:
+        train_skill_set(task, seed=args.seed, demos_dir=args.demos, n_demos=args.demos_n, from_task=args.from_task)
+    return 0
+
+
+def _run_baseline1(args: argparse.Namespace) -> int:
+    for task in args.task:
+        train_baseline1_artifact(task, seed=args.seed, policies_dir=args.policies)
+    return 0
+
+
+def _run_baseline2(args: argparse.Namespace) -> int:
+    for task in args.task:
+        train_baseline2_artifact(
+            task, seed=args.seed, iterations=args.iterations, samples=args.samples, resume=args.resume,
+            policies_dir=args.policies,
+        )  # fmt: skip
+    return 0
+
+
+def add_parsers(subparsers: Any) -> None:
+    """Add ``skills``, ``baseline1`` and ``baseline2`` to ``pbhw train``'s sub-parsers."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--task", type=_tasks, default=["open_cap"], help="open_cap, turn_dial, turn_breaker or all")
+    common.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    sk = subparsers.add_parser("skills", parents=[common], help="fit the task's skill DMPs from demonstrations")
+    sk.add_argument("--demos", type=Path, default=DEFAULT_DEMOS_DIR, help="demonstrations dir (recorded if empty)")
+    sk.add_argument("--demos-n", type=int, default=10, help="demonstrations to record when none exist (default 10)")
+    sk.add_argument("--from-task", default="auto", help="reuse reach/adjust/contact of this task (default: open_cap)")
+    sk.set_defaults(func=_run_skills)
+    b1 = subparsers.add_parser("baseline1", parents=[common], help="baseline 1: skills for fixed durations")
+    b1.add_argument("--policies", type=Path, default=None, help="artifact dir (default: shipped pbhw/policies)")
+    b1.set_defaults(func=_run_baseline1)
+    b2 = subparsers.add_parser("baseline2", parents=[common], help="baseline 2: trigger times learned with REPS")
+    b2.add_argument("--policies", type=Path, default=None, help="artifact dir (default: shipped pbhw/policies)")
+    b2.add_argument("--iterations", type=int, default=6, help="REPS iterations (default 6)")
+    b2.add_argument("--samples", type=int, default=6, help="episodes per iteration (default 6)")
+    b2.add_argument("--resume", action="store_true", help="continue from out/train/baseline2/<task>/checkpoint.json")
+    b2.set_defaults(func=_run_baseline2)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m pbhw.train_skills_cli", description=__doc__.split("\n")[0])
+    add_parsers(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

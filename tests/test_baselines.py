@@ -1,0 +1,165 @@
+"""Baselines 1 and 2 as evaluation policies (pbhw.baselines) and the skill set they are built
+from (pbhw.task_skills): switching at the trigger times, artifacts that round-trip through
+pbhw.policy.load_policy, task-mismatch errors, and baseline 2's REPS learning trigger times on a
+toy return whose optimum is known."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pbhw.baselines import Baseline2Config, SkillSequencePolicy, baseline1, save_baseline, train_baseline2
+from pbhw.blending_state import SIZES, BlendingState
+from pbhw.dmp import DMP, SKILLS
+from pbhw.policy import PolicyArtifactError, PolicyContext, load_policy
+from pbhw.samples import RobotState
+from pbhw.task_skills import SkillSet, SkillSetError, load_skills
+from pbhw.training_episode import EpisodeResult
+
+
+def _skillset(task: str = "open_cap", seed: int = 0) -> SkillSet:
+    """A skill set with random (finite) weights and goals, so round trips are checked on values."""
+    rng = np.random.default_rng(seed)
+    final = {"open_cap": "open_cap", "turn_dial": "turn_dial", "turn_breaker": "turn_breaker"}[task]
+    dmps = {}
+    for name in ("reach", "adjust", "contact", final):
+        spec = SKILLS[name]
+        goals = {s: rng.normal(size=SIZES[s]) for s in spec.goal_sources}
+        dmp = DMP(spec, goals=goals, targets={s: rng.normal(size=3) for s in spec.target_sources})
+        dmp.weights = 0.01 * rng.normal(size=dmp.weights.shape)
+        dmps[name] = dmp
+    durations = {"reach": 2.0, "adjust": 1.4, "contact": 0.7, final: 1.0}
+    return SkillSet(task, dmps, durations, {"seed": seed})
+
+
+def _state(t_s: float, p_m: np.ndarray) -> RobotState:
+    T = np.eye(4)
+    T[:3, 3] = p_m
+    z7 = np.zeros(7)
+    return RobotState(t_s, t_s, z7, z7, z7, z7, z7, T)
+
+
+def test_skill_sequence_switches_at_the_trigger_times_and_restarts_each_skill_where_the_arm_is() -> None:
+    skills = _skillset()
+    policy = SkillSequencePolicy("baseline2", skills, {"reach": 0.5, "adjust": 0.3, "contact": 0.2})
+    policy.reset(PolicyContext("open_cap", 0, 0))
+    seen: dict[str, tuple[float, np.ndarray, np.ndarray]] = {}
+    for k in range(150):
+        t = 10.0 + 0.01 * k
+        p = np.array([0.5 + 0.1 * t, 0.0, 0.3])
+        act = policy.act(_state(t, p), BlendingState(t))
+        name = policy.active_skill
+        assert name is not None and act.ratios[name] == 1.0 and sum(act.ratios.values()) == 1.0
+        assert np.all(np.isfinite(act.a_des_m_s2))
+        if name not in seen:
+            dmp = policy.active_dmp
+            assert dmp is not None
+            seen[name] = (round(t - 10.0, 6), dmp.state.y0.copy(), p)
+    assert [s for s in seen] == ["reach", "adjust", "contact", "open_cap"]
+    starts = {name: v[0] for name, v in seen.items()}
+    assert starts == pytest.approx({"reach": 0.0, "adjust": 0.5, "contact": 0.8, "open_cap": 1.0})
+    for _, y0, p in seen.values():  # y_0 = the end-effector position at the switch
+        np.testing.assert_allclose(y0, p)
+    # The DMPs are the trial's own copies: the skill set is untouched.
+    assert skills.dmps["reach"].state.x == 1.0
+
+
+def test_baseline1_uses_the_demonstrated_durations() -> None:
+    policy = baseline1(_skillset())
+    assert policy.switch_s == {"reach": 2.0, "adjust": 1.4, "contact": 0.7}
+    with pytest.raises(Exception, match=r"contact"):
+        SkillSequencePolicy("baseline1", _skillset(), {"reach": 1.0, "adjust": 1.0})
+
+
+def test_baseline_artifacts_round_trip_through_load_policy(tmp_path: Path) -> None:
+    skills = _skillset(seed=3)
+    for method, switch in (("baseline1", None), ("baseline2", {"reach": 1.7, "adjust": 1.1, "contact": 0.4})):
+        policy = baseline1(skills) if switch is None else SkillSequencePolicy(method, skills, switch)
+        save_baseline(policy, tmp_path, {"seed": 3, "command": "test"})
+        loaded = load_policy(method, "open_cap", tmp_path)
+        assert isinstance(loaded, SkillSequencePolicy) and loaded.name == method
+        assert loaded.switch_s == pytest.approx(policy.switch_s)
+        for name in skills.skills:
+            a, b = loaded.skills.dmps[name], skills.dmps[name]
+            np.testing.assert_array_equal(a.weights, b.weights)
+            assert a.alpha_z == b.alpha_z and a.skill == b.skill
+            for src in b.targets:
+                np.testing.assert_array_equal(a.targets[src], b.targets[src])
+
+
+def test_a_baseline_artifact_of_another_task_is_refused(tmp_path: Path) -> None:
+    save_baseline(baseline1(_skillset()), tmp_path)
+    src = tmp_path / "baseline1"
+    shutil.copy(src / "open_cap.pt", src / "turn_dial.pt")
+    shutil.copy(src / "open_cap.json", src / "turn_dial.json")
+    with pytest.raises(PolicyArtifactError, match="trained for task 'open_cap', not 'turn_dial'"):
+        load_policy("baseline1", "turn_dial", tmp_path)
+    # The .json edited to claim the other task: the .pt itself still says open_cap.
+    meta = (src / "turn_dial.json").read_text().replace('"task": "open_cap"', '"task": "turn_dial"', 1)
+    (src / "turn_dial.json").write_text(meta)
+    with pytest.raises(PolicyArtifactError, match="open_cap"):
+        load_policy("baseline1", "turn_dial", tmp_path)
+    policy = load_policy("baseline1", "open_cap", tmp_path)
+    with pytest.raises(PolicyArtifactError, match="not 'turn_breaker'"):
+        policy.reset(PolicyContext("turn_breaker", 0, 0))
+
+
+def test_skill_set_round_trip_transfer_and_errors(tmp_path: Path) -> None:
+    skills = _skillset(seed=5)
+    path = skills.save(tmp_path / "open_cap.pt")
+    back = load_skills(path, "open_cap")
+    assert back.provenance["seed"] == 5 and back.durations_s == skills.durations_s
+    for name in skills.skills:
+        np.testing.assert_array_equal(back.dmps[name].weights, skills.dmps[name].weights)
+    prims = back.primitives()
+    assert len(prims) == 4 and prims[0].dmp is not back.dmps["reach"]
+    with pytest.raises(SkillSetError, match="not 'turn_dial'"):
+        load_skills(path, "turn_dial")
+    with pytest.raises(SkillSetError, match="not found"):
+        load_skills(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a torch file")
+    with pytest.raises(SkillSetError, match="not a readable"):
+        load_skills(tmp_path / "bad.pt")
+    dial = _skillset("turn_dial", seed=9)
+    moved = skills.with_final_from(dial)
+    assert moved.task == "turn_dial" and moved.skills[-1] == "turn_dial"
+    np.testing.assert_array_equal(moved.dmps["reach"].weights, skills.dmps["reach"].weights)
+    np.testing.assert_array_equal(moved.dmps["turn_dial"].weights, dial.dmps["turn_dial"].weights)
+    with pytest.raises(SkillSetError, match="no DMP for skill 'open_cap'"):
+        SkillSet("open_cap", {k: v for k, v in skills.dmps.items() if k != "open_cap"}, skills.durations_s)
+
+
+class _ToyRunner:
+    """Stands in for the trial protocol: the return peaks at known trigger durations and is
+    noisy (seeded per episode), like a success-and-time return would be."""
+
+    OPTIMUM = np.array([1.3, 0.9, 0.45])
+
+    def __init__(self) -> None:
+        self.indices: list[int] = []
+
+    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:
+        self.indices.append(index)
+        d = np.array([policy.switch_s[n] for n in ("reach", "adjust", "contact")])
+        noise = np.random.default_rng(index).normal(0.0, 0.01)
+        ret = float(-np.sum(((d - self.OPTIMUM) / 0.3) ** 2) + noise)
+        return EpisodeResult(index, ret > -0.1, 1.0, float(d.sum()), (0.0, 0.0, 0.0), "", ret, 0.0)
+
+
+def test_baseline2_reps_learns_the_trigger_times_on_a_toy_return(tmp_path: Path) -> None:
+    skills = _skillset()  # starts at the demonstrated (2.0, 1.4, 0.7): 0.7 s, 0.5 s, 0.25 s off
+    cfg = Baseline2Config(iterations=15, samples=12, epsilon=0.5, init_std_s=0.3)
+    runner = _ToyRunner()
+    out = train_baseline2(skills, runner, cfg, seed=1, checkpoint=tmp_path / "ck.json")  # type: ignore[arg-type]
+    learnt = np.array([out.policy.switch_s[n] for n in ("reach", "adjust", "contact")])
+    # From 0.7 / 0.5 / 0.25 s off to within 0.1 s of the optimum on every trigger time.
+    np.testing.assert_allclose(learnt, _ToyRunner.OPTIMUM, atol=0.1)
+    assert out.episodes == 15 * 12 and runner.indices == list(range(15 * 12))
+    assert all(kl == pytest.approx(0.5, abs=1e-3) for kl in out.stats["kl_per_update"])
+    # Resume from the finished checkpoint: nothing more is run, the same policy comes back.
+    again = _ToyRunner()
+    resumed = train_baseline2(skills, again, cfg, seed=1, checkpoint=tmp_path / "ck.json", resume=True)  # type: ignore[arg-type]
+    assert again.indices == [] and resumed.policy.switch_s == pytest.approx(out.policy.switch_s)
