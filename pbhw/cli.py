@@ -4,6 +4,7 @@ pbhw demo                      closed-loop reaching demo on the sim rig (the mai
 pbhw sim export --task T --out DIR
 pbhw bench control|sim|render [--json PATH]
 pbhw eval [--rig sim|bench] [--task T|all] [--method M|all] [--trials N] [--out DIR | --resume DIR]
+pbhw train [skills] --task T|all --method M|all [--seed S] [--episodes N] [--out DIR] [--resume]
 """
 
 from __future__ import annotations
@@ -168,6 +169,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="sim drill: inject a mock fault into trial TRIAL (times from the trial start)")  # fmt: skip
     ev.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     ev.set_defaults(func=_cmd_eval)
+
+    from pbhw.train_cli import add_train_parser
+
+    add_train_parser(sub)
     return parser
 
 

@@ -193,3 +193,50 @@ def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Pat
     assert len(states) > 3
     ratios = np.array([strategy.ratios(0.0, s) for s in states])
     assert ratios[:, 0].mean() > 0.6
+
+
+def _skillset(task: str, tmp: Path) -> None:
+    from pbhw.task_skills import SkillSet
+
+    durations = dict(zip(task_skills(task), [1.0, 0.8, 0.6, 1.2], strict=True))
+    SkillSet(task, _dmps(task=task), durations, {"trained_skills": list(durations)}).save(tmp / "skills" / f"{task}.pt")
+
+
+def test_train_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
+    from pbhw.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["train", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "--episodes" in text and "--resume" in text and "skills" in text and "transfer" in text
+    assert main(["train", "--method", "blend-fancy"]) == 2
+    assert "unknown method 'blend-fancy'" in capsys.readouterr().err
+    assert main(["train", "--method", "blend-time", "--episodes", "0"]) == 2
+    assert "train.episodes" in capsys.readouterr().err
+
+
+def test_train_cli_trains_then_transfers(tmp_path: Path) -> None:
+    from pbhw.cli import main
+
+    _skillset(TASK, tmp_path)
+    _skillset("turn_dial", tmp_path)
+    common = ["--out", str(tmp_path), "--work", str(tmp_path / "work"), "--check-trials", "0", "--quiet"]
+    args = ["train", "--task", TASK, "--method", "blend-time", "--episodes", "2", "--batch", "2", "--seed", "4",
+            "--time-limit", "0.3", *common]  # fmt: skip
+    assert main(args) == 0
+    meta = json.loads((tmp_path / "blend-time" / f"{TASK}.json").read_text())
+    assert meta["seed"] == 4 and meta["training"]["episodes"] == 2 and meta["commit"] and meta["wall_s"] > 0
+    assert "pbhw" in meta["command"] or "pytest" in meta["command"]
+    for suffix in (".csv", ".json", ".png"):
+        assert (tmp_path / "blend-time" / f"{TASK}.curve{suffix}").stat().st_size > 0
+    assert (tmp_path / "work" / TASK / "blend-time.ckpt.json").is_file()
+    source = load_policy("blend-time", TASK, tmp_path)
+    # Transfer: the open_cap strategy, unchanged, over turn_dial's skills; no training episodes.
+    assert main(["train", "--task", "turn_dial", "--method", "blend-time", *common]) == 0
+    dial = load_policy("blend-time", "turn_dial", tmp_path)
+    assert dial.primitives == task_skills("turn_dial")
+    assert isinstance(dial, BlendPolicy) and isinstance(source, BlendPolicy)
+    np.testing.assert_array_equal(dial.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
+    dial_meta = json.loads((tmp_path / "blend-time" / "turn_dial.json").read_text())
+    assert dial_meta["transferred_from"] == TASK and dial_meta["trained_episodes"] == 0

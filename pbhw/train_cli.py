@@ -1,0 +1,406 @@
+"""``pbhw train``: the training pipeline of issue 4, per skill set, per method, per task.
+
+    pbhw train --task T --method M [--seed S] [--episodes N] [--out DIR] [--resume]
+    pbhw train skills|baseline1|baseline2 --task T ...
+        (one step alone: the skill and baseline steps of :mod:`pbhw.train_skills_cli`)
+
+Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
+``pbhw/policies``):
+
+1. **skills** (``pbhw train skills``, and implicitly before a method that needs them):
+   :func:`pbhw.train_skills_cli.train_skill_set` records the scripted demonstrations (into
+   ``out/demonstrations``), fits a DMP per skill and writes ``<out>/skills/<task>.pt``. For
+   turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
+   and only the final skill is trained (transfer, Fig. 3).
+2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
+   ``blend-state`` (imitation of the time strategy, then SAC on s_t; needs the task's
+   blend-time artifact, trained first if missing), ``no-blend`` (REPS on the monolithic DMP,
+   :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
+   and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
+   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there.
+3. A short check of the final policy (``--check-trials``, on training starts after the
+   training episodes, never the evaluation's), then the artifact
+   ``<out>/<method>/<task>.pt`` + ``.json`` with provenance (command, seed, git commit, final
+   metrics, wall time) and the training curve ``<out>/<method>/<task>.curve.{csv,json,png}``.
+
+Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
+every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
+method in episodes (split into REPS iterations of ``--batch`` episodes; for blend-state, the
+SAC episodes after the teacher's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pbhw.errors import ConfigError
+from pbhw.rig_config import TASKS
+from pbhw.training_episode import TRAIN_SEED_OFFSET
+
+TRAIN_METHODS = ("blend-time", "blend-state", "no-blend", "baseline1", "baseline2")
+"""Methods ``pbhw train`` trains, in the order ``--method all`` runs them."""
+SOURCE_TASK = "open_cap"
+"""The task whose skills (reach, adjust, contact) and blending strategies are transferred."""
+DEMOS_DIR = Path("out/demonstrations")
+"""Where the scripted demonstrations are recorded (shared with ``pbhw train skills``)."""
+
+
+# --------------------------------------------------------------------------- progress
+
+
+@contextmanager
+def _progress_bar(label: str, quiet: bool) -> Iterator[Callable[[int, int, Any], None]]:
+    """A rich progress bar over episodes with the live success count; yields the callback
+    the trainers call as (done, total, last result)."""
+    if quiet:
+        yield lambda done, total, result: None
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    successes = [0, 0]
+    with Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+        TimeElapsedColumn(), transient=False,
+    ) as bar:  # fmt: skip
+        job = bar.add_task(label, total=None, info="")
+
+        def update(done: int, total: int, result: Any) -> None:
+            if result is not None:
+                successes[0] += int(result.success)
+                successes[1] += 1
+            info = f"successes {successes[0]}/{successes[1]}" if successes[1] else ""
+            if result is not None:
+                info += f"  last: {'ok' if result.success else result.cause} R={result.ret:+.2f}"
+            bar.update(job, total=total, completed=done, info=info)
+
+        yield update
+
+
+# --------------------------------------------------------------------------- steps
+
+
+def skills_path(out: Path, task: str) -> Path:
+    return out / "skills" / f"{task}.pt"
+
+
+def ensure_skills(task: str, args: argparse.Namespace) -> Any:
+    """The task's skill set from ``<out>/skills``, trained first if missing (open_cap's first
+    for the other tasks, whose reach / adjust / contact it provides)."""
+    from pbhw.task_skills import load_skills
+    from pbhw.train_skills_cli import train_skill_set
+
+    path = skills_path(args.out, task)
+    if not path.is_file():
+        if task != SOURCE_TASK:
+            ensure_skills(SOURCE_TASK, args)
+        _say(args, f"skills: training the {task} skill set into {path.parent}")
+        train_skill_set(task, seed=args.seed, demos_dir=DEMOS_DIR, skills_dir=path.parent)
+    return load_skills(path, task)
+
+
+def _command() -> str:
+    return "pbhw " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("pbhw") else " ".join(sys.argv)
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not args.quiet:
+        print(f"[pbhw train] {text}", file=sys.stderr)
+
+
+def _runner(task: str, args: argparse.Namespace) -> Any:
+    from pbhw.eval_protocol import ProtocolConfig
+    from pbhw.training_episode import EpisodeRunner
+
+    return EpisodeRunner(task, seed=args.seed, protocol=ProtocolConfig(time_limit_s=args.time_limit))
+
+
+def _check(policy: Any, task: str, args: argparse.Namespace, first_index: int) -> dict[str, Any]:
+    """Final metrics of ``policy``: ``--check-trials`` episodes on training starts after the
+    training ones (indices from ``first_index``)."""
+    runner = _runner(task, args)
+    results = []
+    with _progress_bar(f"{policy.name} {task} check", args.quiet) as progress:
+        progress(0, args.check_trials, None)
+        for i in range(args.check_trials):
+            results.append(runner.run(policy, first_index + i))
+            progress(i + 1, args.check_trials, results[-1])
+    if not results:
+        return {"check_trials": 0}
+    ok = [r for r in results if r.success]
+    last = first_index + len(results) - 1
+    return {
+        "check_trials": len(results),
+        "check_starts": f"run seed {TRAIN_SEED_OFFSET + args.seed}, trials {first_index}..{last}",
+        "check_success_rate": len(ok) / len(results),
+        "check_duration_mean_s": float(np.mean([r.duration_s for r in ok])) if ok else math.nan,
+        "check_max_accel_mean_m_s2": np.mean([r.max_accel_m_s2 for r in results], axis=0).round(4).tolist(),
+        "check_causes": sorted({r.cause for r in results if r.cause}),
+    }
+
+
+def _provenance(args: argparse.Namespace, wall0: float, **extra: Any) -> dict[str, Any]:
+    from pbhw.task_skills import git_commit
+
+    return {"command": _command(), "seed": args.seed, "commit": git_commit(),
+            "wall_s": round(time.perf_counter() - wall0, 1), **extra}  # fmt: skip
+
+
+def _save_curve(curve: Any, args: argparse.Namespace, method: str, task: str) -> list[str]:
+    paths = curve.save(args.out / method / f"{task}.curve")
+    return [str(p.relative_to(args.out)) for p in paths]
+
+
+def _budget(args: argparse.Namespace, default_iterations: int) -> tuple[int, int]:
+    """(iterations, samples) for REPS: ``--episodes`` split into batches of ``--batch``."""
+    samples = args.batch
+    iterations = default_iterations if args.episodes is None else max(1, math.ceil(args.episodes / samples))
+    return iterations, samples
+
+
+def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
+    from pbhw.blend_training import TimeBlendConfig, train_time_blending
+
+    wall0 = time.perf_counter()
+    skills = ensure_skills(task, args)
+    if task != SOURCE_TASK:
+        return transfer_blend("blend-time", task, skills, args, wall0)
+    iterations, samples = _budget(args, TimeBlendConfig().iterations)
+    cfg = TimeBlendConfig(iterations=iterations, samples=samples)
+    with _progress_bar(f"blend-time {task} (REPS)", args.quiet) as progress:
+        out = train_time_blending(
+            task, skills.fresh_dmps(), skills.durations_s, _runner(task, args), cfg, seed=args.seed,
+            checkpoint=args.work / task / "blend-time.ckpt.json", resume=args.resume, progress=progress,
+        )  # fmt: skip
+    metrics = _check(out.policy, task, args, out.episodes)
+    return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg)})
+
+
+def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
+    from pbhw.blend_policy import BlendPolicy
+    from pbhw.blend_training import StateBlendConfig, train_state_blending
+    from pbhw.blending import TimeBlendingStrategy
+    from pbhw.policy import PolicyUnavailableError, load_policy
+
+    wall0 = time.perf_counter()
+    skills = ensure_skills(task, args)
+    if task != SOURCE_TASK:
+        return transfer_blend("blend-state", task, skills, args, wall0)
+    try:
+        teacher_policy = load_policy("blend-time", task, args.out)
+    except PolicyUnavailableError:
+        _say(args, "blend-state needs the blend-time strategy as its imitation teacher: training it first")
+        train_blend_time(task, args)
+        teacher_policy = load_policy("blend-time", task, args.out)
+    assert isinstance(teacher_policy, BlendPolicy) and isinstance(teacher_policy.strategy, TimeBlendingStrategy)
+    defaults = StateBlendConfig()
+    cfg = StateBlendConfig(episodes=defaults.episodes if args.episodes is None else args.episodes)
+    with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
+        out = train_state_blending(
+            task, skills.fresh_dmps(), teacher_policy.strategy, _runner(task, args), cfg, seed=args.seed,
+            checkpoint=args.work / task / "blend-state.ckpt.pt", resume=args.resume, progress=progress,
+        )  # fmt: skip
+    metrics = _check(out.policy, task, args, out.episodes)
+    return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": "blend-time"})
+
+
+def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace, wall0: float) -> dict[str, Any]:
+    """Transfer (Fig. 3): open_cap's blending strategy, unchanged, over ``task``'s skills."""
+    from pbhw.blend_policy import BlendPolicy, write_artifact
+    from pbhw.policy import PolicyUnavailableError, load_policy
+
+    try:
+        source = load_policy(method, SOURCE_TASK, args.out)
+    except PolicyUnavailableError:
+        _say(args, f"{method} on {task} reuses the {SOURCE_TASK} strategy: training that first")
+        TRAINERS[method](SOURCE_TASK, args)
+        source = load_policy(method, SOURCE_TASK, args.out)
+    assert isinstance(source, BlendPolicy)
+    policy = BlendPolicy(method, task, skills.fresh_dmps(), source.strategy)
+    metrics = _check(policy, task, args, 0)
+    prov = _provenance(args, wall0, transferred_from=SOURCE_TASK, trained_episodes=0,
+                       skills=skills.provenance.get("trained_skills"), final_metrics=metrics)  # fmt: skip
+    pt, meta = write_artifact(args.out, method, task, policy.state_dict(), prov)
+    _say(args, f"wrote {pt} and {meta} ({method}: {SOURCE_TASK} strategy over the {task} skills)")
+    return prov
+
+
+def _asdict(cfg: Any) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return asdict(cfg)
+
+
+def _finish(
+    out: Any, metrics: dict[str, Any], task: str, args: argparse.Namespace, wall0: float, extra: dict[str, Any]
+) -> dict[str, Any]:
+    from pbhw.blend_policy import write_artifact
+    from pbhw.no_blend import policy_state_dict
+
+    method = out.policy.name
+    curve = out.curve
+    rates = curve.success_rate(10)
+    training = {
+        "episodes": out.episodes,
+        "training_wall_s": round(out.wall_s, 1),
+        "success_rate_last10": rates[-1] if rates else math.nan,
+        "per_batch_success": [round(g[2], 3) for g in curve.group_success()],
+        **{k: v for k, v in out.extra.items() if isinstance(v, int | float | list)},
+    }
+    files = _save_curve(curve, args, method, task)
+    prov = _provenance(args, wall0, training=training, final_metrics=metrics, curve=files, **extra)
+    payload = policy_state_dict(out.policy) if method == "no-blend" else out.policy.state_dict()
+    pt, meta = write_artifact(args.out, method, task, payload, prov)
+    _say(args, f"wrote {pt}, {meta} and the curve {files[0]}")
+    return prov
+
+
+def train_no_blend_step(task: str, args: argparse.Namespace) -> dict[str, Any]:
+    from pbhw.demonstrator import load_demonstrations
+    from pbhw.no_blend import NoBlendConfig, fit_monolithic, train_no_blend
+
+    wall0 = time.perf_counter()
+    ensure_skills(task, args)
+    demos_dir = DEMOS_DIR / task
+    if not sorted(demos_dir.glob("demo_*.h5")):
+        from pbhw.demonstrator import record_demonstrations
+
+        _say(args, f"no-blend: recording the {task} demonstrations into {demos_dir}")
+        record_demonstrations(task, n=10, seed=args.seed, out_dir=demos_dir.parent)
+    recorded = load_demonstrations(demos_dir)
+    if not recorded:
+        raise ConfigError("train.no-blend", f"no successful demonstrations in {demos_dir}")
+    dmp = fit_monolithic(recorded)
+    iterations, samples = _budget(args, NoBlendConfig().iterations)
+    cfg = NoBlendConfig(iterations=iterations, samples=samples)
+    with _progress_bar(f"no-blend {task} (REPS)", args.quiet) as progress:
+        out = train_no_blend(
+            task, dmp, _runner(task, args), cfg, seed=args.seed, checkpoint=args.work / task / "no-blend.ckpt.json",
+            resume=args.resume, progress=progress,
+        )  # fmt: skip
+    metrics = _check(out.policy, task, args, out.episodes)
+    return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "demonstrations": len(recorded)})
+
+
+def train_baseline(method: str) -> Callable[[str, argparse.Namespace], dict[str, Any]]:
+    """The baseline steps, delegated to :mod:`pbhw.train_skills_cli` (the skills engineer's)."""
+
+    def step(task: str, args: argparse.Namespace) -> dict[str, Any]:
+        import json
+
+        from pbhw import train_skills_cli
+
+        ensure_skills(task, args)
+        common = {"seed": args.seed, "skills_dir": args.out / "skills", "policies_dir": args.out}
+        if method == "baseline1":
+            path = train_skills_cli.train_baseline1_artifact(task, **common)
+        else:
+            iterations, samples = _budget(args, 6)
+            path = train_skills_cli.train_baseline2_artifact(
+                task, iterations=iterations, samples=samples, resume=args.resume, train_dir=args.work, **common
+            )
+        prov: dict[str, Any] = json.loads(Path(path).with_suffix(".json").read_text())
+        return prov
+
+    return step
+
+
+TRAINERS: dict[str, Callable[[str, argparse.Namespace], dict[str, Any]]] = {
+    "blend-time": train_blend_time,
+    "blend-state": train_blend_state,
+    "no-blend": train_no_blend_step,
+    "baseline1": train_baseline("baseline1"),
+    "baseline2": train_baseline("baseline2"),
+}
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def _expand(value: str, valid: tuple[str, ...], what: str) -> list[str]:
+    if value == "all":
+        return list(valid)
+    if value not in valid:
+        raise ConfigError(f"train.{what}", f"unknown {what} {value!r}; valid: {list(valid)} or 'all'")
+    return [value]
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from pbhw.policy import default_policies_dir
+
+    args.out = Path(args.out) if args.out is not None else default_policies_dir()
+    args.work = Path(args.work)
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError("train.episodes", f"must be >= 1, got {args.episodes}")
+    if args.batch < 2:
+        raise ConfigError("train.batch", f"REPS needs at least 2 episodes per update, got {args.batch}")
+    if args.check_trials < 0:
+        raise ConfigError("train.check_trials", f"must be >= 0, got {args.check_trials}")
+    tasks = _expand(args.task, TASKS, "task")
+    # open_cap first: the other tasks transfer from it.
+    tasks.sort(key=lambda t: t != SOURCE_TASK)
+    if args.method is None:
+        raise ConfigError("train.method", f"give --method ({'|'.join(TRAIN_METHODS)}|all), or a STEP (skills, ...)")
+    methods = _expand(args.method, TRAIN_METHODS, "method")
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    for task in tasks:
+        for method in methods:
+            t0 = time.perf_counter()
+            prov = TRAINERS[method](task, args)
+            fm = prov.get("final_metrics", {})
+            _say(args, f"{method} on {task}: done in {time.perf_counter() - t0:.0f} s; "
+                       f"check success {fm.get('check_success_rate', math.nan):.2f} "
+                       f"over {fm.get('check_trials', 0)}")  # fmt: skip
+    return 0
+
+
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``pbhw train`` on the CLI's sub-parsers."""
+    train = subparsers.add_parser(
+        "train",
+        help="train skills, blending strategies, baselines (per task, per method); write the policy artifacts",
+        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_argument("--task", default=SOURCE_TASK, help=f"{'|'.join(TASKS)}|all (default {SOURCE_TASK})")
+    train.add_argument("--method", default=None, help=f"{'|'.join(TRAIN_METHODS)}|all")
+    train.add_argument("--seed", type=int, default=0, help="seed of demonstrations, starts and learners (default 0)")
+    train.add_argument("--episodes", type=int, default=None,
+                       help="training episodes of the method (REPS: rounded up to whole batches; blend-state: SAC "
+                       "episodes after the teacher's; default: each method's own)")  # fmt: skip
+    train.add_argument("--batch", type=int, default=8, help="episodes per REPS update (default 8)")
+    train.add_argument("--check-trials", type=int, default=10,
+                       help="episodes of the final policy on held-out training starts (default 10)")  # fmt: skip
+    train.add_argument("--time-limit", type=float, default=10.0, help="policy time limit per episode [s] (default 10)")
+    train.add_argument("--out", default=None, metavar="DIR",
+                       help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
+    train.add_argument("--work", default="out/train", metavar="DIR",
+                       help="checkpoints and demonstrations (default out/train)")  # fmt: skip
+    train.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
+    train.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
+    train.add_argument("--quiet", action="store_true", help="no progress bars")
+    train.set_defaults(func=_cmd_train)
+    steps = train.add_subparsers(dest="train_step", metavar="STEP", required=False,
+                                 help="run one step alone: skills, baseline1, baseline2 (see STEP --help)")  # fmt: skip
+    _add_step_parsers(steps)
+    return train
+
+
+def _add_step_parsers(steps: Any) -> None:
+    """The skill and baseline steps of :mod:`pbhw.train_skills_cli` as sub-commands."""
+    from pbhw.train_skills_cli import add_parsers
+
+    add_parsers(steps)
+
+
+__all__ = ["TRAINERS", "TRAIN_METHODS", "add_train_parser"]
