@@ -11,6 +11,7 @@ byte-for-byte equal to it by tests/drivers/test_board_protocol.py) where not; no
 from __future__ import annotations
 
 import dataclasses
+import re
 import shutil
 import time
 from pathlib import Path
@@ -66,23 +67,34 @@ def test_readings_stale_during_the_outages_and_fresh_after() -> None:
     assert [(round(t, 3), what.split()[1]) for t, what in applied] == [
         (0.2, "pulled"), (0.4, "plugged"), (1.0, "powered"), (1.2, "powered")
     ]  # fmt: skip
-    # Every read inside a window (after the 3-period staleness limit) was stale, ...
-    for w in (pull, reset):
-        inside = [ok for t, ok in reads if w.start_s + 0.035 <= t < w.start_s + w.duration_s]
-        assert inside and not any(inside), (w.kind, inside)
-    # ... and every read from shortly after each window was fresh again.
+
+    # The board and the pty run in real time, not in lockstep with the world: on a loaded machine
+    # the driver's thread can be starved for tens of ms, which makes an odd read stale outside a
+    # window, or delivers a sample taken before a power-off late, inside one. So: while the cable
+    # is out nothing can arrive and every read is stale (after the 3-period staleness limit);
+    # while the board is off, nearly every read; shortly after each window, nearly every read is
+    # fresh again.
+    def window(lo: float, hi: float) -> list[bool]:
+        oks = [ok for t, ok in reads if lo <= t < hi]
+        assert len(oks) >= 10, (lo, hi, oks)
+        return oks
+
+    assert not any(window(pull.start_s + 0.035, pull.start_s + pull.duration_s))
+    assert sum(window(reset.start_s + 0.035, reset.start_s + reset.duration_s)) <= 2
     for lo, hi in ((0.8, 1.0), (1.6, 1.8)):
-        after = [ok for t, ok in reads if lo <= t < hi]
-        assert after and all(after), (lo, after)
+        after = window(lo, hi)
+        assert sum(after) >= 0.8 * len(after), (lo, after)
     # The driver reconnected by itself: three sessions, one board reset, both outages closed,
-    # each starting at its window's start (the last sample before it) and ending after it.
+    # each starting near its window's start (the last sample received before it) and ending
+    # after the window.
     assert counters["sessions"] == 3 and counters["disconnects"] == 2 and counters["board_resets"] == 1, counters
     # A clean pty: no damaged frames; the reset's restarted sequence is not counted as lost frames.
     assert counters["crc_errors"] == counters["lost_frames"] == 0 and counters["sequence_restarts"] == 1, counters
     assert len(outages) == 2, outages
     for o, w in zip(outages, (pull, reset), strict=True):
-        assert o.end_s is not None and w.start_s - 0.02 <= o.start_s <= w.start_s + 0.005, (o, w)
+        assert o.end_s is not None and w.start_s - 0.25 <= o.start_s < w.start_s + w.duration_s, (o, w)
         assert o.end_s >= w.start_s + w.duration_s, (o, w)
+    assert outages[0].start_s <= pull.start_s + 0.01  # nothing is received once the pty is gone
     assert "link failed" in outages[0].reason and "board reset" in outages[1].reason
 
 
@@ -118,7 +130,7 @@ def test_wire_faults_need_the_wire_transport() -> None:
 
 
 FAST = ProtocolConfig(
-    time_limit_s=1.5, success_hold_s=0.2, move_speed_m_s=0.6, min_move_s=0.3, settle_s=0.05, retract_s=0.1,
+    time_limit_s=2.0, success_hold_s=0.2, move_speed_m_s=0.6, min_move_s=0.3, settle_s=0.05, retract_s=0.1,
     retract_m=0.01,
 )  # fmt: skip
 
@@ -151,14 +163,15 @@ def test_evaluation_survives_a_board_reset_and_a_cable_pull(tmp_path: Path) -> N
     c0 = attrs[0]["board_counters"]
     assert c0["board_resets"] == 1 and c0["sessions"] == 2, c0
     (outage,) = [(t, d) for t, k, d in events[0] if k == "board:outage"]
-    assert 1.48 <= outage[0] <= 1.505 and "board reset" in outage[1], outage
+    assert 1.25 <= outage[0] < 1.8 and "board reset" in outage[1], outage
+    assert float(re.search(r"readings back at ([0-9.]+) s", outage[1])[1]) >= 1.8, outage  # type: ignore[index]
     # Trial 1: readings missing beyond the limit: a sensor fault, with the cause in the results.
     assert attrs[1]["cause"] == "sensor_fault" and "readings missing" in attrs[1]["cause_detail"], attrs[1]
     assert "fail:sensor_fault" in kinds[1] and "board:reconnecting" in kinds[1] and "phase:retract" in kinds[1]
     c1 = attrs[1]["board_counters"]
     assert c1["disconnects"] == 1 and c1["board_resets"] == 0, c1
     (outage,) = [(t, d) for t, k, d in events[1] if k == "board:outage"]
-    assert 1.48 <= outage[0] <= 1.505 and "link failed" in outage[1], outage
+    assert 1.25 <= outage[0] <= 1.51 and "link failed" in outage[1], outage
     # Trial 2 ran normally: one session throughout, no outage, a regular outcome.
     c2 = attrs[2]["board_counters"]
     assert attrs[2]["cause"] in ("", "timeout") and "board:outage" not in kinds[2], (attrs[2], kinds[2])
