@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from pbhw.blending_state import ENTRIES, BlendingState, Entry
+from pbhw.calibration.led_threshold import led_threshold_path, load_led_threshold
 from pbhw.detection import BoundingBox, DetectorPair, color_detectors
 from pbhw.errors import DeviceError
 from pbhw.force_estimation import ContactForceEstimator
@@ -79,7 +80,10 @@ class SensingPipeline:
         calibration_dir: Folder with ``finger_camera.json`` and ``fixed_camera.json``. On the
             sim rig, missing files are written from the simulator's ground truth; on the
             bench they must exist (``pbhw calibrate``).
-        proximity: Proximity parameters (threshold from the LED calibration).
+        proximity: Proximity parameters. When ``calibration_dir`` holds the LED calibration
+            (``finger_camera_led.json``, ``pbhw calibrate led``), its threshold, gain and blur
+            replace these, and the finger camera's exposure, gain and white balance are locked
+            to the ones it was measured with; without it the sim defaults stay.
     """
 
     def __init__(self, rig: Rig, calibration_dir: str | Path, proximity: ProximityConfig | None = None) -> None:
@@ -92,6 +96,12 @@ class SensingPipeline:
         # p_c is renewed once per LED period (an on frame needs off frames on both sides).
         self._p_c_limit_s = self.rates.stale_after_periods * max(self._image_period_s, 0.5 * cfg.board.led_period_s)
         finger_path, fixed_path = calibration_paths(calibration_dir)
+        led_path = led_threshold_path(calibration_dir)
+        if led_path.exists():
+            cam = cfg.finger_camera
+            led = load_led_threshold(led_path, rig=cfg.kind, width_px=cam.width_px, height_px=cam.height_px)
+            proximity = led.proximity_config(proximity)
+            rig.finger_camera.lock_exposure(led.exposure)
         if rig.world is not None and not (finger_path.exists() and fixed_path.exists()):
             from pbhw.sim.ground_truth_calibration import write_ground_truth_calibrations
 
