@@ -63,6 +63,8 @@ from pbhw.drivers.board_calibration import (
 )
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+_MAX_WAIT_S = 0.005
+"""Longest sleep of the board's loop [s] (bounds how late a pulled cable's new pty appears)."""
 JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
 """Which sensor channel each task object's joint drives."""
 
@@ -337,25 +339,40 @@ class WireBoardMock:
         return min(ADC_COUNTS_FULL_SCALE, max(0, round(volts_to_counts(volts))))
 
     # ---------------------------------------------------------------- the board's loop
+    def _wait_s(self) -> float:
+        """Host time [s] until the board's next scheduled output (sample, LED edge, heartbeat),
+        at most ``_MAX_WAIT_S``: the loop sleeps that long unless the host sends something, so
+        that it does not wake (and take the GIL from the driver and the world) every 1 ms."""
+        if not self._powered:
+            return _MAX_WAIT_S
+        due = [self._next_status_us]
+        if self._next_sample_us is not None:
+            due.append(self._next_sample_us)
+        if self._led_mode:
+            due.append(self._led_next_us)
+        return min(_MAX_WAIT_S, max(0.0, (min(due) - self.board_us()) * 1e-6 / (1.0 + self.drift_ppm * 1e-6)))
+
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._lock:
                 if self._master < 0 and time.monotonic() >= self._pull_until:
                     self._open_pty()
                 master = self._master
+                wait_s = self._wait_s()
             if master >= 0:
                 try:
-                    ready, _, _ = select.select([master], [], [], 0.001)
+                    ready, _, _ = select.select([master], [], [], wait_s)
                     data = os.read(master, 4096) if ready else b""
-                except OSError:
-                    data = b""  # the driver's side is closed
+                except OSError:  # EIO: nobody has the port open (the driver closed it, or not yet opened)
+                    data = b""
+                    time.sleep(wait_s)
                 if data:
                     with self._lock:
                         if self._powered:
                             for f in self._proto.feed(data):
                                 self._handle(f)
             else:
-                time.sleep(0.001)
+                time.sleep(min(wait_s, 0.001))
             with self._lock:
                 if self._powered:
                     self._tick(self.board_us())
