@@ -120,14 +120,15 @@ class LedThreshold:
         }
 
     def proximity_config(self, base: ProximityConfig | None = None) -> ProximityConfig:
-        """``base`` (default: the sim defaults) with this calibration's threshold, gain and blur."""
-        return dataclasses.replace(
-            base or ProximityConfig(),
-            threshold=self.threshold,
-            gain_counts=self.gain_counts,
-            blur_px=self.blur_px,
+        """``base`` (default: the sim defaults) with this calibration's threshold, gain, blur and
+        further score parameters."""
+        changes: dict[str, Any] = {
+            "threshold": self.threshold,
+            "gain_counts": self.gain_counts,
+            "blur_px": self.blur_px,
             **self.score_params,
-        )
+        }
+        return dataclasses.replace(base or ProximityConfig(), **changes)
 
 
 def _num(v: Mapping[str, Any], key: str, where: str, lo: float = -math.inf, hi: float = math.inf) -> float:

@@ -11,13 +11,13 @@ The same procedure runs on the bench and in sim; only the two things it talks to
 
 For the cap (flex sensor) and the dial (potentiometer) the object is held at each reference
 angle in turn, the median of a few samples taken, and the angle [rad] fitted as a polynomial of
-the counts (:func:`fit_angle_map`): the degree (1 .. ``max_degree``) is the one whose
-leave-one-out error on the references is smallest among the fits that are monotonic over the
-measured counts range, so the map neither underfits the flex divider's curve nor wiggles between
-references. Readings whose counts do not change monotonically with the angle, too few or too
-narrowly spread references, a fit that is not monotonic over its range, or one whose held-out
-error exceeds ``max_error_rad`` are each a :class:`~pbhw.errors.CalibrationError` saying what
-to do.
+the counts (:func:`fit_angle_map`): the degree (1 .. ``max_degree``) is the lowest one whose
+leave-one-out error on the interior references is (within a hair) the smallest among the fits
+that are monotonic over the measured counts range, so the map neither underfits the flex
+divider's curve nor wiggles between references. Readings whose counts do not change
+monotonically with the angle, too few or too narrowly spread references, a fit that is not
+monotonic over its range, or one whose held-out error exceeds ``max_error_rad`` are each a
+:class:`~pbhw.errors.CalibrationError` saying what to do.
 
 For the breaker, samples with it off and on give the two output levels and the noise on them;
 the hysteresis band (:func:`fit_breaker`) is centred between the levels and at least
@@ -65,6 +65,8 @@ SENSOR_RANGE_RAD = {"cap": CAP_RANGE_RAD, "dial": DIAL_RANGE_RAD}
 BREAKER_STATES_RAD = {"off": -0.2618, "on": 0.2618}
 """Rocker angle [rad] of the breaker at its off and on stops (sim/assets/objects/breaker.xml)."""
 METHOD = "reference_angles"
+PARSIMONY_RAD = math.radians(0.01)
+"""A higher polynomial degree must beat a lower one's held-out error by more than this [rad]."""
 
 
 class CountsSource(Protocol):
@@ -116,8 +118,9 @@ class AngleFit:
         degree: The polynomial degree chosen.
         readings: The references it was fitted to.
         max_residual_rad: Largest |fit - reference| over the references [rad].
-        loo_max_error_rad: Largest leave-one-out error over the references [rad] (each
-            reference predicted by the fit to all the others): the held-out accuracy.
+        loo_max_error_rad: Largest leave-one-out error over the interior references [rad]
+            (each predicted by the fit to all the others): the held-out accuracy between
+            references.
         loo_by_degree_rad: Leave-one-out error of each monotonic candidate degree [rad].
         slope_sign: +1 if the angle rises with the counts, -1 if it falls.
     """
@@ -297,7 +300,9 @@ def fit_angle_map(
         if monotonic_sign(_polyfit(counts, angles, degree), (lo, hi)) == 0:
             continue
         errors = []
-        for i in range(len(readings)):
+        # Interior references only: the two ends bound the range the map is used over, and
+        # leaving one out would measure extrapolation beyond it, which never happens in use.
+        for i in np.argsort(angles)[1:-1]:
             keep = np.arange(len(readings)) != i
             p = _polyfit(counts[keep], angles[keep], degree)
             errors.append(abs(float(p(counts[i])) - angles[i]))
@@ -307,7 +312,10 @@ def fit_angle_map(
             f"{sensor}: no polynomial of degree 1..{top} is monotonic over {lo:.0f} .. {hi:.0f} counts; "
             "a non-monotonic map would read two angles from one count: check the references and the sensor"
         )
-    degree = min(loo, key=lambda d: (loo[d], d))
+    # The lowest degree within a hair (10 %, 0.01 deg) of the best: quantisation and noise
+    # should not buy a higher degree that only fits them.
+    best = min(loo.values())
+    degree = min(d for d in loo if loo[d] <= 1.1 * best + PARSIMONY_RAD)
     if loo[degree] > max_error_rad:
         raise CalibrationError(
             f"{sensor}: the best map (degree {degree}) recovers held-out references only to "

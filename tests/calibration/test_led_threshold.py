@@ -247,3 +247,17 @@ class _NominalStage:
 def test_led_that_never_blinks_is_a_clear_error() -> None:
     with pytest.raises(CalibrationError, match="the LED never blinked"):
         collect_stations(_StillCamera(), _SilentBoard(), _NominalStage(), StationPlan(), LedPattern())  # type: ignore[arg-type]
+
+
+def test_command_registers_with_help(capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from pbhw.calibration import led_command
+
+    parser = argparse.ArgumentParser(prog="pbhw calibrate")
+    led_command.add_parser(parser.add_subparsers(dest="command", required=True))
+    with pytest.raises(SystemExit) as help_exit:
+        parser.parse_args(["led", "--help"])
+    assert help_exit.value.code == 0 and "finger_camera_led.json" in capsys.readouterr().out
+    args = parser.parse_args(["led", "--stage", "operator", "--hold-s", "0.2"])
+    assert args.func is led_command.run and args.stage == "operator" and args.spot == led_command.DEFAULT_SPOT_XY_M

@@ -5,6 +5,7 @@ clear errors for bad input."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import itertools
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pbhw.calibration import reward_command
 from pbhw.calibration.calibration_file import write_calibration
 from pbhw.calibration.reward_maps import (
     BREAKER_STATES_RAD,
@@ -27,6 +29,7 @@ from pbhw.calibration.reward_maps import (
     fit_breaker,
     measure_breaker,
 )
+from pbhw.calibration.reward_readings import OperatorReference
 from pbhw.drivers.board_calibration import (
     ADC_COUNTS_FULL_SCALE,
     BREAKER_ON_V,
@@ -176,3 +179,24 @@ def test_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(CalibrationError, match="not monotonic"):
         load_reward_calibration(path)
     assert math.isfinite(result.breaker.band_V)
+
+
+def test_operator_reference_prompts_and_aborts() -> None:
+    prompts: list[str] = []
+    OperatorReference(ask=lambda p: prompts.append(p) or "").hold("dial", math.radians(45.0))
+    assert "turn the dial to 45.0 deg" in prompts[0]
+    with pytest.raises(CalibrationError, match="aborted by the operator"):
+        OperatorReference(ask=lambda p: "q").hold("breaker", 0.2618)
+
+
+def test_command_registers_and_writes_the_board_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    parser = argparse.ArgumentParser(prog="pbhw calibrate")
+    sub = parser.add_subparsers(dest="command", required=True)
+    reward_command.add_parser(sub)
+    with pytest.raises(SystemExit) as help_exit:
+        parser.parse_args(["reward", "--help"])
+    assert help_exit.value.code == 0 and "board.json" in capsys.readouterr().out
+    args = parser.parse_args(["reward", "--out", str(tmp_path), "--references", "8", "--check-angles", "6"])
+    assert args.func(args) == 0  # every checked angle within 1 deg of the sim joint
+    assert load_reward_calibration(tmp_path / "board.json", rig="sim").cap.in_range(2000)
+    assert (tmp_path / "reward_fits.png").stat().st_size > 0 and "max_error_deg" in (tmp_path / "report.md").read_text()
