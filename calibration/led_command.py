@@ -5,7 +5,7 @@ On the sim rig (default) the scripted robot holds the finger over the table at e
 on a bench rig (``--rig bench.toml``) the robot does the same over a surface of known height
 (``--surface-z-m``), or the operator holds a target (``--stage operator``). Writes
 ``finger_camera_led.json`` (the calibration file the sensing pipeline loads from its
-calibration folder), ``led_scores.png`` (the score distributions) and ``report.md`` into ``--out``.
+calibration folder), ``led_scores.png`` (the score distributions) and ``led_report.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
         description="Lock the finger camera's exposure, gain and white balance, blink the LED with nothing near "
         "(noise floor) and with a flat surface at known distances from the skin, choose the threshold that separates "
         "near (<= 1 cm) from far (>= 2 cm) pixels, check it on held-out stations, and write finger_camera_led.json, "
-        "led_scores.png and report.md into --out.",
+        "led_scores.png and led_report.md into --out.",
     )
     p.add_argument("--out", type=Path, default=Path("out/calibration"), help="output folder (default out/calibration)")
     p.add_argument("--rig", default="sim", help="sim (default), or a bench rig config file")
@@ -180,7 +180,7 @@ def run(args: argparse.Namespace) -> int:
     out: Path = args.out
     path = write_calibration(out / FILE_NAME, result.to_file(config.kind, {"led_edges": run_.edges}))
     plot_scores(result, out / "led_scores.png")
-    (out / "report.md").write_text(_report(result, config.kind))
+    (out / "led_report.md").write_text(_report(result, config.kind))
     table = Table(title=f"LED threshold {result.threshold.threshold:.4f}, margin {result.threshold.margin:.4f}")
     for col in ("station", "purpose", "on frames", "median score", "correct", "correct at 0.05"):
         table.add_column(col)
@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> int:
     console.print(table)
     for k, v in result.quality().items():
         console.print(f"  {k:<28} {v:.5f}")
-    console.print(f"wrote {path}, {out / 'led_scores.png'}, {out / 'report.md'}")
+    console.print(f"wrote {path}, {out / 'led_scores.png'}, {out / 'led_report.md'}")
     ok = all(math.isnan(a) or a >= args.min_accuracy for a in (result.validation_near_accuracy,
                                                                  result.validation_far_accuracy))  # fmt: skip
     return 0 if ok else 1

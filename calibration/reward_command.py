@@ -4,7 +4,7 @@ On the sim rig (default) each task object's joint is held at the reference angle
 through the wire-level board mock and the serial driver; the maps are then checked against the
 sim joints at random angles. With ``--port`` the board on that serial port is read and the
 operator sets each reference. Writes ``board.json`` (the board's ``reward_sensors`` calibration
-file), ``reward_fits.png`` and ``report.md`` into ``--out``.
+file), ``reward_fits.png`` and ``reward_report.md`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
         help="reward-sensor maps: flex counts -> cap angle, pot counts -> dial angle, breaker volts -> state",
         description="Hold each reward sensor's object at reference angles (sim: its joint; bench: the operator, "
         "prompted), fit monotonic counts->angle polynomials and the breaker's hysteresis thresholds, and write the "
-        "board's calibration file (board.json), a plot and report.md into --out.",
+        "board's calibration file (board.json), a plot and reward_report.md into --out.",
     )
     p.add_argument("--out", type=Path, default=Path("out/calibration"), help="output folder (default out/calibration)")
     p.add_argument("--seed", type=int, default=0, help="sim seed (default 0)")
@@ -166,12 +166,12 @@ def run(args: argparse.Namespace) -> int:
             checks[f"{sensor}_recovered_max_error_deg"] = float(err.max())
             checks[f"{sensor}_recovered_median_error_deg"] = float(np.median(err))
         ok = all(v <= 1.0 for k, v in checks.items() if k.endswith("max_error_deg"))
-    (out / "report.md").write_text(_report(result, path, checks))
+    (out / "reward_report.md").write_text(_report(result, path, checks))
     table = Table(title="reward-sensor calibration")
     for col in ("figure", "value"):
         table.add_column(col)
     for k, v in {**result.quality(), **(checks or {})}.items():
         table.add_row(k, f"{v:.4f}" if isinstance(v, float) else str(v))
     console.print(table)
-    console.print(f"wrote {path}, {out / 'reward_fits.png'}, {out / 'report.md'}")
+    console.print(f"wrote {path}, {out / 'reward_fits.png'}, {out / 'reward_report.md'}")
     return 0 if ok else 1

@@ -199,4 +199,6 @@ def test_command_registers_and_writes_the_board_file(tmp_path: Path, capsys: pyt
     args = parser.parse_args(["reward", "--out", str(tmp_path), "--references", "8", "--check-angles", "6"])
     assert args.func(args) == 0  # every checked angle within 1 deg of the sim joint
     assert load_reward_calibration(tmp_path / "board.json", rig="sim").cap.in_range(2000)
-    assert (tmp_path / "reward_fits.png").stat().st_size > 0 and "max_error_deg" in (tmp_path / "report.md").read_text()
+    assert (tmp_path / "reward_fits.png").stat().st_size > 0 and "max_error_deg" in (
+        tmp_path / "reward_report.md"
+    ).read_text()
