@@ -224,15 +224,23 @@ class StreamingCamera(RgbCamera):
     def wait_frame(self, after_seq: int = -1, timeout_s: float = 1.0) -> ImageSample:
         """Block until a frame newer than ``after_seq`` arrived (for tools and tests);
         StaleDataError if none came within ``timeout_s`` [s]."""
+        img = self._wait(after_seq, timeout_s, rgbd=False)
+        assert isinstance(img, ImageSample)
+        return img
+
+    def _wait(self, after_seq: int, timeout_s: float, rgbd: bool) -> ImageSample | RgbdSample:
+        def newest() -> ImageSample | RgbdSample | None:
+            return self._latest_rgbd if rgbd else self._latest_image
+
         with self._lock:
             ok = self._new_frame.wait_for(
-                lambda: not self._running or (self._latest_image is not None and self._latest_image.seq > after_seq),
-                timeout_s,
+                lambda: not self._running or ((s := newest()) is not None and s.seq > after_seq), timeout_s
             )
-            img = self._latest_image
-        if not ok or img is None or img.seq <= after_seq:
-            raise StaleDataError(self.name, math.inf if img is None else self.clock.now() - img.host_time, timeout_s)
-        return img
+            sample = newest()
+        if not ok or sample is None or sample.seq <= after_seq:
+            age = math.inf if sample is None else self.clock.now() - sample.host_time
+            raise StaleDataError(self.name, age, timeout_s)
+        return sample
 
     def _check_link(self) -> None:
         if self._link_error is not None:
