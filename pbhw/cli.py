@@ -173,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     from pbhw.train_cli import add_train_parser
 
     add_train_parser(sub)
+
+    from pbhw.calibration.calibrate_cli import add_calibrate_parser
+
+    add_calibrate_parser(sub)
     return parser
 
 

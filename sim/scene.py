@@ -8,10 +8,11 @@ attached at the world origin with its own names) + one task object (attached at 
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import shutil
 import warnings
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -49,6 +50,27 @@ TASK_OBJECTS: dict[str, TaskObject] = {
     # The breaker is on once its rocker is past centre; success needs it latched at the on stop.
     "turn_breaker": TaskObject("breaker.xml", "breaker_lever", "target_far", "breaker_front", 0.2, -0.2618),
 }
+
+
+SceneExtra = Callable[[mujoco.MjSpec], None]
+"""Something added to a composed scene spec before it is compiled (e.g. the calibration board
+of :mod:`pbhw.sim.charuco_target`)."""
+
+_CONTEXT_EXTRAS: contextvars.ContextVar[tuple[SceneExtra, ...]] = contextvars.ContextVar(
+    "pbhw_scene_extras", default=()
+)
+
+
+@contextlib.contextmanager
+def scene_extras(*extras: SceneExtra) -> Iterator[None]:
+    """Scenes built inside this block (e.g. by ``open_rig("sim", ...)``) get ``extras`` too,
+    after any passed to :func:`build_scene_spec` explicitly (the calibration procedures use it
+    to put a board into the rig's scene without a rig option for it)."""
+    token = _CONTEXT_EXTRAS.set(_CONTEXT_EXTRAS.get() + tuple(extras))
+    try:
+        yield
+    finally:
+        _CONTEXT_EXTRAS.reset(token)
 
 
 def assets_dir() -> Path:
@@ -92,8 +114,9 @@ def _quiet_empty_prefix() -> Iterator[None]:
         mujoco.set_mju_user_warning(previous)
 
 
-def build_scene_spec(task: str) -> mujoco.MjSpec:
-    """The composed (uncompiled) scene of ``task``."""
+def build_scene_spec(task: str, extras: Sequence[SceneExtra] = ()) -> mujoco.MjSpec:
+    """The composed (uncompiled) scene of ``task``, with each of ``extras`` (then those of an
+    enclosing :func:`scene_extras` block) applied in order."""
     obj = task_object(task)
     root = assets_dir()
     scene = mujoco.MjSpec.from_file(str(root / "scene_base.xml"))
@@ -104,12 +127,14 @@ def build_scene_spec(task: str) -> mujoco.MjSpec:
         scene.attach(arm, frame=scene.worldbody.add_frame(), prefix="")
         scene.attach(item, frame=mounts[0], prefix="")
     scene.modelname = f"pbhw_{task}"
+    for extra in (*extras, *_CONTEXT_EXTRAS.get()):
+        extra(scene)
     return scene
 
 
-def build_scene(task: str) -> mujoco.MjModel:
-    """The compiled scene of ``task``."""
-    spec = build_scene_spec(task)
+def build_scene(task: str, extras: Sequence[SceneExtra] = ()) -> mujoco.MjModel:
+    """The compiled scene of ``task`` (with ``extras``, see :func:`build_scene_spec`)."""
+    spec = build_scene_spec(task, extras)
     with _quiet_empty_prefix():
         return spec.compile()
 
