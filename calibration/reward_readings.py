@@ -22,38 +22,61 @@ from pbhw.errors import CalibrationError
 
 
 class BoardCounts:
-    """Raw samples of a connected board link.
+    """Raw samples of a connected board link, all taken with the object held.
 
-    Samples already received when :meth:`read_counts` is called are dropped, and so are the
-    next ``settle_samples`` (taken while the object may still have been moving, or converted
-    before it was set), so every sample returned was taken with the object held.
+    A sample counts only if the board took it at least ``settle_s`` after :meth:`read_counts`
+    was called (its board timestamp against the link's board-clock estimate): samples still in
+    transit from before the object was set, however late the host reads them, never count.
 
     Args:
         board: The connected link.
-        settle_samples: Samples discarded after each call starts.
+        settle_s: Time after the call before samples count [s] (the object comes to rest).
         timeout_s: Longest wait for the samples [s] (CalibrationError beyond).
+        now_s: The link's host clock [s] (the default of :class:`LinkedSensorBoard`).
     """
 
-    def __init__(self, board: LinkedSensorBoard, settle_samples: int = 3, timeout_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        board: LinkedSensorBoard,
+        settle_s: float = 0.015,
+        timeout_s: float = 3.0,
+        now_s: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.board = board
-        self.settle_samples = settle_samples
+        self.settle_s = settle_s
         self.timeout_s = timeout_s
+        self.now_s = now_s
+
+    def _fail(self, what: str) -> CalibrationError:
+        return CalibrationError(
+            f"{self.board.name}: {what} within {self.timeout_s} s; is the board streaming? "
+            f"(health: {self.board.health().detail})"
+        )
 
     def read_counts(self, n: int) -> NDArray[np.int64]:
         """``n`` samples (n, 3) of (flex, pot, breaker) counts."""
-        self.board.drain_raw()
-        need = n + self.settle_samples
-        got: list[tuple[int, int, int]] = []
+        t_call = self.now_s()
         deadline = time.monotonic() + self.timeout_s
-        while len(got) < need:
+        estimate = self.board.clock_estimate()
+        while estimate is None:
             if time.monotonic() > deadline:
-                raise CalibrationError(
-                    f"{self.board.name}: {len(got)} of {need} raw samples in {self.timeout_s} s; is the board "
-                    f"streaming? (health: {self.board.health().detail})"
-                )
-            got.extend((s.flex, s.pot, s.breaker) for s in self.board.drain_raw())
+                raise self._fail("no board-clock estimate (time sync)")
+            time.sleep(0.005)
+            estimate = self.board.clock_estimate()
+        start_us = round(estimate.host_to_board(t_call + self.settle_s) * 1e6) & _U32
+        got: list[tuple[int, int, int]] = []
+        while len(got) < n:
+            if time.monotonic() > deadline:
+                raise self._fail(f"{len(got)} of {n} raw samples")
+            for s in self.board.drain_raw():
+                if (s.board_us - start_us) & _U32 < _HALF_U32:  # taken at or after start (u32 wrap)
+                    got.append((s.flex, s.pot, s.breaker))
             time.sleep(0.002)
-        return np.array(got[self.settle_samples : need], dtype=np.int64)
+        return np.array(got[:n], dtype=np.int64)
+
+
+_U32 = 0xFFFFFFFF
+_HALF_U32 = 1 << 31
 
 
 class OperatorReference:

@@ -95,20 +95,18 @@ def check_recovered_angles(
 ) -> dict[str, list[tuple[float, float]]]:
     """Ground-truth check of a reward calibration: each angle sensor's joint held at both ends
     of its range and ``n_angles - 2`` random angles in between (none of them a reference,
-    almost surely), read back through the board link applying ``calibration``; returns, by
-    sensor, (sim joint angle, calibrated reading) pairs [rad] (the reading is the median of
-    ``samples``)."""
+    almost surely), its raw counts read back through the board link and converted by
+    ``calibration`` (the conversion the drivers apply); returns, by sensor, (sim joint angle,
+    calibrated reading) pairs [rad] (the reading is the median of ``samples``)."""
     rng = np.random.default_rng(seed)
     out: dict[str, list[tuple[float, float]]] = {}
-    for sensor, field in (("cap", "cap_angle_rad"), ("dial", "dial_angle_rad")):
+    for sensor, poly, channel in (("cap", calibration.cap, 0), ("dial", calibration.dial, 1)):
         pairs = []
-        with sim_reward_session(sensor, seed, calibration) as (source, setter, board):
+        with sim_reward_session(sensor, seed, calibration) as (source, setter, _board):
             lo, hi = setter.world.object_range_rad
             for angle in (lo, hi, *rng.uniform(lo, hi, max(0, n_angles - 2))):
                 setter.hold(sensor, float(angle))
-                board.drain_rewards()
-                source.read_counts(samples)  # waits until `samples` settled samples have arrived
-                readings = [getattr(s, field) for s in board.drain_rewards()[-samples:]]
-                pairs.append((setter.world.object_angle_rad(), float(np.median(readings))))
+                counts = source.read_counts(samples)[:, channel]
+                pairs.append((setter.world.object_angle_rad(), float(np.median([poly(float(c)) for c in counts]))))
         out[sensor] = pairs
     return out
