@@ -81,7 +81,10 @@ class Rig:
 RigBuilder = Callable[[RigConfig], Rig]
 _BUILDERS: dict[str, RigBuilder] = {}
 # Builders that live in modules imported on first use (keeps `import pbhw` light).
-_LAZY_BUILDERS: dict[str, str] = {"sim": "pbhw.sim.sim_rig:build_sim_rig"}
+_LAZY_BUILDERS: dict[str, str] = {
+    "sim": "pbhw.sim.sim_rig:build_sim_rig",
+    "bench": "pbhw.drivers.bench_rig:build_bench_rig",
+}
 
 
 def register_rig(kind: str, builder: RigBuilder) -> None:
