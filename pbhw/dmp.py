@@ -186,7 +186,7 @@ class Skill:
 
     @property
     def goal_sources(self) -> tuple[str, ...]:
-        """State entries whose goal values are extracted from demonstrations."""
+        """State entries whose goal values are extracted from demonstrations (b_g, f_g, p_g)."""
         return tuple(f.source for f in self.features if f.kind == "goal_error" and f.source is not None)
 
     @property
@@ -334,6 +334,34 @@ class Demonstration:
             return np.asarray(ff[src], dtype=float)
         ok = np.flatnonzero(self.valid(src))
         return np.asarray(self.features[src][ok[-1]], dtype=float) if ok.size else None
+
+
+def extract_goals(skill: Skill, demos: Sequence[Demonstration]) -> tuple[dict[str, FloatArray], dict[str, FloatArray]]:
+    """Goal values and target priors of ``skill`` from demonstrations (units of the entries).
+
+    * goal-error entries (b_g, f_g, p_g): the mean over demonstrations of the value at the
+      ending event (:meth:`Demonstration.final_value`: the switch tick, else the last valid
+      sample);
+    * target entries (d^f, d^n): the prior, the mean sensed target y + d over all valid
+      samples [m].
+
+    Raises ConfigError naming the skill if a demonstration never has a valid goal-error value.
+    """
+    goals: dict[str, FloatArray] = {}
+    targets: dict[str, FloatArray] = {}
+    for src in skill.target_sources:
+        g = np.concatenate([(d.y + d.features[src])[d.valid(src)] for d in demos])
+        if len(g):
+            targets[src] = np.mean(g, axis=0)
+    for src in skill.goal_sources:
+        finals = []
+        for i, d in enumerate(demos):
+            f = d.final_value(src)
+            if f is None:
+                raise ConfigError(f"dmp.fit.{skill.name}.demos[{i}]", f"no valid {src} sample")
+            finals.append(f)
+        goals[src] = np.mean(finals, axis=0)
+    return goals, targets
 
 
 class FeatureHold:
@@ -753,18 +781,18 @@ class DMP:
         goals: Mapping[str, ArrayLike] | None = None,
         hold_T: float = 3.0,
         targets: Mapping[str, ArrayLike] | None = None,
+        target_cross_terms: bool = False,
         **kwargs: float,
     ) -> DMP:
         """Weights by ridge linear regression of eq. 1–2 over all demonstrations.
 
-        Goals (b_g, f_g, p_g) are the mean over demonstrations of each one's final value
-        (:meth:`Demonstration.final_value`: at the ending event where recorded, else the last
-        valid sample) unless given; target priors the mean sensed target y + d over all valid
-        samples. Per demonstration y_0 = y(0), x(t) = exp(−τ t) and φ as the closed loop sees it
-        (:meth:`demo_phi`). The regression target is the residual
+        Goals (b_g, f_g, p_g) and target priors are extracted from the demonstrations
+        (:func:`extract_goals`) unless given. Per demonstration y_0 = y(0), x(t) = exp(−τ t)
+        and φ as the closed loop sees it (:meth:`demo_phi`). The regression target is the residual
         (ÿ − α_z(β_z τ²(y_0 − y) − τ ẏ)) / τ² − (fixed attractor-gain term), the regressors
-        φ_i(t) · basis(x(t)), the same for every output dimension, solved jointly over all samples
-        of all demonstrations with a Tikhonov term ``ridge`` × mean(diag AᵀA).
+        φ_i(t) · basis(x(t)) (without the other axes' target components, ``target_cross_terms``),
+        solved over all samples of all demonstrations with a Tikhonov term ``ridge`` ×
+        mean(diag AᵀA).
 
         Args:
             skill: The skill.
@@ -776,6 +804,10 @@ class DMP:
                 that the x-weighted part of the forcing is fitted to vanish and the rest point
                 (x → 0) is the demonstration's end point. 0 disables.
             targets: Override the target priors.
+            target_cross_terms: Fit weights from each target component to every output axis.
+                False (default): component i of a target feature drives output axis i only —
+                the 10 demonstrations cannot pin down 6 cross couplings per basis, and fitted
+                ones generalise badly to new starts (the reach's end error in closed loop).
             **kwargs: Passed to the constructor (n_basis, alpha_z, width, ...).
         """
         if not demos:
@@ -784,22 +816,9 @@ class DMP:
             missing = [s for s in skill.sources if s not in d.features]
             if missing:
                 raise ConfigError(f"dmp.fit.demos[{i}]", f"missing features {missing}")
-        if goals is None:
-            goals = {}
-            for s in skill.goal_sources:
-                finals = []
-                for d in demos:
-                    f = d.final_value(s)
-                    if f is None:
-                        raise ConfigError(f"dmp.fit.{skill.name}", f"a demonstration has no valid {s} sample")
-                    finals.append(f)
-                goals[s] = np.mean(finals, axis=0)
-        if targets is None:
-            targets = {}
-            for s in skill.target_sources:
-                g = np.concatenate([(d.y + d.features[s])[d.valid(s)] for d in demos])
-                if len(g):
-                    targets[s] = np.mean(g, axis=0)
+        found_goals, found_targets = extract_goals(skill, demos)
+        goals = found_goals if goals is None else goals
+        targets = found_targets if targets is None else targets
         dmp = cls(skill, goals=goals, targets=targets, **kwargs)  # type: ignore[arg-type]
         rows, targets_f = [], []
         t2 = dmp.tau**2
@@ -823,6 +842,19 @@ class DMP:
         B = np.concatenate(targets_f)
         AtA = A.T @ A
         lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300)
-        W = np.linalg.solve(AtA + lam * np.eye(AtA.shape[0]), A.T @ B)  # (n_phi (K+1), 3)
-        dmp.weights = W.reshape(skill.n_phi, dmp.n_basis + 1, OUT_DIM).transpose(0, 2, 1).copy()
+        nk = dmp.n_basis + 1
+        W = np.zeros((skill.n_phi * nk, OUT_DIM))  # (n_phi (K+1), 3)
+        for d in range(OUT_DIM):
+            # Output d's regressors: every feature row, except the other axes' target components
+            # unless cross terms are wanted (a target offset along x shapes the path along x).
+            keep = np.ones(skill.n_phi, dtype=bool)
+            if not target_cross_terms:
+                for f in skill.features:
+                    if f.kind == "target":
+                        i0 = skill.slices()[f.name].start
+                        keep[i0 : i0 + OUT_DIM] = np.arange(OUT_DIM) == d
+            cols = np.repeat(keep, nk)
+            sub = AtA[np.ix_(cols, cols)]
+            W[cols, d] = np.linalg.solve(sub + lam * np.eye(sub.shape[0]), A[:, cols].T @ B[:, d])
+        dmp.weights = W.reshape(skill.n_phi, nk, OUT_DIM).transpose(0, 2, 1).copy()
         return dmp

@@ -36,30 +36,12 @@ from pbhw.demonstrator import (
 )
 from pbhw.dmp import DMP, SKILLS, Demonstration, Skill
 from pbhw.errors import ConfigError
-from pbhw.samples import FloatArray
 
 POLICY_PERIOD_S = 0.01
 """Default policy step [s] (the sim's force-feature rate, 100 Hz)."""
 
 
 # --------------------------------------------------------------------------------- fitting
-
-
-def skill_goals(skill: Skill, demos: Sequence[Demonstration]) -> dict[str, FloatArray]:
-    """Goal values per goal source: mean over demonstrations of the value at the event that
-    ended the skill (:meth:`Demonstration.final_value`: the switch tick, e.g. the touch tick for
-    f_g, else the last valid sample) [unit of the entry]; ConfigError if a demonstration never
-    has a valid one."""
-    goals: dict[str, FloatArray] = {}
-    for src in skill.goal_sources:
-        finals = []
-        for i, d in enumerate(demos):
-            v = d.final_value(src)
-            if v is None:
-                raise ConfigError(f"fit.{skill.name}.demos[{i}]", f"no valid {src} sample")
-            finals.append(v)
-        goals[src] = np.mean(finals, axis=0)
-    return goals
 
 
 CONTACT_SKILLS = frozenset({"contact", "open_cap", "turn_dial", "turn_breaker"})
@@ -124,12 +106,9 @@ def fit_skill(
     spec = SKILLS[skill] if isinstance(skill, str) else skill
     if not demos:
         raise ConfigError(f"fit.{spec.name}", "no demonstrations")
-    goals = skill_goals(spec, demos)
     if alpha_z is None:
         alpha_z = CONTACT_ALPHA_Z if spec.name in CONTACT_SKILLS else 25.0
-    return DMP.fit(
-        spec, demos, ridge=ridge, goals=goals, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s, alpha_z=alpha_z
-    )
+    return DMP.fit(spec, demos, ridge=ridge, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s, alpha_z=alpha_z)
 
 
 def fit_skills(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> dict[str, DMP]:

@@ -224,7 +224,7 @@ def train_skills(
         n_demos: Demonstrations to record (ignored when ``demos_dir`` holds them).
         demos_dir: Directory with ``demo_*.h5`` of this task to reuse, or where to record them
             (default ``<out_dir>/demonstrations/<task>``, or a temporary one).
-        base: Transfer: take reach / adjust / contact from this set; fit only the final skill.
+        base: Transfer: reach / adjust / contact unchanged from this set; fit only the final skill.
         reps_iterations: REPS iterations per trained skill (0: regression only).
         reps_samples: Episodes per REPS iteration.
         checkpoint_dir: REPS checkpoints (resume from them when present).
@@ -272,6 +272,7 @@ def train_skills(
         durations = mean_durations(recorded)
         n_used = len(recorded)
     if base is not None:
+        # Transfer (paper Fig. 3): the chain as trained on the base task, unchanged.
         for name in SKILL_CHAIN:
             dmps[name] = base.dmps[name].copy()
             durations[name] = base.durations_s[name]

@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 
 from pbhw.blending_state import SIZES, BlendingState, Entry
-from pbhw.dmp import ATTRACTOR_GAIN, CONTACT, DMP, REACH, SKILLS, Demonstration, DMPState, FeatureHold, min_jerk
+from pbhw.dmp import (
+    ATTRACTOR_GAIN,
+    CONTACT,
+    DMP,
+    REACH,
+    SKILLS,
+    Demonstration,
+    DMPState,
+    FeatureHold,
+    min_jerk,
+)
 from pbhw.samples import FloatArray
 
 DT = 0.01
@@ -22,7 +32,9 @@ def bbox(d: FloatArray, size: float = 1.0) -> FloatArray:
     return np.stack([320 + f * d[..., 0] / z, 240 + f * d[..., 1] / z, f * 0.06 * size / z, f * 0.08 * size / z], -1)
 
 
-def reach_demo(rng: np.random.Generator, start: FloatArray | None = None) -> Demonstration:
+def reach_demo(
+    rng: np.random.Generator, start: FloatArray | None = None, obj0: FloatArray = OBJ, pregrasp: FloatArray = PREGRASP
+) -> Demonstration:
     """Human-like reach to above the object: start ±10 cm around home, object ±3 cm, duration
     90 ± 1 % of T (no feature carries the pace: ±5 % gives 0.5–1.6 % RMSE open loop), a bow
     of 10 % of the move (lateral, the same habit every time), object size
@@ -30,10 +42,10 @@ def reach_demo(rng: np.random.Generator, start: FloatArray | None = None) -> Dem
     T = REACH.duration_s
     Td = T * rng.uniform(0.89, 0.91)
     y0 = HOME + rng.uniform(-0.1, 0.1, 3) if start is None else start
-    obj = OBJ + rng.uniform(-0.03, 0.03, 3) * np.array([1.0, 1.0, 0.0])
+    obj = obj0 + rng.uniform(-0.03, 0.03, 3) * np.array([1.0, 1.0, 0.0])
     t = np.arange(0.0, 1.4 * T + 1e-9, DT)
     s = np.clip(t / Td, 0.0, 1.0)
-    move = obj + PREGRASP - y0
+    move = obj + pregrasp - y0
     side = np.cross(move, [0.0, 0.0, 1.0])
     y = y0 + move * min_jerk(s)[:, None] + 0.1 * side * (np.sin(np.pi * s) ** 2)[:, None]
     d = obj - y
