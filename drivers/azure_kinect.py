@@ -556,11 +556,7 @@ class _K4aCamera(StreamingCamera, RgbdCamera):
 
     @requires_connection
     def read_rgbd(self, max_age_s: float | None = None) -> RgbdSample:
-        self._check_link()
-        sample = self._latest_rgbd
-        self._fresh(sample, max_age_s)
-        assert sample is not None
-        return sample
+        return self._fresh(self._latest_rgbd, max_age_s)
 
 
 class K4aPlaybackCamera(_K4aCamera):

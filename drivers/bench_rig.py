@@ -143,15 +143,16 @@ def _board(config: RigConfig, calib_dir: Path, clock: MonotonicClock) -> SensorB
     if not calib.exists():
         log.warning("board: no %s; reward readings use the sim sensor models until `pbhw calibrate reward`", calib)
     pattern = LedPattern(period_s=bc.led_period_s, duty=bc.led_duty, pseudo_random=bc.led_pseudo_random)
-    common = {"sample_rate_Hz": int(bc.sample_rate_Hz), "led_pattern": pattern, "clock": clock}
-    cal = calib if calib.exists() else None
+    rate, cal = int(bc.sample_rate_Hz), (calib if calib.exists() else None)
     if b.link == "can":
         from pbhw.drivers.sensor_board_can import CanSensorBoard
 
-        return CanSensorBoard(b.can_channel, b.can_interface, cal, **common)  # type: ignore[arg-type]
+        return CanSensorBoard(
+            b.can_channel, b.can_interface, cal, sample_rate_Hz=rate, led_pattern=pattern, clock=clock
+        )
     from pbhw.drivers.sensor_board_serial import SerialSensorBoard
 
-    return SerialSensorBoard(b.port, cal, **common)  # type: ignore[arg-type]
+    return SerialSensorBoard(b.port, cal, sample_rate_Hz=rate, led_pattern=pattern, clock=clock)
 
 
 def build_bench_rig(config: RigConfig, *, check_robot: bool = True) -> Rig:

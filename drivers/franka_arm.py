@@ -340,7 +340,31 @@ class FrankaBackend(Protocol):
     def counters(self) -> dict[str, int]: ...
 
 
-class PylibfrankaBackend:
+class _LibfrankaRobot:
+    """What both bindings share: the ``Robot`` connection and its settings (``set_ee_method``:
+    the binding's name of libfranka's ``setEE``)."""
+
+    set_ee_method = "set_EE"
+
+    def __init__(self, robot_ip: str, realtime: bool, module: Any) -> None:
+        self.robot_ip = robot_ip
+        self.realtime = realtime
+        self._module = module
+        self._robot: Any = None
+
+    def open(self) -> None:
+        rt = self._module.RealtimeConfig
+        self._robot = self._module.Robot(self.robot_ip, rt.kEnforce if self.realtime else rt.kIgnore)
+
+    def configure(self, settings: RobotSettings) -> None:
+        c = settings
+        self._robot.set_collision_behavior(c.lower_torque_Nm, c.upper_torque_Nm, c.lower_force, c.upper_force)
+        self._robot.set_load(c.load_mass_kg, c.load_com_m, c.load_inertia_kg_m2)
+        if c.NE_T_EE is not None:
+            getattr(self._robot, self.set_ee_method)(c.NE_T_EE)
+
+
+class PylibfrankaBackend(_LibfrankaRobot):
     """pylibfranka (FR3): ``start_torque_control()``, ``readOnce()``, ``writeOnce(Torques)``.
 
     Args:
@@ -350,22 +374,8 @@ class PylibfrankaBackend:
     """
 
     def __init__(self, robot_ip: str, realtime: bool = True, module: ModuleType | Any = None) -> None:
-        self.robot_ip = robot_ip
-        self.realtime = realtime
-        self.fr = module if module is not None else import_vendor("pylibfranka")
-        self._robot: Any = None
+        super().__init__(robot_ip, realtime, module if module is not None else import_vendor("pylibfranka"))
         self._ctl: Any = None
-
-    def open(self) -> None:
-        rt = self.fr.RealtimeConfig.kEnforce if self.realtime else self.fr.RealtimeConfig.kIgnore
-        self._robot = self.fr.Robot(self.robot_ip, rt)
-
-    def configure(self, settings: RobotSettings) -> None:
-        c = settings
-        self._robot.set_collision_behavior(c.lower_torque_Nm, c.upper_torque_Nm, c.lower_force, c.upper_force)
-        self._robot.set_load(c.load_mass_kg, c.load_com_m, c.load_inertia_kg_m2)
-        if c.NE_T_EE is not None:
-            self._robot.set_EE(c.NE_T_EE)
 
     def read_idle(self) -> Any:
         return self._robot.read_once()
@@ -378,7 +388,7 @@ class PylibfrankaBackend:
         return state, _seconds(period)
 
     def write_once(self, tau_Nm: list[float]) -> None:
-        self._ctl.writeOnce(self.fr.Torques(tau_Nm))
+        self._ctl.writeOnce(self._module.Torques(tau_Nm))
 
     def stop(self) -> None:
         ctl, self._ctl = self._ctl, None
@@ -397,7 +407,7 @@ class PylibfrankaBackend:
         return {}
 
 
-class PandaPyBackend:
+class PandaPyBackend(_LibfrankaRobot):
     """panda-python's libfranka 0.9.2 (Panda / FER) in ``readOnce``/``writeOnce`` form around
     its callback loop (see the module docstring).
 
@@ -409,16 +419,15 @@ class PandaPyBackend:
         module: panda-python's ``libfranka`` module (tests pass a double with the same API).
     """
 
+    set_ee_method = "set_ee"
+
     def __init__(
         self, robot_ip: str, realtime: bool = True, command_deadline_s: float = 7e-4, module: Any = None
     ) -> None:
-        self.robot_ip = robot_ip
-        self.realtime = realtime
-        self.command_deadline_s = command_deadline_s
         if module is None:
             module = importlib.import_module(import_vendor("panda-python").__name__ + ".libfranka")
-        self.lf = module
-        self._robot: Any = None
+        super().__init__(robot_ip, realtime, module)
+        self.command_deadline_s = command_deadline_s
         self._cond = threading.Condition()
         self._thread: threading.Thread | None = None
         self._state: tuple[Any, float] | None = None
@@ -427,17 +436,6 @@ class PandaPyBackend:
         self._stopping = False
         self._failure: BaseException | None = None
         self._late = 0
-
-    def open(self) -> None:
-        rt = self.lf.RealtimeConfig.kEnforce if self.realtime else self.lf.RealtimeConfig.kIgnore
-        self._robot = self.lf.Robot(self.robot_ip, rt)
-
-    def configure(self, settings: RobotSettings) -> None:
-        c = settings
-        self._robot.set_collision_behavior(c.lower_torque_Nm, c.upper_torque_Nm, c.lower_force, c.upper_force)
-        self._robot.set_load(c.load_mass_kg, c.load_com_m, c.load_inertia_kg_m2)
-        if c.NE_T_EE is not None:
-            self._robot.set_ee(c.NE_T_EE)
 
     def read_idle(self) -> Any:
         return _snapshot(self._robot.read_once())
@@ -467,7 +465,7 @@ class PandaPyBackend:
             if not self._cond.wait_for(lambda: self._fresh_command or self._stopping, self.command_deadline_s):
                 self._late += 1
             self._fresh_command = False
-            torques = self.lf.Torques(self._command)
+            torques = self._module.Torques(self._command)
             if self._stopping:
                 torques.motion_finished = True
             return torques

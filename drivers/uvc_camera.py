@@ -29,7 +29,7 @@ import threading
 from abc import abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
@@ -53,6 +53,7 @@ V4L2_EXPOSURE_MANUAL = 1  # V4L2_CID_EXPOSURE_AUTO values
 V4L2_EXPOSURE_APERTURE_PRIORITY = 3
 V4L2_EXPOSURE_UNIT_S = 1e-4  # V4L2_CID_EXPOSURE_ABSOLUTE counts 100 µs
 STALE_AFTER_PERIODS = 3.0
+S = TypeVar("S", ImageSample, RgbdSample)
 
 
 @dataclass(frozen=True, slots=True)
@@ -246,12 +247,16 @@ class StreamingCamera(RgbCamera):
         if self._link_error is not None:
             raise DeviceDisconnectedError(f"{self.name}: {self._link_error}")
 
-    def _fresh(self, sample: ImageSample | RgbdSample | None, max_age_s: float | None) -> None:
+    def _fresh(self, sample: S | None, max_age_s: float | None) -> S:
+        """``sample`` if the link is up and it is at most ``max_age_s`` old (default three
+        frame periods) on the rig's clock; else DeviceDisconnectedError / StaleDataError."""
+        self._check_link()
         limit = STALE_AFTER_PERIODS * self._period_s if max_age_s is None else max_age_s
         age = math.inf if sample is None else self.clock.now() - sample.host_time
-        if age > limit:
+        if sample is None or age > limit:
             self.counters["stale_reads"] += 1
             raise StaleDataError(self.name, age, limit)
+        return sample
 
     @requires_connection
     def latest(self) -> ImageSample | None:
@@ -260,11 +265,7 @@ class StreamingCamera(RgbCamera):
 
     @requires_connection
     def read(self, max_age_s: float | None = None) -> ImageSample:
-        self._check_link()
-        img = self._latest_image
-        self._fresh(img, max_age_s)
-        assert img is not None
-        return img
+        return self._fresh(self._latest_image, max_age_s)
 
     @requires_connection
     def exposure(self) -> ExposureSettings:

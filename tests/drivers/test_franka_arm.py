@@ -160,6 +160,27 @@ class SimRobot:
         self.mode, self.errors = "Idle", ()
 
 
+class FakeRobotConnection:
+    """What both doubles' ``Robot`` share: the state and the settings, on ``self.sim``."""
+
+    sim: SimRobot
+
+    def read_once(self) -> SimpleNamespace:
+        return self.sim.state()
+
+    def set_collision_behavior(self, lt: list, ut: list, lf: list, uf: list) -> None:
+        self.sim.settings["collision"] = (list(lt), list(ut), list(lf), list(uf))
+
+    def set_load(self, m: float, com: list, inertia: list) -> None:
+        self.sim.settings["load"] = (m, list(com), list(inertia))
+
+    def _set_ee(self, NE_T_EE: list) -> None:
+        self.sim.NE_T_EE = np.array(NE_T_EE).reshape(4, 4, order="F")
+
+    def automatic_error_recovery(self) -> None:
+        self.sim.recover()
+
+
 class FakePylibfranka:
     """Test double of the ``pylibfranka`` module (see the module docstring)."""
 
@@ -185,30 +206,18 @@ class FakePylibfranka:
             def writeOnce(self, cmd: Torques) -> None:
                 fake.robot.command(cmd.tau_J)
 
-        class Robot:
+        class Robot(FakeRobotConnection):
+            sim = fake.robot
+            set_EE = FakeRobotConnection._set_ee
+
             def __init__(self, ip: str, realtime: str) -> None:
                 if ip in FakePylibfranka.refused:
                     raise NetworkException("libfranka: Connection to FCI refused. Please enable FCI mode in Desk.")
                 fake.robot.settings["realtime"] = realtime
 
-            def read_once(self) -> SimpleNamespace:
-                return fake.robot.state()
-
-            def set_collision_behavior(self, lt: list, ut: list, lf: list, uf: list) -> None:
-                fake.robot.settings["collision"] = (list(lt), list(ut), list(lf), list(uf))
-
-            def set_load(self, m: float, com: list, inertia: list) -> None:
-                fake.robot.settings["load"] = (m, list(com), list(inertia))
-
-            def set_EE(self, NE_T_EE: list) -> None:
-                fake.robot.NE_T_EE = np.array(NE_T_EE).reshape(4, 4, order="F")
-
             def start_torque_control(self) -> ActiveControl:
                 fake.robot.start()
                 return ActiveControl()
-
-            def automatic_error_recovery(self) -> None:
-                fake.robot.recover()
 
             def stop(self) -> None:
                 if fake.robot.mode == "Move":
@@ -235,21 +244,12 @@ class FakePandaLibfranka:
                 self.tau_J = list(torques)
                 self.motion_finished = False
 
-        class Robot:
+        class Robot(FakeRobotConnection):
+            sim = fake.robot
+            set_ee = FakeRobotConnection._set_ee
+
             def __init__(self, ip: str, realtime: str) -> None:
                 pass
-
-            def read_once(self) -> SimpleNamespace:
-                return fake.robot.state()
-
-            def set_collision_behavior(self, lt: list, ut: list, lf: list, uf: list) -> None:
-                fake.robot.settings["collision"] = (list(lt), list(ut), list(lf), list(uf))
-
-            def set_load(self, m: float, com: list, inertia: list) -> None:
-                fake.robot.settings["load"] = (m, list(com), list(inertia))
-
-            def set_ee(self, NE_T_EE: list) -> None:
-                fake.robot.NE_T_EE = np.array(NE_T_EE).reshape(4, 4, order="F")
 
             def control(self, callback: Any, limit_rate: bool = True, cutoff_frequency: float = 100.0) -> None:
                 fake.control_args = (limit_rate, cutoff_frequency)
@@ -265,9 +265,6 @@ class FakePandaLibfranka:
                             return
                 except (ControlException, CommandException) as exc:
                     raise RuntimeError(str(exc)) from None
-
-            def automatic_error_recovery(self) -> None:
-                fake.robot.recover()
 
             def stop(self) -> None:
                 pass
