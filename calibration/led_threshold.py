@@ -477,7 +477,8 @@ def calibrate_led_threshold(
     if not any(scores):
         raise CalibrationError(
             "no frame was labelled LED-on between two LED-off frames: the LED was never seen blinking; check the "
-            "board's LED edges (clock) and that the camera's frame rate is at least twice the blink rate"
+            "board's LED edges (clock), that the camera's frame rate is at least twice the blink rate, and hold "
+            "each station for a few blink periods (--hold-s)"
         )
     calib = [(st, sc) for st, sc in zip(stations, scores, strict=True) if st.purpose == "calibration"]
     near = [np.concatenate([s.ravel() for s in sc]) for st, sc in calib if sc and _class_distance(st) <= near_max_m]
