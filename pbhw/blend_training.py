@@ -113,16 +113,20 @@ class TimeBlendConfig:
         init_std: Initial search standard deviation of every θ_{l,m}.
         min_std: Floor of the search standard deviation.
         prior_logit: Logit of the scheduled skill in the initial mean (:func:`sequential_theta`).
+            It must be sharp: with L = 8 bases and logit 4 (≈ 5 % of the blend leaking to each
+            other skill, transitions a basis wide) the skills that succeed one after the other
+            failed 4/4 open_cap episodes (the press began off the tab and was stopped at 35 N);
+            L = 16 and logit 8 succeeded 2/2, like the one-hot schedule.
         horizon_scale: The bases span this multiple of the summed skill durations.
     """
 
-    n_bases: int = 8
+    n_bases: int = 16
     iterations: int = 6
     samples: int = 8
     epsilon: float = 0.5
-    init_std: float = 1.5
+    init_std: float = 1.0
     min_std: float = 0.05
-    prior_logit: float = 4.0
+    prior_logit: float = 8.0
     horizon_scale: float = 1.0
 
     def __post_init__(self) -> None:

@@ -5,12 +5,12 @@ The skill (:func:`monolithic_skill`) spans the whole demonstration (reach start 
 the final skill) with standard duration T = the sum of the task's mean skill durations, and
 reads every entry of s_t::
 
-    φ = [d^f (target, 3), 1, b_g^f − b_c^f (4), b_g^n − b_c^n (4), f_g − f_c (3), p_g − p_c (2),
-         d^n (3, as is)]
+    φ = [d^f (target, 3), 1, b_g^f − b_c^f (4), b_g^n − b_c^n (4), f_g − f_c (3), p_g − p_c (2)]
 
 d^f is the goal-relative target (the attractor moves to the far-plane estimate, as in reach);
-d^n, which only the near field sees, enters as a plain state feature; goals are the values at
-the end of the demonstrations. The weights start from the ridge regression over all
+the near field enters through its box b^n (d^n as a further fed-back state term made the
+closed loop diverge: a wrist joint-velocity violation in every episode); goals are the values
+at the end of the demonstrations. The weights start from the ridge regression over all
 demonstrations (:func:`pbhw.skill_sequence.fit_skill` on the whole recording) and are refined
 by episodic REPS on the same return as the blending strategies
 (:class:`pbhw.training_episode.RewardConfig`), through the same trial protocol.
@@ -33,7 +33,7 @@ import numpy as np
 from pbhw.blend_policy import BlendPolicy, read_policy_file
 from pbhw.blend_training import Progress, TrainedBlend, _no_progress, run_reps
 from pbhw.blending import TimeBlendingStrategy
-from pbhw.demonstrator import RecordedDemonstration, task_skills
+from pbhw.demonstrator import ActionKind, RecordedDemonstration, task_skills
 from pbhw.dmp import D_SCALE_M, DMP, DMP_FORMAT, F_SCALE_N, HOLD_S, ONE, PX_SCALE, Feature, Skill
 from pbhw.errors import ConfigError
 from pbhw.policy import PolicyArtifactError, check_artifact_metadata, register_loader
@@ -66,15 +66,27 @@ def monolithic_skill(duration_s: float) -> Skill:
             Feature("b_n_err", "goal_error", "b_n", 4, PX_SCALE, HOLD_S["b_n"]),
             Feature("f_c_err", "goal_error", "f_c", 3, F_SCALE_N, HOLD_S["f_c"]),
             Feature("p_c_err", "goal_error", "p_c", 2, PX_SCALE, HOLD_S["p_c"]),
-            Feature("d_n", "state", "d_n", 3, D_SCALE_M, 0.0),
         ),
     )
 
 
-def fit_monolithic(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> DMP:
+def fit_monolithic(
+    recorded: Sequence[RecordedDemonstration],
+    *,
+    n_basis: int = 40,
+    alpha_z: float = 50.0,
+    action: ActionKind = "press",
+    **kwargs: Any,
+) -> DMP:
     """The monolithic DMP by ridge regression over the whole of each demonstration (from the
-    first tick of reach to the last of the final skill); keyword arguments go to
-    :func:`pbhw.skill_sequence.fit_skill`. T is the mean demonstrated whole duration."""
+    first tick of reach to the last of the final skill); T is the mean demonstrated whole
+    duration. ``n_basis`` Gaussian bases over the whole motion (10 per skill, 17·3·41 = 2091
+    weights), the contact skills' stiffer spring ``alpha_z`` (with 25 bases and α_z = 25 the
+    closed loop ended every episode in a joint-velocity violation of the wrist at the end of
+    the motion, never touching the part); the regression target is the ``"press"`` action
+    (measured ÿ laterally, the free-drive equivalent along z, so the motion ends pushing into
+    the part, :meth:`RecordedDemonstration.action`); further keyword
+    arguments go to :func:`pbhw.skill_sequence.fit_skill`."""
     from pbhw.skill_sequence import fit_skill, skill_demonstrations
 
     if not recorded:
@@ -88,7 +100,8 @@ def fit_monolithic(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> 
         whole.append(dataclasses.replace(r, segments={SKILL_NAME: (r.segments[order[0]][0], r.segments[order[-1]][1])}))
     duration = float(np.mean([(w.segments[SKILL_NAME][1] - w.segments[SKILL_NAME][0]) * w.period_s for w in whole]))
     skill = monolithic_skill(duration)
-    return fit_skill(skill, skill_demonstrations(whole, SKILL_NAME), **kwargs)
+    demos = skill_demonstrations(whole, SKILL_NAME, action=action)
+    return fit_skill(skill, demos, n_basis=n_basis, alpha_z=alpha_z, **kwargs)
 
 
 def no_blend_policy(task: str, dmp: DMP) -> BlendPolicy:

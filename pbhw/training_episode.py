@@ -18,7 +18,8 @@ phase), ``peak |ÿ|`` the trial's filtered peak end-effector acceleration per ax
 metrics of Table II). The time and acceleration costs are what make a learner prefer short,
 smooth motions (Table II: blending shorter and smoother). :class:`StepReward` spreads the same
 return over policy steps (progress increments and time cost as they happen, success and
-acceleration terms at the end) for SAC; the per-step rewards of an episode sum to R.
+acceleration terms at the end) for SAC; the per-step rewards of an episode sum to R except
+that the decisions taken while a success is being held (``success_hold_s``) are charged time too.
 """
 
 from __future__ import annotations
