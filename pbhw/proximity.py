@@ -1,30 +1,63 @@
 """Finger-vision proximity: the contact position p_c from an LED-on frame and its LED-off
 neighbours (paper section III-C). The same code runs on the bench and in sim.
 
+Score
+-----
 The finger LED lights only surfaces within about 1 cm of the skin, so the red channel of an
 on frame minus that of the off frames just before and after it is the LED's light alone
-(ambient light and the scene cancel)::
+(ambient light and the scene cancel). With ``d_b = R_on - R_off_before`` and
+``d_a = R_on - R_off_after`` [counts]::
 
-    score = (R_on - (R_off_before + R_off_after) / 2) / gain_counts        (H, W), ~[0, 1]
+    raw   = (min(d_b, d_a) + tent(|d_b - d_a| / 2)) / gain_counts          (H, W), ~[0, 1]
+    tent(x) = x for x <= tau,  2 tau - x for tau < x < 2 tau,  0 beyond
 
-``gain_counts`` is the red increase of a surface pressed on the skin (calibration; the sim
-default equals the mock's ``CameraConfig.led_gain_counts``). The score is smoothed
-(``blur_px`` box filter, which takes the per-pixel noise down by that factor), thresholded
-at ``threshold``, cleaned by a morphological opening (``open_px`` square: isolated noise
-pixels and thin slivers go), and the contact position is the grey-scale centre of mass of
-the score over what is left::
+For a static scene ``|d_b - d_a| / 2 = |R_off_after - R_off_before| / 2`` is noise and ``raw``
+is the mean of the two differences (``min + x``): unbiased. Where the scene moved between the
+off frames (``x`` beyond ``2 tau``) it is the smaller difference: the LED makes the on frame
+brighter than the frames before *and* after it, while a moving edge makes it brighter than one
+and darker than the other, so motion does not read as proximity. (The plain minimum is biased
+low by about 0.4 x the noise of one difference, which moves p_c on a tilted contact, see
+below.) ``tau`` (``motion_tolerance_counts``) is about twice the noise of ``x``, i.e. 1.4 x
+the camera's pixel noise. ``gain_counts`` is the red increase of a surface pressed on the
+skin (calibration; the sim default equals the mock's ``led_gain_counts x image_gain``).
 
-    p_c = sum(score * (u, v)) / sum(score)      over the kept pixels, in [px]
+Near field
+----------
+The score is smoothed (``blur_px`` box filter, which takes the per-pixel noise down by that
+factor), thresholded at ``threshold`` and cleaned by a morphological opening (``open_px``
+square: isolated noise pixels and slivers narrower than ``open_px`` go, among them a thin
+bright edge that moved across a pixel during the three exposures). Fewer than
+``min_area_px`` pixels left: nothing within reach, p_c is None.
 
-(OpenCV pixel-centre convention: (0, 0) is the centre of the top-left pixel, u right, v
-down) or None when fewer than ``min_area_px`` pixels are kept: nothing within reach.
-
-Default threshold 0.05: in the sim LED model (``pbhw.sim.mock_camera``: 150 counts at the
-skin, e-folding 3.5 mm, nothing beyond 15 mm) a surface 9.6 mm from the skin scores 0.05, so
-"above threshold" is "within about 1 cm". The noise of the score is the camera noise
-(2 counts) times sqrt(1.5) / 150 per pixel = 0.016, 0.005 after the 3x3 blur: the threshold
-is 9 sigma above it, and a surface at 1.2 cm or more (score <= 0.028) never passes. On the
+Default threshold 0.05: in the sim LED model (``pbhw.sim.mock_camera``: the light at the skin
+``gain_counts``, e-folding 3.5 mm, nothing beyond 15 mm) a surface 9.6 mm from the skin scores
+0.05, so "above threshold" is "within about 1 cm". The noise of the score is the camera noise
+(2 counts) times sqrt(1.5) / 125 per pixel = 0.02, 0.007 after the 3x3 blur: the threshold
+is 7 sigma above it, and a surface at 1.2 cm or more (score <= 0.028) does not pass. On the
 bench it comes from the LED-threshold calibration.
+
+Contact position
+----------------
+p_c is the centre of pressure of the skin, the same definition the simulator's ground truth
+uses (:mod:`pbhw.sim.ground_truth`, :class:`~pbhw.sim.ground_truth.ContactTruthProbe`): a
+silicone skin conforms, so every surface within the skin's conformance depth ``b``
+(``contact_band_m``, 1 mm) of the nearest one bears on it, with a pressure proportional to the
+indentation it takes to reach it (an elastic foundation)::
+
+    w(u, v) = max(0, b - (gap(u, v) - gap_min))        p_c = sum(w * (u, v)) / sum(w)   [px]
+
+(OpenCV pixel-centre convention: (0, 0) is the centre of the top-left pixel, u right, v down).
+On a flat contact this is the centroid of the patch; on a tilted bar (the dial fin, the
+breaker rocker) it is a wedge-weighted point near the touching edge, where the centre of mass
+of the light (the previous estimator) sat towards the middle of the bar. The gap comes from
+the score through the calibrated exponential falloff ``falloff_m`` (lambda) of the LED light,
+``gap = -lambda ln(raw)``, so ``w = b + lambda (ln raw - ln s_ref)``, with ``s_ref`` the
+largest smoothed score in the near field, clipped to 1: a surface on the skin scores 1 by the
+definition of ``gain_counts``, and the clip keeps the noise of the maximum from shrinking the
+band. The weights use the unsmoothed score (a step edge, such as the end of a rocker, would be
+smeared by the blur); the band is wide enough (1 mm is 0.29 lambda) that the pixel noise (0.07
+mm of gap) averages out. The sim model's tail term (the light reaches 0 at 15 mm) is ignored:
+it changes the gap by under 2 % inside the band.
 
 Bad input never raises in the loop: :func:`contact_position` returns a
 :class:`ProximityResult` with ``p_c`` None and a ``reason`` for a missing or stale frame or
@@ -50,6 +83,9 @@ DEFAULT_GAIN_COUNTS = 125.0
 """Red increase [8-bit counts] of a surface on the skin (= sim ``led_gain_counts x image_gain``)."""
 DEFAULT_THRESHOLD = 0.05
 """Score threshold: a surface about 1 cm from the skin in the sim model (module doc)."""
+DEFAULT_CONTACT_BAND_M = 0.001
+"""Conformance depth ``b`` [m] of the skin in the centre of pressure (module doc): a 1 mm
+indentation of the silicone skin under a firm press."""
 
 
 class ProximityStatus(StrEnum):
@@ -70,10 +106,12 @@ class ProximityConfig:
         blur_px: Box-filter size [px] before thresholding (1: none).
         open_px: Morphological opening kernel size [px] (1: none).
         min_area_px: Fewest kept pixels for a contact [px].
-        contact_depth_m: Depth [m] of the contact patch: only surfaces within this distance of
-            the nearest one enter the centre of mass (0: the threshold alone decides).
+        contact_band_m: Conformance depth ``b`` [m] of the skin: surfaces within this distance
+            of the nearest one enter the centre of pressure (module doc).
         falloff_m: e-folding distance [m] of the LED light with distance from the skin
-            (calibration; default the sim model's), to turn ``contact_depth_m`` into a score.
+            (calibration; default the sim model's), to turn scores into gaps.
+        motion_tolerance_counts: ``tau`` of the score [8-bit counts] (module doc): about 1.4 x
+            the camera's pixel noise; 0 gives the plain minimum of the two differences.
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).
@@ -86,10 +124,11 @@ class ProximityConfig:
     gain_counts: float = DEFAULT_GAIN_COUNTS
     threshold: float = DEFAULT_THRESHOLD
     blur_px: int = 3
-    open_px: int = 3
+    open_px: int = 5
     min_area_px: int = 60
-    contact_depth_m: float = 0.002
+    contact_band_m: float = DEFAULT_CONTACT_BAND_M
     falloff_m: float = 0.0035
+    motion_tolerance_counts: float = 3.0
     max_neighbour_gap_s: float = 0.1
     require_both_neighbours: bool = True
     max_age_s: float = 0.2
@@ -104,6 +143,13 @@ class ProximityConfig:
         for name in ("blur_px", "open_px", "min_area_px"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("contact_band_m", "falloff_m"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be finite and > 0 [m], got {value}")
+        tau = self.motion_tolerance_counts
+        if not (np.isfinite(tau) and 0.0 <= tau <= 60.0):
+            raise ValueError(f"motion_tolerance_counts must be in [0, 60] counts, got {tau}")
 
 
 @dataclass(frozen=True)
@@ -152,46 +198,98 @@ def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
 _WHITE = np.array([255, 255, 255], dtype=np.uint8)
 
 
-def proximity_score(
-    on: NDArray[np.uint8], offs: Sequence[NDArray[np.uint8]], gain_counts: float, blur_px: int = 3
+def raw_score(
+    on: NDArray[np.uint8], offs: Sequence[NDArray[np.uint8]], gain_counts: float, tolerance_counts: float = 3.0
 ) -> NDArray[np.float32]:
-    """Smoothed score image (H, W) float32: how much redder the on frame is than its off
-    neighbours, over ``gain_counts`` (module doc). Inputs are (H, W) uint8 red channels.
+    """Unsmoothed score image (H, W) float32: how much redder the on frame is than its off
+    neighbours, over ``gain_counts`` (module doc: the mean of the two differences where the
+    off frames agree within ``tolerance_counts``, their minimum where the scene moved). Inputs
+    are (H, W) uint8 red channels; one neighbour gives its plain difference."""
+    scale = 1.0 / gain_counts
+    if len(offs) == 1:
+        return np.asarray(cv2.subtract(on, offs[0], dtype=cv2.CV_32F), dtype=np.float32) * np.float32(scale)
+    before, after = offs[0], offs[1]
+    scratch = cv2.max(before, after)
+    smaller = cv2.subtract(on, scratch, dtype=cv2.CV_16S)  # min(d_b, d_a)
+    # In doubled counts (uint8, saturating): 2x = |after - before|, 2 tent(x) = min(2x, 4 tau - 2x)+.
+    two_x = cv2.absdiff(before, after, dst=scratch)
+    four_tau = min(255, round(4.0 * tolerance_counts))
+    two_tent = cv2.min(two_x, cv2.subtract(np.full_like(two_x, four_tau), two_x), dst=two_x)
+    raw = cv2.addWeighted(smaller, scale, two_tent, 0.5 * scale, 0.0, dtype=cv2.CV_32F)
+    return np.asarray(raw, dtype=np.float32)
 
-    With both neighbours the score is the smaller of the two differences: the LED makes the
-    on frame brighter than the frames before *and* after it, while a moving edge makes it
-    brighter than one and darker than the other (intensity changes monotonically through the
-    three exposures), so motion does not read as proximity."""
-    score = np.asarray(cv2.subtract(on, offs[0], dtype=cv2.CV_32F), dtype=np.float32)
-    for off in offs[1:]:
-        score = np.minimum(score, np.asarray(cv2.subtract(on, off, dtype=cv2.CV_32F), dtype=np.float32))
-    if blur_px > 1:
-        score = np.asarray(cv2.blur(score, (blur_px, blur_px)), dtype=np.float32)
-    score *= np.float32(1.0 / gain_counts)
-    return score
+
+def smooth_score(raw: NDArray[np.float32], blur_px: int) -> NDArray[np.float32]:
+    """The ``blur_px`` box filter of a score image (the image itself for 1)."""
+    if blur_px <= 1:
+        return raw
+    return np.asarray(cv2.blur(raw, (blur_px, blur_px)), dtype=np.float32)
 
 
-def contact_from_score(score: NDArray[np.float32], config: ProximityConfig) -> tuple[tuple[float, float] | None, int]:
-    """Threshold, open and take the grey-scale centre of mass of a score image: (p_c (u, v)
-    in [px] or None, pixels kept)."""
-    level = config.threshold
-    if config.contact_depth_m > 0.0:
-        # The contact patch is what lies within contact_depth_m of the nearest surface: light
-        # within exp(-contact_depth / falloff) of the peak. Other surfaces inside the near
-        # field then do not pull p_c off the contact.
-        level = max(level, math.exp(-config.contact_depth_m / config.falloff_m) * float(score.max()))
-    mask: NDArray[np.uint8] = (score > np.float32(level)).view(np.uint8)
+def proximity_score(
+    on: NDArray[np.uint8],
+    offs: Sequence[NDArray[np.uint8]],
+    gain_counts: float,
+    blur_px: int = 3,
+    tolerance_counts: float = 3.0,
+) -> NDArray[np.float32]:
+    """Smoothed score image (H, W) float32, the image the threshold applies to:
+    :func:`raw_score` through :func:`smooth_score`."""
+    return smooth_score(raw_score(on, offs, gain_counts, tolerance_counts), blur_px)
+
+
+def near_field_mask(score: NDArray[np.float32], config: ProximityConfig) -> NDArray[np.uint8]:
+    """Pixels (H, W) uint8 0/1 of the near field: smoothed ``score`` above the threshold,
+    opened by an ``open_px`` square (module doc)."""
+    mask: NDArray[np.uint8] = (score > np.float32(config.threshold)).view(np.uint8)
     if config.open_px > 1:
         kernel = np.ones((config.open_px, config.open_px), np.uint8)
         mask = np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), dtype=np.uint8)
+    return mask
+
+
+def centre_of_pressure(
+    raw: NDArray[np.float32], mask: NDArray[np.uint8], reference: float, config: ProximityConfig
+) -> tuple[float, float] | None:
+    """The skin's centre of pressure (u, v) [px] over the ``mask`` pixels of an unsmoothed
+    score image (module doc), the nearest surface scoring ``reference``; None without weight.
+
+    ``w = b + lambda (ln raw - ln reference)`` is positive only where ``raw`` exceeds
+    ``reference exp(-b / lambda)``, so only those pixels are weighed."""
+    level = float(reference) * math.exp(-config.contact_band_m / config.falloff_m)
+    x0, y0, width, height = cv2.boundingRect(mask)
+    if width == 0 or height == 0:
+        return None
+    # (b - (gap - gap_min)) / lambda = ln(raw / level), 0 below the level; in the mask's box
+    # only (no full-frame temporaries).
+    w = np.asarray(cv2.max(raw[y0 : y0 + height, x0 : x0 + width], level), dtype=np.float32)
+    cv2.log(w, dst=w)
+    w -= np.float32(math.log(level))
+    # (Not in place: with dst=w, OpenCV leaves the pixels outside the mask as they are.)
+    w = np.asarray(cv2.bitwise_and(w, w, mask=np.ascontiguousarray(mask[y0 : y0 + height, x0 : x0 + width])))
+    m = cv2.moments(w)
+    if m["m00"] <= 0.0:
+        return None
+    return x0 + float(m["m10"] / m["m00"]), y0 + float(m["m01"] / m["m00"])
+
+
+def contact_from_score(
+    score: NDArray[np.float32], config: ProximityConfig, raw: NDArray[np.float32] | None = None
+) -> tuple[tuple[float, float] | None, int]:
+    """The near field of a smoothed score image and its centre of pressure: (p_c (u, v) in
+    [px] or None, near-field pixels). ``raw`` is the unsmoothed score the weights come from
+    (default: ``score`` itself)."""
+    mask = near_field_mask(score, config)
     area = int(cv2.countNonZero(mask))
     if area < config.min_area_px:
         return None, area
-    weights = cv2.multiply(score, mask, dtype=cv2.CV_32F)
-    m = cv2.moments(weights)
-    if m["m00"] <= 0.0:
+    _, peak, _, _ = cv2.minMaxLoc(score, mask)
+    # A surface on the skin scores 1 (gain_counts' definition): the clip keeps the noise of
+    # the maximum from shrinking the band when touching.
+    reference = min(float(peak), 1.0)
+    if reference <= 0.0:
         return None, area
-    return (float(m["m10"] / m["m00"]), float(m["m01"] / m["m00"])), area
+    return centre_of_pressure(score if raw is None else raw, mask, reference, config), area
 
 
 def contact_position(
@@ -235,8 +333,9 @@ def contact_position(
             return bad("frames of different sizes")
         if cfg.require_both_neighbours and len(offs) < 2:
             return bad("needs LED-off frames on both sides (a single difference reads motion as proximity)")
-        score = proximity_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.blur_px)
-        p_c, area = contact_from_score(score, cfg)
+        raw = raw_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.motion_tolerance_counts)
+        score = smooth_score(raw, cfg.blur_px)
+        p_c, area = contact_from_score(score, cfg, raw)
         peak = float(score.max())
     except Exception as exc:  # never raise in the loop
         return bad(f"error: {type(exc).__name__}: {exc}")

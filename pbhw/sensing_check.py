@@ -9,14 +9,22 @@ sensing step is compared with the truth the simulator knows:
 * triangulation of the detected box centres against triangulation of the ground-truth box
   centres (the 3-D error the detectors cause), and the tracked g_obj against the same;
 * LED labels against the true lit fraction of each frame's exposure;
-* the contact position p_c of each LED-on frame against the centroid of the surface touching the skin (within
-  2 mm of the skin plane in a depth render of the finger camera), and p_c = None whenever
-  nothing in view is within 1 cm of the skin;
+* the contact position p_c of each LED-on frame, while MuJoCo reports the skin touching,
+  against the skin's centre of pressure at that frame's instant (the definition both sides
+  share, :mod:`pbhw.proximity`: surfaces within 1 mm of the skin weighted by the indentation,
+  from MuJoCo ray casts through the finger camera's pixels, not the renderer), and p_c = None
+  whenever nothing in view is within 1 cm of the skin. MuJoCo's own contact points are checked
+  against the same ray-cast surface (they must lie where it meets the skin); their plain mean
+  is reported beside the centre of pressure. (Their force-weighted mean is not the truth: on a
+  flat contact the arm's orientation control decides how the load spreads over the corners,
+  and on a line contact MuJoCo reports one or two points whose share of the force drifts with
+  the solver; neither is visible to a camera.)
 * host processing time per frame (detection + proximity, rendering excluded).
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 from collections.abc import Callable
@@ -50,8 +58,9 @@ class _Tally:
     tri_err_mm: dict[str, list[float]] = field(default_factory=dict)
     track_err_mm: dict[str, list[float]] = field(default_factory=dict)
     contact_err_px: list[float] = field(default_factory=list)
-    # Per finger frame seq: (contact centroid (u, v) or None, nearest surface from the skin [m]).
-    near_truth: dict[int, tuple[np.ndarray | None, float]] = field(default_factory=dict)
+    contact_truth_vs_mujoco_px: list[float] = field(default_factory=list)
+    # Per finger frame seq: the near-field truth at its capture tick.
+    near_truth: dict[int, _NearTruth] = field(default_factory=dict)
     contact_false_positive: int = 0
     contact_missed: int = 0
     contact_frames: int = 0
@@ -65,24 +74,24 @@ class _Tally:
         bucket[key] = bucket.get(key, 0) + 1
 
 
-CONTACT_DEPTH_M = 0.002  # within 2 mm of the skin plane: in contact (the silicone skin gives)
+@dataclass(frozen=True)
+class _NearTruth:
+    """What the check keeps of a :class:`~pbhw.sim.ground_truth.ContactTruth`."""
 
+    centre_px: np.ndarray | None  # the skin's centre of pressure while touching, else None
+    nearest_m: float  # nearest surface in view from the skin plane
+    mujoco_mean_px: np.ndarray | None  # plain mean of MuJoCo's skin contact points
+    mujoco_gap_m: float  # largest ray-cast gap at MuJoCo's contact points (-inf: none)
 
-def _near_field_truth(renderer: Any, world: Any, skin_z_m: float) -> tuple[np.ndarray | None, float]:
-    """From a depth render of the finger camera: the centroid (u, v) [px] of the surface in
-    contact with the skin (within 1 mm of the skin plane), or None; and the distance [m] of
-    the nearest surface in view from the skin plane."""
-    renderer.update(world.data)
-    depth = renderer.render_depth_m()
-    valid = depth > 0.0
-    if not valid.any():
-        return None, float("inf")
-    gap = np.where(valid, depth - skin_z_m, np.inf)
-    nearest = float(gap.min())
-    rows, cols = np.nonzero(gap <= CONTACT_DEPTH_M)
-    if len(rows) < 5:
-        return None, nearest
-    return np.array([cols.mean(), rows.mean()]), nearest
+    @classmethod
+    def of(cls, truth: Any) -> _NearTruth:
+        gaps = truth.mujoco_points_gap_m()
+        return cls(
+            centre_px=truth.centre_px,
+            nearest_m=truth.nearest_m,
+            mujoco_mean_px=truth.mujoco_px.mean(axis=0) if truth.touching else None,
+            mujoco_gap_m=float(gaps.max()) if len(gaps) else -math.inf,
+        )
 
 
 def sensing_check(
@@ -94,12 +103,14 @@ def sensing_check(
     print_fn: Callable[[str], None] = print,
 ) -> dict[str, float]:
     """Run the check; returns the figures (keys name the figure and its unit)."""
-    from pbhw.sim.ground_truth import SegmentationRenderer, site_position_m
-    from pbhw.sim.mock_camera import CameraRenderer
+    from pbhw.sim.ground_truth import ContactTruthProbe, SegmentationRenderer, site_position_m
+    from pbhw.sim.mock_camera import MockRgbCamera
 
     with open_rig("sim", task=task, seed=seed) as rig, tempfile.TemporaryDirectory() as calib:
         world, kin, cfg = rig.world, rig.kinematics, rig.config
         assert world is not None, "the sensing check needs the sim rig"
+        finger_camera = rig.finger_camera
+        assert isinstance(finger_camera, MockRgbCamera), "the sensing check needs the sim finger camera"
         contact = site_position_m(world, world.task.contact_site)
         start, end = contact + np.array([-0.02, 0.0, 0.12]), contact - np.array([0.0, 0.0, press_m])
         world.reset(kin.inverse_kinematics(start, R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD))
@@ -109,12 +120,8 @@ def sensing_check(
                 world, "finger_cam", cfg.finger_camera.width_px, cfg.finger_camera.height_px
             ),
             "fixed": SegmentationRenderer(world, "fixed_cam", cfg.fixed_camera.width_px, cfg.fixed_camera.height_px),
-            "finger_depth": CameraRenderer(
-                world, "finger_cam", cfg.finger_camera.width_px, cfg.finger_camera.height_px
-            ),
         }
-        m = world.model
-        skin_z_m = float(m.site("fingertip").pos[2] - m.cam("finger_cam").pos[2])
+        near_probe = ContactTruthProbe(world, "finger_cam", rig.finger_camera.intrinsics)
         state = rig.arm.read_state()
         ctrl = CartesianAccelerationController(kin, cfg.control, state.q, state.O_T_EE[:3, :3])
         safety = SafetyLayer(cfg.safety, kin)
@@ -122,6 +129,7 @@ def sensing_check(
         tally = _Tally()
         t0 = state.time
         seen = {"finger": -1, "fixed": -1}
+        last_truth_seq = -1
         gt_boxes: dict[str, dict[str, Any]] = {}
         n_ticks = round((approach_s + hold_s) / rig.arm.control_period_s)
         wall0 = time.perf_counter()
@@ -133,12 +141,15 @@ def sensing_check(
                 a = a_ref + 100.0 * (p_ref - dyn.O_T_EE[:3, 3]) + 20.0 * (v_ref - dyn.J[:3] @ state.dq)
                 rig.arm.write_torque(safety.filter(state, ctrl.compute(state, a, dyn).tau_Nm, dynamics=dyn).tau_Nm)
                 frame = rig.finger_camera.latest()
-                if frame is not None and frame.seq not in tally.near_truth:
+                if frame is not None and frame.seq > last_truth_seq:
                     # The truth at the frame's capture tick (the world is at that tick now);
-                    # each on frame's p_c is scored against its own frame's truth.
-                    tally.near_truth[frame.seq] = _near_field_truth(truth["finger_depth"], world, skin_z_m)
+                    # each on frame's p_c is scored against its own frame's truth (only clean
+                    # on frames get a p_c, so only they need one).
+                    last_truth_seq = frame.seq
+                    if finger_camera.led_on_fraction(frame.seq) == 1.0:
+                        tally.near_truth[frame.seq] = _NearTruth.of(near_probe.capture())
                 s_t = pipeline.update(state)
-                _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally, skin_z_m)
+                _score_step(rig, pipeline, truth, seen, gt_boxes, s_t, tally)
         wall = time.perf_counter() - wall0
         for r in truth.values():
             r.close()
@@ -151,7 +162,7 @@ def sensing_check(
 
 
 def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen: dict[str, int],
-                gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally, skin_z_m: float) -> None:  # fmt: skip
+                gt_boxes: dict[str, dict[str, Any]], s_t: Any, tally: _Tally) -> None:  # fmt: skip
     world = rig.world
     for cam, det in (("finger", pipeline._finger), ("fixed", pipeline._fixed)):
         if det.seq == seen[cam]:
@@ -220,14 +231,17 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
     for r in pipeline.proximity_results:
         if r.seq not in tally.near_truth or r.status is ProximityStatus.BAD_INPUT:
             continue
-        uv, distance = tally.near_truth[r.seq]
-        if uv is not None:
+        near = tally.near_truth[r.seq]
+        if near.centre_px is not None:
             tally.contact_frames += 1
+            uv = near.centre_px
             if r.p_c is not None:
                 tally.contact_err_px.append(float(np.hypot(r.p_c[0] - uv[0], r.p_c[1] - uv[1])))
             else:
                 tally.contact_missed += 1
-        elif distance > NEAR_FIELD_M:
+            if near.mujoco_mean_px is not None:
+                tally.contact_truth_vs_mujoco_px.append(float(np.hypot(*(uv - near.mujoco_mean_px))))
+        elif near.nearest_m > NEAR_FIELD_M:
             tally.free_frames += 1
             tally.contact_false_positive += r.p_c is not None
     mislabelled = flagged = mixed_truth = labelled = 0
@@ -250,6 +264,11 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
         contact_missed_frames=float(tally.contact_missed),
         contact_err_px_median=_median(tally.contact_err_px),
         contact_err_px_max=max(tally.contact_err_px) if tally.contact_err_px else float("nan"),
+        contact_truth_vs_mujoco_mean_px_median=_median(tally.contact_truth_vs_mujoco_px),
+        contact_mujoco_points_gap_mm_max=max(
+            (t.mujoco_gap_m * 1e3 for t in tally.near_truth.values() if t.mujoco_mean_px is not None),
+            default=float("nan"),
+        ),
         free_frames=float(tally.free_frames),
         contact_false_positive_frames=float(tally.contact_false_positive),
         detect_ms_per_frame_median=_median(tally.detect_ms),

@@ -36,6 +36,7 @@ from pbhw.detection import BoundingBox
 from pbhw.errors import ConfigError
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.kinematics import ArmKinematics
+from pbhw.proximity import DEFAULT_CONTACT_BAND_M
 from pbhw.samples import CameraIntrinsics, FloatArray
 from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics
 from pbhw.sim.world import SimWorld
@@ -291,3 +292,200 @@ def project_site(world: SimWorld, site: str, camera: str, intrinsics: CameraIntr
     if not front[0] or not in_image(uv, intrinsics)[0]:
         return None
     return np.asarray(uv[0])
+
+
+# -- contact truth --------------------------------------------------------------------------
+SKIN_GEOM = "finger_skin"
+"""The finger's skin pad (MJCF geom) whose contacts with the scene are the touch."""
+SKIN_BAND_M = DEFAULT_CONTACT_BAND_M
+"""Conformance depth ``b`` [m] of the skin in the contact-point definition, the estimator's
+default (module doc of :mod:`pbhw.proximity`)."""
+
+
+@dataclass(frozen=True)
+class ContactTruth:
+    """The finger camera's near field and the skin's contacts at one instant.
+
+    Attributes:
+        gap_m: Height (H, W) [m] of the first surface along each pixel's ray above the skin
+            plane (optical z minus the skin's), from MuJoCo's ray casts against the geoms
+            (not the renderer); negative where a surface is pressed into the skin, inf where
+            nothing is hit.
+        nearest_m: Smallest ``gap_m`` (inf when nothing is in view).
+        centre_px: The skin's centre of pressure (u, v) [px]: the ``(b - max(gap, 0))+``
+            weighted centroid of the pixels, when something lies within ``b`` of the skin
+            plane and MuJoCo reports the skin touching; else None.
+        band_px: Pixels of the contact band (``gap_m < b``).
+        mujoco_px: MuJoCo's skin contact points (N, 2) projected into the image [px].
+        mujoco_force_N: Normal force (N,) [N] of each of those contacts (``mj_contactForce``).
+        mujoco_geoms: Name of the geom each of those contacts touches.
+    """
+
+    gap_m: NDArray[np.float64]
+    nearest_m: float
+    centre_px: FloatArray | None
+    band_px: int
+    mujoco_px: FloatArray
+    mujoco_force_N: FloatArray
+    mujoco_geoms: tuple[str, ...]
+
+    @property
+    def touching(self) -> bool:
+        """MuJoCo reports at least one contact of the skin."""
+        return len(self.mujoco_force_N) > 0
+
+    def mujoco_points_gap_m(self, radius_px: int = 2) -> FloatArray:
+        """Per MuJoCo contact point: the smallest ray-cast gap [m] within ``radius_px`` of its
+        pixel (inf off the image). Close to 0 (the contact's depth) where the collider and the
+        ray casts agree on where the surfaces meet; the neighbourhood covers a point on an
+        edge, whose own pixel may show the surface beyond it."""
+        h, w = self.gap_m.shape
+        out = np.full(len(self.mujoco_px), np.inf)
+        for i, (u, v) in enumerate(self.mujoco_px):
+            if not (np.isfinite(u) and np.isfinite(v)):
+                continue
+            iu, iv = round(float(u)), round(float(v))
+            u0, u1 = max(iu - radius_px, 0), min(iu + radius_px + 1, w)
+            v0, v1 = max(iv - radius_px, 0), min(iv + radius_px + 1, h)
+            if u0 < u1 and v0 < v1:
+                out[i] = float(self.gap_m[v0:v1, u0:u1].min())
+        return out
+
+
+def skin_centre_of_pressure(gap_m: NDArray[np.float64], band_m: float = SKIN_BAND_M) -> tuple[FloatArray | None, int]:
+    """Centre of pressure (u, v) [px] of a skin of conformance depth ``band_m`` over a gap
+    field (H, W) [m] (see :class:`ContactTruth`), and the pixels of the band; None when
+    nothing lies within ``band_m`` of the skin plane."""
+    weight = band_m - np.maximum(gap_m, 0.0)
+    band = weight > 0.0
+    count = int(np.count_nonzero(band))
+    if count == 0:
+        return None, 0
+    rows, cols = np.nonzero(band)
+    w = weight[rows, cols]
+    return np.array([float(cols @ w), float(rows @ w)]) / float(w.sum()), count
+
+
+class ContactTruthProbe:
+    """Ground truth of the finger camera's near field: the surface height over the skin plane
+    per pixel by MuJoCo ray casts (``mj_multiRay``: the collider's own geometry, independent of
+    the renderer that the LED light is drawn from), the skin's centre of pressure, and MuJoCo's
+    skin contacts with their normal forces.
+
+    Rays go through every ``stride_px``-th pixel first; where one of them finds a surface
+    within ``band_m + guard_m`` of the skin, every pixel of the box around those samples
+    (widened by ``stride_px``) is cast. Elsewhere ``gap_m`` holds the samples and inf between
+    them: a band narrower than the stride standing more than ``guard_m`` above everything
+    around it (a thin post pointing at the skin) would be missed; the task objects have none.
+
+    Args:
+        world: The world (its current ``qpos``; the shared data is not modified).
+        camera: The arm camera under the skin.
+        intrinsics: That camera's intrinsics (no distortion: MuJoCo renders a pinhole).
+        band_m: Skin conformance depth [m] of the centre of pressure.
+        cutoff_m: Geoms farther than this [m] from the camera are not cast against.
+        stride_px: Spacing [px] of the first, sparse pass.
+        guard_m: Margin [m] over ``band_m`` for refining around a sample.
+    """
+
+    def __init__(
+        self,
+        world: SimWorld,
+        camera: str,
+        intrinsics: CameraIntrinsics,
+        band_m: float = SKIN_BAND_M,
+        cutoff_m: float = 0.2,
+        stride_px: int = 4,
+        guard_m: float = 0.002,
+    ) -> None:
+        from pbhw.sim.mock_camera import _skin_plane_z_m, camera_id
+
+        model = world.model
+        self.world = world
+        self.camera = camera
+        self.intrinsics = intrinsics
+        self.band_m = band_m
+        self.cutoff_m = cutoff_m
+        self.stride_px = max(1, int(stride_px))
+        self.guard_m = guard_m
+        skin_z = _skin_plane_z_m(model, camera)
+        if skin_z is None:
+            raise ConfigError("camera", f"camera {camera!r} is not under the finger's skin")
+        self.skin_z_m = skin_z
+        self._body = int(model.cam_bodyid[camera_id(model, camera)])
+        self._skin = int(geom_ids(model, [SKIN_GEOM])[0])
+        K, w, h = intrinsics.K, intrinsics.width_px, intrinsics.height_px
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(u.shape)], axis=-1)
+        self._rays_opt = rays.reshape(-1, 3)  # optical z = 1: a hit at ray parameter t has z = t
+        s = self.stride_px
+        self._sparse = (np.arange(s // 2, h, s)[:, None] * w + np.arange(s // 2, w, s)[None, :]).ravel()
+        self._groups = np.array([1, 1, 1, 0, 1, 1], dtype=np.uint8)  # not the skin's group 3
+        self._data = mujoco.MjData(model)
+
+    def _cast(self, R_world_opt: FloatArray, origin: FloatArray, pixels: NDArray[np.intp]) -> FloatArray:
+        """Optical z [m] of the first surface along the rays of the flat pixel indices
+        ``pixels`` (inf where none within reach)."""
+        r = self._rays_opt[pixels]
+        # Row-wise rotation without BLAS (its threads stall on a busy machine).
+        vec = r[:, 0:1] * R_world_opt[:, 0] + r[:, 1:2] * R_world_opt[:, 1] + r[:, 2:3] * R_world_opt[:, 2]
+        n = len(pixels)
+        geomid = np.zeros(n, dtype=np.int32)
+        dist = np.zeros(n, dtype=np.float64)
+        mujoco.mj_multiRay(
+            self.world.model, self._data, origin, np.ascontiguousarray(vec).reshape(-1), self._groups, 1,
+            self._body, geomid, dist, None, n, self.cutoff_m,
+        )  # fmt: skip
+        return np.where(dist >= 0.0, dist, np.inf)
+
+    def capture(self) -> ContactTruth:
+        """The truth at the world's current state."""
+        m, src, d = self.world.model, self.world.data, self._data
+        d.qpos[:] = src.qpos
+        if m.nmocap:
+            d.mocap_pos[:] = src.mocap_pos
+            d.mocap_quat[:] = src.mocap_quat
+        mujoco.mj_kinematics(m, d)
+        T = T_world_optical(self.world, self.camera)
+        R, origin = T[:3, :3], T[:3, 3].copy()
+        h, w, s = self.intrinsics.height_px, self.intrinsics.width_px, self.stride_px
+        gap = np.full(h * w, np.inf)
+        gap[self._sparse] = self._cast(R, origin, self._sparse) - self.skin_z_m
+        near = self._sparse[gap[self._sparse] < self.band_m + self.guard_m]
+        if len(near):
+            rows, cols = near // w, near % w
+            v0, v1 = max(int(rows.min()) - s, 0), min(int(rows.max()) + s + 1, h)
+            u0, u1 = max(int(cols.min()) - s, 0), min(int(cols.max()) + s + 1, w)
+            box = (np.arange(v0, v1)[:, None] * w + np.arange(u0, u1)[None, :]).ravel()
+            gap[box] = self._cast(R, origin, box) - self.skin_z_m
+        gap_m = gap.reshape(h, w)
+        uv, force, names = self._mujoco_contacts(T)
+        centre, band = skin_centre_of_pressure(gap_m, self.band_m)
+        return ContactTruth(
+            gap_m=gap_m,
+            nearest_m=float(gap.min()),
+            centre_px=centre if len(force) else None,
+            band_px=band,
+            mujoco_px=uv,
+            mujoco_force_N=force,
+            mujoco_geoms=names,
+        )
+
+    def _mujoco_contacts(self, T_world_opt: FloatArray) -> tuple[FloatArray, FloatArray, tuple[str, ...]]:
+        """MuJoCo's contacts of the skin in the shared data (the last physics step)."""
+        m, d = self.world.model, self.world.data
+        points, forces, names = [], [], []
+        wrench = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if self._skin not in (c.geom1, c.geom2) or c.exclude != 0:
+                continue
+            mujoco.mj_contactForce(m, d, i, wrench)
+            points.append(np.array(c.pos))
+            forces.append(float(wrench[0]))
+            other = c.geom2 if c.geom1 == self._skin else c.geom1
+            names.append(m.geom(other).name)
+        if not points:
+            return np.zeros((0, 2)), np.zeros(0), ()
+        uv, _ = project_points(np.array(points), T_world_opt, self.intrinsics)
+        return uv, np.array(forces), tuple(names)

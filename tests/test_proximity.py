@@ -1,5 +1,7 @@
-"""Finger-vision proximity: p_c against MuJoCo's contact points projected into the finger
-image, None with nothing within 1 cm, defined results for bad input, and timing (printed)."""
+"""Finger-vision proximity: p_c against the skin's centre of pressure (the ground truth of
+pbhw.sim.ground_truth, from MuJoCo ray casts, corroborated by MuJoCo's own contact points) on
+the cap tab, the table, the tilted dial fin and the breaker rocker; None with nothing within
+1 cm; defined results for bad input; the motion-tolerant score; timing (printed)."""
 
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ from pbhw.proximity import (
 )
 from pbhw.rig import Rig
 from pbhw.samples import ImageSample
-from pbhw.sim.mock_camera import T_world_optical
+from pbhw.sim.ground_truth import ContactTruth, ContactTruthProbe, site_position_m
 from pbhw.workspace import R_O_EE_DOWN
 
 
@@ -35,16 +37,17 @@ def cap_rig() -> Iterator[Rig]:
 
 
 def hold_and_capture(
-    rig: Rig, p_tip_m: np.ndarray, duration_s: float = 0.3
-) -> tuple[list[ImageSample], np.ndarray | None]:
-    """Teleport the fingertip to ``p_tip_m`` (finger down), hold arm and object there, blink
-    the LED and capture frames; returns the frames and the ground-truth contact pixel (mean
-    of the skin's MuJoCo contact points projected with the camera intrinsics) or None."""
+    rig: Rig, p_tip_m: np.ndarray, duration_s: float = 0.3, object_angle_rad: float | None = None
+) -> tuple[list[ImageSample], ContactTruth]:
+    """Teleport the fingertip to ``p_tip_m`` (finger down) and the task object to
+    ``object_angle_rad`` (default: where it is), hold both there, blink the LED and capture
+    frames; returns the frames and the ground truth of the held pose (the skin's centre of
+    pressure, MuJoCo's skin contacts after a physics step)."""
     world = rig.world
     assert world is not None
     m, d = world.model, world.data
     q = rig.kinematics.inverse_kinematics(p_tip_m, R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD)
-    world.reset(q, world.object_angle_rad())
+    world.reset(q, world.object_angle_rad() if object_angle_rad is None else object_angle_rad)
     q_pin = d.qpos.copy()
 
     def pin() -> None:
@@ -54,12 +57,7 @@ def hold_and_capture(
     world.add_tick_hook(pin)
     try:
         mujoco.mj_forward(m, d)
-        skin = m.geom("finger_skin").id
-        points = [np.array(c.pos) for c in d.contact[: d.ncon] if skin in (c.geom1, c.geom2)]
-        truth = None
-        if points:
-            p_opt = np.linalg.inv(T_world_optical(world, "finger_cam")) @ np.append(np.mean(points, axis=0), 1.0)
-            truth = (rig.finger_camera.intrinsics.K @ (p_opt[:3] / p_opt[2]))[:2]
+        truth = ContactTruthProbe(world, "finger_cam", rig.finger_camera.intrinsics).capture()
         rig.board.led_edges()
         rig.board.set_led_pattern(LedPattern(period_s=0.1))
         frames: list[ImageSample] = []
@@ -73,6 +71,44 @@ def hold_and_capture(
         return frames, truth
     finally:
         world.remove_tick_hook(pin)
+
+
+def press_on(rig: Rig, p_above_m: np.ndarray, object_angle_rad: float, depth_m: float = 0.0003) -> np.ndarray:
+    """Fingertip position (finger down) that presses ``depth_m`` into whatever the skin meets
+    first when lowered from ``p_above_m``, the object at ``object_angle_rad``: the nearest
+    surface over the skin's face (26 x 19 mm), measured with the truth probe's rays."""
+    world = rig.world
+    assert world is not None
+    skin_half_m = np.array(world.model.geom("finger_skin").size[:2])
+    p = np.array(p_above_m, dtype=float)
+    for clearance_m in (0.001, -depth_m):  # approach to 1 mm (rays refined there), then press
+        q = rig.kinematics.inverse_kinematics(p, R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD)
+        world.reset(q, object_angle_rad)
+        probe = ContactTruthProbe(world, "finger_cam", rig.finger_camera.intrinsics)
+        gap = probe.capture().gap_m
+        K = probe.intrinsics.K
+        v, u = np.indices(gap.shape)
+        z = gap + probe.skin_z_m
+        with np.errstate(invalid="ignore"):
+            over_skin = (np.abs((u - K[0, 2]) / K[0, 0] * z) <= skin_half_m[0]) & (
+                np.abs((v - K[1, 2]) / K[1, 1] * z) <= skin_half_m[1]
+            )
+        nearest = float(gap[over_skin].min())
+        assert 0.0 < nearest < 0.05, nearest
+        p = p - np.array([0.0, 0.0, nearest - clearance_m])
+    return p
+
+
+def assert_on_truth(rig: Rig, frames: list[ImageSample], truth: ContactTruth) -> None:
+    """The skin touches (MuJoCo), MuJoCo's contact points lie on the ray-cast surface where it
+    meets the skin, and every on frame's p_c is within 2 px of the centre of pressure."""
+    assert truth.touching and truth.centre_px is not None, "the skin does not touch"
+    assert np.all(truth.mujoco_points_gap_m() <= 1e-4), truth.mujoco_points_gap_m()
+    for r in contacts(rig, frames):
+        assert r.status is ProximityStatus.CONTACT and r.p_c is not None, r.reason
+        err = float(np.hypot(r.p_c[0] - truth.centre_px[0], r.p_c[1] - truth.centre_px[1]))
+        print(f"p_c {r.p_c[0]:.2f},{r.p_c[1]:.2f} truth {truth.centre_px[0]:.2f},{truth.centre_px[1]:.2f} {err:.2f} px")
+        assert err <= 2.0
 
 
 def contacts(rig: Rig, frames: list[ImageSample]) -> list[ProximityResult]:
@@ -93,33 +129,64 @@ def cap_tab_top(rig: Rig) -> np.ndarray:
 
 
 @pytest.mark.parametrize("offset_m", [(0.006, 0.0), (0.0065, 0.0005), (0.008, -0.0005)])
-def test_contact_position_on_the_cap_tab_is_within_2px_of_the_contact_points(
-    cap_rig: Rig, offset_m: tuple[float, float]
-) -> None:
+def test_contact_position_on_the_cap_tab_is_the_centre_of_pressure(cap_rig: Rig, offset_m: tuple[float, float]) -> None:
     # Skin pressed 0.5 mm into the tab, its edge clear of the (higher) lid: the contact patch
     # lies inside the camera's view (26.7 x 20 mm at the skin plane).
     p = cap_tab_top(cap_rig) + np.array([offset_m[0], offset_m[1], -0.0005])
     frames, truth = hold_and_capture(cap_rig, p)
-    assert truth is not None, "the skin does not touch the tab"
-    for r in contacts(cap_rig, frames):
-        assert r.status is ProximityStatus.CONTACT and r.p_c is not None, r.reason
-        err = float(np.hypot(r.p_c[0] - truth[0], r.p_c[1] - truth[1]))
-        print(f"p_c {r.p_c[0]:.2f},{r.p_c[1]:.2f} truth {truth[0]:.2f},{truth[1]:.2f} error {err:.2f} px")
-        assert err <= 2.0
+    assert_on_truth(cap_rig, frames, truth)
+    # A flat contact: MuJoCo's contact polygon has the same centre (independent of the rays).
+    assert truth.centre_px is not None and len(truth.mujoco_px) >= 3
+    assert np.hypot(*(truth.centre_px - truth.mujoco_px.mean(axis=0))) <= 1.0
 
 
 def test_contact_position_pressed_flat_on_the_table_is_the_patch_centre(cap_rig: Rig) -> None:
     frames, truth = hold_and_capture(cap_rig, np.array([0.35, -0.25, -0.0005]))
-    assert truth is not None
-    for r in contacts(cap_rig, frames):
-        assert r.p_c is not None
-        assert np.hypot(r.p_c[0] - truth[0], r.p_c[1] - truth[1]) <= 2.0
+    assert_on_truth(cap_rig, frames, truth)
+    assert truth.centre_px is not None
+    np.testing.assert_allclose(truth.centre_px, truth.mujoco_px.mean(axis=0), atol=1.0)
+
+
+@pytest.fixture(scope="module")
+def dial_rig() -> Iterator[Rig]:
+    with pbhw.open_rig("sim", task="turn_dial", seed=1) as rig:
+        yield rig
+
+
+@pytest.mark.parametrize("angle_deg", [4.0, 25.0])
+def test_contact_position_on_the_tilted_dial_fin(dial_rig: Rig, angle_deg: float) -> None:
+    """The fin turned by ``angle_deg`` meets the flat skin along a line (MuJoCo reports one or
+    two points on it): p_c is the centre of pressure, not the centre of the lit fin."""
+    assert dial_rig.world is not None
+    angle = np.radians(angle_deg)
+    dial_rig.world.reset(dial_rig.world.data.qpos[dial_rig.world.arm_qpos_adr], angle)
+    above = site_position_m(dial_rig.world, "dial_fin_press") + np.array([0.0, 0.0, 0.015])
+    frames, truth = hold_and_capture(dial_rig, press_on(dial_rig, above, angle), object_angle_rad=angle)
+    assert "dial_fin" in truth.mujoco_geoms
+    assert_on_truth(dial_rig, frames, truth)
+
+
+@pytest.fixture(scope="module")
+def breaker_rig() -> Iterator[Rig]:
+    with pbhw.open_rig("sim", task="turn_breaker", seed=2) as rig:
+        yield rig
+
+
+@pytest.mark.parametrize("angle_deg", [-15.0, -5.0])
+def test_contact_position_on_the_breaker_rocker(breaker_rig: Rig, angle_deg: float) -> None:
+    """The rocker tilted by ``angle_deg`` is touched at its marked end's edge."""
+    assert breaker_rig.world is not None
+    angle = np.radians(angle_deg)
+    breaker_rig.world.reset(breaker_rig.world.data.qpos[breaker_rig.world.arm_qpos_adr], angle)
+    above = site_position_m(breaker_rig.world, "breaker_front") + np.array([0.0, 0.0, 0.015])
+    frames, truth = hold_and_capture(breaker_rig, press_on(breaker_rig, above, angle), object_angle_rad=angle)
+    assert_on_truth(breaker_rig, frames, truth)
 
 
 @pytest.mark.parametrize("height_m", [0.012, 0.02, 0.1])
 def test_nothing_within_1cm_gives_none(cap_rig: Rig, height_m: float) -> None:
     frames, truth = hold_and_capture(cap_rig, np.array([0.35, -0.25, height_m]))
-    assert truth is None
+    assert not truth.touching and truth.nearest_m > 0.01
     for r in contacts(cap_rig, frames):
         assert r.p_c is None and r.status is ProximityStatus.NOTHING_NEAR, (r.area_px, r.peak_score)
 
@@ -204,3 +271,74 @@ def test_per_frame_processing_time_at_320x240() -> None:
     assert r.p_c is not None
     median_ms, p95_ms = np.median(times) * 1e3, np.percentile(times, 95) * 1e3
     print(f"proximity per frame at 320x240: median {median_ms:.3f} ms, p95 {p95_ms:.3f} ms")
+
+
+# -- the estimator on synthetic frames ------------------------------------------------------
+def led_frames(gap_m: np.ndarray, scene: np.ndarray, seed: int) -> tuple[ImageSample, ImageSample, ImageSample]:
+    """Off, on, off frames of a static ``scene`` (H, W) red level whose on frame carries the
+    LED light of a surface ``gap_m`` (H, W) from the skin (pure exponential, sim gain and
+    falloff), with the sim camera's 2-count pixel noise."""
+    rng = np.random.default_rng(seed)
+    config = ProximityConfig()
+    light = config.gain_counts * np.exp(-np.maximum(gap_m, 0.0) / config.falloff_m)
+    frames = []
+    for i, lit in enumerate((False, True, False)):
+        red = scene + (light if lit else 0.0) + rng.normal(0.0, 2.0, scene.shape)
+        rgb = np.repeat(np.clip(red + 0.5, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        frames.append(ImageSample(time=0.03 * i, host_time=0.03 * i, seq=i, rgb=rgb, exposure_s=0.005))
+    return frames[0], frames[1], frames[2]
+
+
+def test_centre_of_pressure_of_a_wedge_contact() -> None:
+    """A bar tilted along v touching the skin at row 40: the centre of pressure of a wedge of
+    weights b - slope (v - 40) is a third of the band (b / slope) below the touching row."""
+    from pbhw.sim.ground_truth import skin_centre_of_pressure
+
+    v, u = np.indices((240, 320), dtype=float)
+    slope_m_px = 0.00001  # 0.01 mm per px: the dial fin turned by 7 deg
+    gap = np.where((u >= 100) & (u <= 250) & (v >= 40), slope_m_px * (v - 40), np.inf)
+    band_px = ProximityConfig().contact_band_m / slope_m_px
+    expected = np.array([175.0, 40.0 + band_px / 3.0])
+    truth, _ = skin_centre_of_pressure(gap)
+    assert truth is not None
+    np.testing.assert_allclose(truth, expected, atol=0.5)  # the definition, sampled on pixels
+    before, on, after = led_frames(gap, np.full(gap.shape, 60.0), seed=0)
+    r = contact_position(on, before, after)
+    assert r.p_c is not None, r.reason
+    assert np.hypot(r.p_c[0] - truth[0], r.p_c[1] - truth[1]) <= 1.0, (r.p_c, truth)
+
+
+def test_score_is_unbiased_when_static_and_rejects_motion() -> None:
+    """Static scene: the score is the LED light over gain without the plain minimum's bias of
+    about -0.4 noise; an edge that moved between the off frames scores as its smaller
+    difference (no proximity), a thin bright line that crossed a pixel does not pass the
+    opening."""
+    from pbhw.proximity import raw_score
+
+    gap = np.full((240, 320), np.inf)
+    gap[80:160, 100:220] = 0.0
+    before, on, after = led_frames(gap, np.full(gap.shape, 60.0), seed=1)
+    red = [np.ascontiguousarray(f.rgb[..., 0]) for f in (on, before, after)]
+    raw = raw_score(red[0], red[1:], DEFAULT_GAIN_COUNTS)
+    assert abs(float(raw[80:160, 100:220].mean()) - 1.0) < 0.003
+    assert abs(float(raw[:60].mean())) < 0.003
+    plain_min = raw_score(red[0], red[1:], DEFAULT_GAIN_COUNTS, tolerance_counts=0.0)
+    assert float(plain_min[:60].mean()) < -0.006  # E[min] of two noisy differences
+    # A dark-to-bright edge sweeping right through the three exposures; a 1-px bright line
+    # seen only by the on frame.
+    scene = [np.full((240, 320), 20.0) for _ in range(3)]
+    for k, s in enumerate(scene):
+        s[:, : 100 + 40 * k] = 200.0
+    scene[1][:, 250] = 120.0
+    frames = [
+        ImageSample(0.03 * k, 0.03 * k, k, np.repeat(s.astype(np.uint8)[..., None], 3, axis=2), 0.005)
+        for k, s in enumerate(scene)
+    ]
+    r = contact_position(frames[1], frames[0], frames[2])
+    assert r.status is ProximityStatus.NOTHING_NEAR, (r.area_px, r.peak_score)
+
+
+def test_config_names_a_bad_field() -> None:
+    for field_name, value in (("contact_band_m", 0.0), ("falloff_m", float("nan")), ("motion_tolerance_counts", -1.0)):
+        with pytest.raises(ValueError, match=field_name):
+            ProximityConfig(**{field_name: value})
