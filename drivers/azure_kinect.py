@@ -5,9 +5,10 @@ Two sources, one frame pipeline:
 * :class:`K4aPlaybackCamera` replays a K4A recording (``.mkv`` as ``k4arecorder`` writes it)
   with no SDK: :class:`K4aRecording` reads the Matroska container itself (tracks, tags, the
   attached factory calibration, the blocks of each capture). The colour track is MJPG (decoded
-  by OpenCV), the depth track raw 16-bit little-endian millimetres (``b16g``). OpenCV's bundled
-  FFmpeg opens the file but only as the colour track, decoded to 8 bits; the depth track needs
-  its 16 bits, hence the reader.
+  by OpenCV), the depth track raw 16-bit big-endian millimetres (FOURCC ``b16g``; bit-exact
+  with libk4a's playback). OpenCV 5.1's bundled FFmpeg opens the file but reads only its first
+  video track, the colour, as 8-bit BGR (``CAP_PROP_VIDEO_STREAM`` is refused at open), so the
+  16-bit depth track needs the reader.
 * :class:`AzureKinectCamera` drives a device through pyk4a in a HELPER PROCESS:
   ``pyk4a-bundle`` ships libk4a but is built against NumPy 1.x and cannot be imported next to
   OpenCV 5 (NumPy 2). The helper (:data:`HELPER_SOURCE`, run by another interpreter, e.g. a
@@ -239,17 +240,17 @@ class DepthRegistration:
         p = p[p[:, 2] > 0]
         uv = self.project_px(p)
         w, h = self._color.width_px, self._color.height_px
-        out = np.full(h * w, np.inf, dtype=np.float32)
-        u0 = np.floor(uv[:, 0]).astype(np.intp)
-        v0 = np.floor(uv[:, 1]).astype(np.intp)
-        z = p[:, 2]
-        for du in (0, 1):
-            for dv in (0, 1):
-                u, v = u0 + du, v0 + dv
-                ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-                np.minimum.at(out, v[ok] * w + u[ok], z[ok])
+        # Nearest point per pixel whose centre is the top-left of its 2x2 footprint, in a buffer
+        # padded by one pixel up and left; then the footprint as a 2x2 minimum of that buffer.
+        u0 = np.floor(uv[:, 0]).astype(np.intp) + 1
+        v0 = np.floor(uv[:, 1]).astype(np.intp) + 1
+        ok = (u0 >= 0) & (u0 <= w) & (v0 >= 0) & (v0 <= h)
+        nearest = np.full((h + 1) * (w + 1), np.inf, dtype=np.float32)
+        np.minimum.at(nearest, v0[ok] * (w + 1) + u0[ok], p[ok, 2])
+        nearest = nearest.reshape(h + 1, w + 1)
+        out = np.minimum(np.minimum(nearest[1:, 1:], nearest[1:, :-1]), np.minimum(nearest[:-1, 1:], nearest[:-1, :-1]))
         out[np.isinf(out)] = 0.0
-        return out.reshape(h, w)
+        return out
 
 
 # -- the recording ----------------------------------------------------------------------------
