@@ -16,13 +16,18 @@ from ``[bench] calibration_dir`` (relative paths from the working directory) as
 ``intrinsics`` raise until calibrated) and ``board.json`` (reward sensors; without it the
 readings use the sim sensor models, with a warning). The fixed camera's intrinsics are its
 factory calibration.
+
+Check a bench without building it: ``python -m pbhw.drivers.bench_rig my_bench.toml`` prints
+``ready`` or the list of problems (exit status 1).
 """
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import logging
 import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -186,3 +191,26 @@ def build_bench_rig(config: RigConfig, *, check_robot: bool = True) -> Rig:
         fixed_camera=_fixed_camera(config, clock),
         board=_board(config, calib_dir, clock),
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print whether the bench of a config is ready on this machine (exit 1 if not)."""
+    from pbhw.rig import resolve_config
+
+    ap = argparse.ArgumentParser(description="check what a bench rig needs on this machine")
+    ap.add_argument("config", help="bench rig config file (or 'bench' for the shipped example)")
+    ap.add_argument("--no-robot", action="store_true", help="skip the robot's network check")
+    args = ap.parse_args(argv)
+    try:
+        config = resolve_config(args.config)
+        _check_sizes(config)
+    except ConfigError as exc:
+        print(f"config: {exc}", file=sys.stderr)
+        return 2
+    problems = bench_problems(config, check_robot=not args.no_robot)
+    print("ready" if not problems else str(BenchRigError(problems)))
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

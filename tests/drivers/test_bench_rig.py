@@ -76,18 +76,23 @@ def test_sizes_that_the_kinect_cannot_deliver_are_refused() -> None:
         build_bench_rig(rig_config_from_dict(data), check_robot=False)
 
 
-def test_open_rig_on_a_machine_without_the_bench_lists_what_is_missing(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setitem(sys.modules, "pylibfranka", None)  # as on a machine without the extra
+def unready_bench(tmp_path: Path) -> Path:
+    """The shipped example with every device absent and the robot at an address that refuses."""
     text = default_config_path("bench").read_text()
-    text = text.replace('robot_ip = "172.16.0.2"', 'robot_ip = "127.0.0.1"')  # refuses connections
+    text = text.replace('robot_ip = "172.16.0.2"', 'robot_ip = "127.0.0.1"')
     text = text.replace('"/dev/video0"', f'"{tmp_path}/video0"').replace('"/dev/ttyACM0"', f'"{tmp_path}/ttyACM0"')
     text = text.replace('".venv-k4a/bin/python"', f'"{tmp_path}/k4a/python"')
     path = tmp_path / "bench.toml"
     path.write_text(text)
+    return path
+
+
+def test_open_rig_on_a_machine_without_the_bench_lists_what_is_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "pylibfranka", None)  # as on a machine without the extra
     with pytest.raises(BenchRigError) as info:
-        open_rig(str(path))
+        open_rig(str(unready_bench(tmp_path)))
     problems = info.value.problems
     assert len(problems) == 5, problems
     message = str(info.value)
@@ -129,3 +134,14 @@ def test_bench_rig_from_the_real_drivers(tmp_path: Path, monkeypatch: pytest.Mon
         rgbd = rig.fixed_camera.wait_rgbd(-1, 10.0)
         assert rgbd.rgb.shape == (720, 1280, 3) and rgbd.depth_m.max() > 0.2
     assert bench_rig.bench_problems(config, check_robot=False) == []
+
+
+def test_check_command_reports_the_same_problems(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "pylibfranka", None)
+    assert bench_rig.main([str(unready_bench(tmp_path)), "--no-robot"]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("the bench rig cannot be built on this machine") and out.count("\n  - ") == 4
+    assert bench_rig.main([str(Path(__file__))]) == 2  # not a config file
+    assert "neither a rig kind" in capsys.readouterr().err
