@@ -24,6 +24,7 @@ running.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import tempfile
@@ -61,7 +62,7 @@ class TriangulationCheckOptions:
         out: Where the table, plot and report go (default: ``calibration_dir``).
         rig: ``"sim"`` (bench: not yet, see the module docstring).
         seed: Seed of the target positions (and the sim rig).
-        targets: Number of target positions.
+        targets: Number of target positions measured (unreachable views are replaced).
         region_min_m, region_max_m: Corners of the workspace box the targets fill, base frame, [m].
         keep_clear_of_m: Targets keep this horizontal distance from the task object's mount, [m].
         view_distance_m: Fingertip distance from the target when the finger camera looks at it, [m].
@@ -116,7 +117,8 @@ class TriangulationCheckRun:
 
 def target_positions(options: TriangulationCheckOptions, object_mount_m: FloatArray | None) -> list[FloatArray]:
     """``targets`` seeded positions stratified over the region (a Latin hypercube), away from
-    the task object."""
+    the task object, in random order (so that any first part of them spreads over the region
+    too)."""
     rng = np.random.default_rng(options.seed)
     lo, hi = np.asarray(options.region_min_m), np.asarray(options.region_max_m)
     out: list[FloatArray] = []
@@ -131,7 +133,7 @@ def target_positions(options: TriangulationCheckOptions, object_mount_m: FloatAr
             out.append(p)
             if len(out) == options.targets:
                 break
-    return out
+    return [out[i] for i in rng.permutation(len(out))]
 
 
 def target_centroid_px(rgb: NDArray[np.uint8]) -> FloatArray | None:
@@ -225,10 +227,14 @@ def run_triangulation_check(
         calibrated, truth = _triangulators(rig, Path(options.calibration_dir), truth_dir)
         poser = ArmPoser(rig)
         direction = np.asarray(options.view_direction_base, dtype=float)
-        positions = target_positions(options, site_position_m(world, world.task.target_site))
+        # Three candidates per wanted target: views that are unreachable are skipped.
+        candidates = dataclasses.replace(options, targets=3 * options.targets)
+        positions = target_positions(candidates, site_position_m(world, world.task.target_site))
         poser.set_home(_look_at(positions[0], direction, options.view_distance_m))
         results: list[TargetResult] = []
         for i, p in enumerate(positions):
+            if len(results) == options.targets:
+                break
             place_target(world, p)
             planned = poser.plan(_look_at(p, direction, options.view_distance_m))
             if planned is None:
