@@ -27,7 +27,9 @@ Callers see the mock arm's contract (:mod:`pbhw.sim.mock_arm`, :mod:`pbhw.interf
   loop restarts at the next ``read_state()``, from a zero command.
 
 The torque loop is started at the first ``read_state()``, not in ``connect()``: the robot
-stops a loop that misses 20 ticks, and a rig connects its other devices after the arm.
+stops a loop that misses 20 ticks, and a rig connects its other devices after the arm. Before
+it, ``write_torque`` accepts only a zero command (nothing is sent; anything else is an
+InvalidCommandError), since the robot's first command must start from zero.
 
 Backends
 --------
@@ -83,6 +85,7 @@ from pbhw.errors import (
     DeviceDisconnectedError,
     DeviceError,
     DeviceTimeoutError,
+    InvalidCommandError,
     JointLimitError,
     JointVelocityError,
     ReflexError,
@@ -672,8 +675,6 @@ class FrankaArm(Arm):
             if not self._controlling:
                 self._backend.start_torque_control()
                 self._controlling = True
-                if self._tau_cmd.any():  # a command written before the first tick
-                    self._backend.write_once([float(x) for x in self._tau_cmd])
             elif not self._written:
                 self._missed += 1
                 self._counters["missed_commands"] += 1
@@ -718,11 +719,17 @@ class FrankaArm(Arm):
                     f"joint {j + 1} torque {tau[j]:.2f} Nm beyond its limit ±{TAU_MAX_NM[j]} Nm; not sent",
                 )
             )
-        if self._controlling:  # before the first read_state() the command waits for the loop's first tick
-            try:
-                self._backend.write_once([float(x) for x in tau])
-            except Exception as exc:
-                raise self._stop(self._mapped(exc)) from exc
+        if not self._controlling:
+            if tau.any():
+                raise InvalidCommandError(
+                    f"{self.name}: the torque loop starts at the first read_state(); before it only a zero command "
+                    "is accepted (not sent)"
+                )
+            return
+        try:
+            self._backend.write_once([float(x) for x in tau])
+        except Exception as exc:
+            raise self._stop(self._mapped(exc)) from exc
         self._tau_cmd = tau.copy()
         self._written = True
         self._missed = 0

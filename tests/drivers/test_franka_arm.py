@@ -431,6 +431,9 @@ def test_jump_is_refused_before_sending_and_holds_until_recover() -> None:
 def test_torque_limit_and_invalid_commands() -> None:
     arm, fake = fr3_arm()
     with arm:
+        arm.write_torque(np.zeros(7))  # before the loop runs: zero is accepted, nothing is sent
+        with pytest.raises(InvalidCommandError, match="first read_state"):
+            arm.write_torque(np.full(7, 0.5))
         arm.read_state()
         with pytest.raises(InvalidCommandError, match="NaN"):
             arm.write_torque([math.nan] + [0.0] * 6)
