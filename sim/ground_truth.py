@@ -20,6 +20,25 @@ Projection
 :func:`project_points` maps world (= robot base frame "O") points through a camera's
 ``T_world_optical`` (see :mod:`pbhw.sim.mock_camera` for the OpenCV optical frame) and its
 :class:`~pbhw.samples.CameraIntrinsics` (distortion included) to pixels.
+
+Contact point
+-------------
+The ground-truth contact point of the finger is the skin's centre of pressure in the finger
+image, the definition :mod:`pbhw.proximity` estimates p_c by: with ``gap(u, v)`` the height
+of the surface seen through pixel (u, v) above the skin plane (optical z minus the skin's)
+and ``b`` the skin's conformance depth (1 mm)::
+
+    w = max(0, b - max(gap, 0))        centre = sum(w * (u, v)) / sum(w)      [px]
+
+defined while MuJoCo reports a contact of the skin geom. :class:`ContactTruthProbe` computes
+``gap`` with MuJoCo's ray casts through the pixel centres (the collider's analytic geometry,
+not the depth render the mock's LED light is drawn from) and records MuJoCo's skin contacts.
+Those support the definition: their points lie where the ray-cast surface meets the skin (gap
+~ 0), and on a flat contact their polygon has the same centre. They are not the definition:
+on a line contact (a tilted fin or rocker under the flat skin) the collider reports one or two
+points, a corner picked by a tilt of 0.1 deg, and the force-weighted mean depends on how the
+arm's orientation control and the solver share the load (on the flat cap tab it sits 40 px
+from the polygon centre; on the static breaker it drifts by 15 px), which no camera sees.
 """
 
 from __future__ import annotations
