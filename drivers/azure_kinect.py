@@ -641,8 +641,10 @@ class K4aPlaybackCamera(_K4aCamera):
 
 # -- the device, through pyk4a in a helper interpreter -----------------------------------------
 HELPER_SOURCE = r"""
-import json, struct, sys, threading
-out = sys.stdout.buffer
+import json, os, struct, sys, threading
+# libk4a logs to stdout: keep the real stdout for the protocol, send fd 1 to stderr.
+out = os.fdopen(os.dup(1), "wb")
+os.dup2(2, 1)
 lock = threading.Lock()
 def send(header, *payloads):
     h = json.dumps(header).encode()
@@ -669,8 +671,12 @@ try:
                      color_format=ImageFormat.COLOR_MJPG, depth_mode=getattr(DepthMode, args["depth"]),
                      camera_fps=fps, synchronized_images_only=True)
         kw = {}
+        if pyk4a.connected_device_count() == 0:
+            raise RuntimeError("libk4a sees no Azure Kinect (check its USB 3 cable and power supply)")
         if args.get("serial"):
-            ids = {PyK4A(device_id=i).serial: i for i in range(pyk4a.connected_device_count())}
+            ids = {}
+            for i in range(pyk4a.connected_device_count()):
+                probe = PyK4A(device_id=i); probe.open(); ids[probe.serial] = i; probe.close()
             if args["serial"] not in ids:
                 raise RuntimeError("no Azure Kinect with serial %s; connected: %s" % (args["serial"], sorted(ids)))
             kw["device_id"] = ids[args["serial"]]
