@@ -17,6 +17,12 @@ from __future__ import annotations
 import argparse
 import importlib
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rich.console import Console
+
+    from pbhw.calibration.camera_procedures import ProcedureOptions
 
 DEFAULT_OUT = Path("out") / "calibration"
 OTHER_COMMAND_MODULES = ("pbhw.calibration.led_command", "pbhw.calibration.reward_command")
@@ -66,7 +72,7 @@ def _extrinsics_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fix-intrinsics", action="store_true", help="do not refine the intrinsics with the hand-eye")
 
 
-def _options(args: argparse.Namespace) -> object:
+def _options(args: argparse.Namespace) -> ProcedureOptions:
     from dataclasses import replace
 
     from pbhw.calibration.calibration_poses import BeforeCameraPlan, OverBoardPlan
@@ -93,7 +99,7 @@ def _options(args: argparse.Namespace) -> object:
     )
 
 
-def _console(args: argparse.Namespace) -> object:
+def _console(args: argparse.Namespace) -> Console:
     from rich.console import Console
 
     return Console(quiet=args.quiet)

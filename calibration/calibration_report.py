@@ -22,7 +22,7 @@ class Table:
 
     caption: str
     header: Sequence[str]
-    rows: list[Sequence[str]] = field(default_factory=list)
+    rows: Sequence[Sequence[str]] = field(default_factory=list)
 
     def markdown(self) -> str:
         lines = [f"**{self.caption}**", "", "| " + " | ".join(self.header) + " |"]
