@@ -23,7 +23,8 @@ FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex", "board_reset", 
 BOARD_TRANSPORTS = ("lockstep", "wire")
 """How the sim rig serves ``rig.board``: ``lockstep`` (the sample-level mock, stepped with the
 world, bit-reproducible) or ``wire`` (the real serial driver on a pty to the wire-level mock,
-which runs in its own thread on the host clock: not reproducible; see pbhw.sim.wire_board_rig)."""
+which runs in its own thread, not in step with the world: not bit-reproducible; see
+pbhw.sim.wire_board_rig)."""
 
 
 @dataclass(frozen=True)

@@ -20,9 +20,14 @@ as a shared library (``make -C firmware host-lib``) and called through ctypes (:
 Where no C compiler is available, ``codec="python"`` uses :mod:`pbhw.drivers.board_protocol`
 instead, which the tests hold byte-for-byte equal to the C code.
 
-The mock runs in its own thread on the host's monotonic clock (not in lockstep with the world:
-a pty and a reader thread are not deterministic), with the board clock
-``board = (host − boot) · (1 + drift_ppm·1e-6)``. Faults: ``corrupt_ppm`` (bit flips in the
+The mock runs in its own thread (not in lockstep with the world: a pty and a reader thread are
+not deterministic), with the board clock ``board = (clock − boot) · (1 + drift_ppm·1e-6)``, where
+``clock`` is the host's monotonic clock, or, given ``clock_s``, another time source: the sim rig
+passes the simulation time it publishes after each tick, so that the board samples, blinks and
+beats its heartbeat on the world's time line, and wakes the board (:meth:`WireBoardMock.wake`)
+after every tick. :meth:`WireBoardMock.led_on_at` tells from the LED schedule whether
+the LED is lit at a board time, without waiting for the board's thread (the sim rig lights the
+world's finger LED from it at every tick). Faults: ``corrupt_ppm`` (bit flips in the
 output), :meth:`WireBoardMock.pull_cable` (the pty closes and the link vanishes, as a USB
 device's ``/dev/serial/by-id`` name does; a new pty appears behind the same link after a while,
 or at :meth:`WireBoardMock.plug_cable`), :meth:`WireBoardMock.reset_board` (a power cycle: stops
@@ -155,6 +160,9 @@ class WireBoardMock:
         corrupt_ppm: Output bytes per million with one bit flipped.
         seed: Seed of the bounce and corruption streams.
         codec: "c" (the firmware's pbproto.c via ctypes) or "python".
+        clock_s: The board's time source [s] (None: the host's monotonic clock). With another
+            source, call :meth:`wake` whenever it advances: the board's thread sleeps until then
+            (or input, or ``_MAX_WAIT_S``).
     """
 
     def __init__(
@@ -168,6 +176,7 @@ class WireBoardMock:
         corrupt_ppm: int = 0,
         seed: int = 0,
         codec: str = "c",
+        clock_s: Callable[[], float] | None = None,
     ) -> None:
         if sensor not in ("cap", "dial", "breaker"):
             raise ValueError(f"sensor must be cap, dial or breaker, got {sensor!r}")
@@ -178,6 +187,9 @@ class WireBoardMock:
         self.bounce_s = bounce_s
         self.corrupt_ppm = corrupt_ppm
         self._rng = random.Random(seed)
+        self._clock_s = clock_s or time.monotonic
+        self._own_clock = clock_s is None
+        self._wake_r = self._wake_w = -1  # a pipe while the thread runs
         self._proto: PbProto | _PyProto = PbProto() if codec == "c" else _PyProto()
         self._master = -1
         self._slave_path = ""
@@ -185,6 +197,7 @@ class WireBoardMock:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._pull_until = 0.0
+        self._pull_pending = False
         self._powered = True
         self.tx_bytes = self.corrupted = 0
         self.cable_pulls = self.power_cycles = 0
@@ -206,23 +219,33 @@ class WireBoardMock:
     def start(self) -> WireBoardMock:
         """Open the pty (and the link) and start the board's thread."""
         self._stop.clear()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
         self._open_pty()
         self._thread = threading.Thread(target=self._run, name="wire-board-mock", daemon=True)
         self._thread.start()
         return self
 
     def stop(self) -> None:
+        """Stop the board's thread, close the pty, remove the link."""
         self._stop.set()
+        self.wake()
         if self._thread:
             self._thread.join(timeout=5)
+            self._thread = None
         self._close_pty()
+        for fd in (self._wake_r, self._wake_w):
+            if fd >= 0:
+                os.close(fd)
+        self._wake_r = self._wake_w = -1
         if self.link:
             self.link.unlink(missing_ok=True)
 
     @property
     def cable_in(self) -> bool:
         """Whether the pty is open (the cable plugged in)."""
-        return self._master >= 0
+        return self._master >= 0 and not self._pull_pending
 
     @property
     def powered(self) -> bool:
@@ -230,19 +253,22 @@ class WireBoardMock:
         return self._powered
 
     def pull_cable(self, duration_s: float | None = 0.5) -> None:
-        """Close the pty and remove the link now; a new pty opens behind the link after
-        ``duration_s`` [s] (None: at :meth:`plug_cable`). The board keeps running meanwhile."""
+        """Remove the link now and have the board's thread close the pty at once; a new pty
+        opens behind the link after ``duration_s`` [s] of host time (None: at
+        :meth:`plug_cable`). The board keeps running meanwhile."""
         with self._lock:
-            self._close_pty()
+            self._pull_pending = True
             if self.link:
                 self.link.unlink(missing_ok=True)
             self._pull_until = math.inf if duration_s is None else time.monotonic() + duration_s
             self.cable_pulls += 1
+        self.wake()
 
     def plug_cable(self) -> None:
         """End a cable pull now: the mock's thread opens a new pty behind the link."""
         with self._lock:
             self._pull_until = 0.0
+        self.wake()
 
     def reset_board(self) -> None:
         """Power-cycle the board: streaming stops, clock and counters restart."""
@@ -265,10 +291,11 @@ class WireBoardMock:
             self._proto.reset()
             self._boot()
             self._send(bp.MsgType.LOG, bp.pack_log(1, "boot"))
+        self.wake()
 
     # ---------------------------------------------------------------- board state
     def _boot(self) -> None:
-        self._boot_host = time.monotonic()
+        self._boot_s = self._clock_s()
         self._tx_seq = 0
         self._rate = 0
         self._next_sample_us: int | None = None
@@ -287,7 +314,35 @@ class WireBoardMock:
 
     def board_us(self) -> int:
         """Board time now [µs], not wrapped."""
-        return int((time.monotonic() - self._boot_host) * (1.0 + self.drift_ppm * 1e-6) * 1e6)
+        return int((self._clock_s() - self._boot_s) * (1.0 + self.drift_ppm * 1e-6) * 1e6)
+
+    def wake(self) -> None:
+        """Wake the board's thread now (its external clock advanced)."""
+        if self._wake_w >= 0:
+            with contextlib.suppress(BlockingIOError, OSError):
+                os.write(self._wake_w, b"\x01")
+
+    def led_on_at(self, t_us: int) -> bool:
+        """Whether the LED is lit at board time ``t_us`` [µs] (not before the last edge the
+        board sent): its state stepped along the schedule, nothing sent. Off while unpowered."""
+        with self._lock:
+            if not self._powered or not self._led_mode:
+                return False
+            on, next_us, lfsr = self._led_on, self._led_next_us, self._lfsr
+            while t_us >= next_us:
+                on, next_us, lfsr = self._after_edge(not on, next_us, lfsr)
+            return on
+
+    def _after_edge(self, on: bool, t_us: int, lfsr: int) -> tuple[bool, int, int]:
+        """The LED's state ``on`` after an edge at ``t_us``, the time of the next edge and the
+        LFSR after it (a pseudo-random half period is lengthened when its bit is 1)."""
+        on_us, off_us, ext_us = self._led_times
+        half = on_us if on else off_us
+        if self._led_mode == bp.LED_PRBS:
+            bit = lfsr & 1
+            lfsr = (lfsr >> 1) ^ (0xB400 if bit else 0)
+            half += ext_us if bit else 0
+        return on, t_us + half, lfsr
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
@@ -340,10 +395,11 @@ class WireBoardMock:
 
     # ---------------------------------------------------------------- the board's loop
     def _wait_s(self) -> float:
-        """Host time [s] until the board's next scheduled output (sample, LED edge, heartbeat),
-        at most ``_MAX_WAIT_S``: the loop sleeps that long unless the host sends something, so
-        that it does not wake (and take the GIL from the driver and the world) every 1 ms."""
-        if not self._powered:
+        """How long the board's loop may sleep [s] unless input or :meth:`wake` comes: on its
+        own clock, until its next scheduled output (at most ``_MAX_WAIT_S``), so that it does
+        not wake (and take the GIL from the driver) every millisecond; on an external clock
+        ``_MAX_WAIT_S``: whoever advances that clock wakes it."""
+        if not self._powered or not self._own_clock:
             return _MAX_WAIT_S
         due = [self._next_status_us]
         if self._next_sample_us is not None:
@@ -355,24 +411,29 @@ class WireBoardMock:
     def _run(self) -> None:
         while not self._stop.is_set():
             with self._lock:
+                if self._pull_pending:  # closed here, so that no read races the close
+                    self._close_pty()
+                    self._pull_pending = False
                 if self._master < 0 and time.monotonic() >= self._pull_until:
                     self._open_pty()
                 master = self._master
                 wait_s = self._wait_s()
-            if master >= 0:
+            fds = [self._wake_r, master] if master >= 0 else [self._wake_r]
+            ready, _, _ = select.select(fds, [], [], wait_s)
+            if self._wake_r in ready:
+                with contextlib.suppress(BlockingIOError):
+                    os.read(self._wake_r, 4096)
+            data = b""
+            if master >= 0 and master in ready:
                 try:
-                    ready, _, _ = select.select([master], [], [], wait_s)
-                    data = os.read(master, 4096) if ready else b""
+                    data = os.read(master, 4096)
                 except OSError:  # EIO: nobody has the port open (the driver closed it, or not yet opened)
-                    data = b""
-                    time.sleep(wait_s)
-                if data:
-                    with self._lock:
-                        if self._powered:
-                            for f in self._proto.feed(data):
-                                self._handle(f)
-            else:
-                time.sleep(min(wait_s, 0.001))
+                    time.sleep(min(max(wait_s, 0.0005), _MAX_WAIT_S))
+            if data:
+                with self._lock:
+                    if self._powered:
+                        for f in self._proto.feed(data):
+                            self._handle(f)
             with self._lock:
                 if self._powered:
                     self._tick(self.board_us())
@@ -429,13 +490,7 @@ class WireBoardMock:
         while self._led_mode and now_us >= self._led_next_us:
             t = self._led_next_us
             self._edge(t, not self._led_on)
-            on_us, off_us, ext_us = self._led_times
-            half = on_us if self._led_on else off_us
-            if self._led_mode == bp.LED_PRBS:
-                bit = self._lfsr & 1
-                self._lfsr = (self._lfsr >> 1) ^ (0xB400 if bit else 0)
-                half += ext_us if bit else 0
-            self._led_next_us = t + half
+            _, self._led_next_us, self._lfsr = self._after_edge(self._led_on, t, self._lfsr)
         if now_us >= self._next_status_us:
             flags = (1 if self._rate else 0) | (2 if self._led_mode else 0)
             t_st = self._next_status_us & 0xFFFFFFFF

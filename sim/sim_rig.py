@@ -2,8 +2,7 @@
 
 ``[board] transport`` picks the board: ``lockstep`` (default) is the sample-level mock stepped
 with the world (:mod:`pbhw.sim.mock_board`, bit-reproducible); ``wire`` is the real serial
-driver on a pty to the wire-level mock (:mod:`pbhw.sim.wire_board_rig`; not reproducible,
-reward readings only).
+driver on a pty to the wire-level mock (:mod:`pbhw.sim.wire_board_rig`; not bit-reproducible).
 """
 
 from __future__ import annotations

@@ -4,16 +4,24 @@
 on a pty served by :class:`~pbhw.sim.board_wire_mock.WireBoardMock` (sensor models, the
 firmware's own protocol code): handshake, framing, CRC, heartbeats, reconnection and staleness
 are the bench's code paths, exercised during sim trials. :class:`WireBoardBackend` is the sim
-side that the rig starts before its devices and stops after them (``Rig.backends``); after every
-control tick of the lockstep loop it
+side that the rig starts before its devices and stops after them (``Rig.backends``). The board
+runs on the simulation clock (the time of the newest published tick): it samples at 100 Hz of
+simulation time, blinks its LED and beats its heartbeat on the world's time line, so its
+timestamps, the driver's clock estimate and the LED edges all refer to simulation time. After
+every control tick of the lockstep loop the backend
 
-1. publishes the world state the board measures (:class:`PublishedWorldState`),
+1. publishes the world state the board measures, with its time (:class:`PublishedWorldState`),
 2. applies the board's injected faults on the simulation clock (:class:`WireFaultSequencer`:
    ``cable_pull`` closes the pty and removes its link for the fault's window, ``board_reset``
    powers the board off for the window and lets it boot at its end),
-3. keeps the simulation from running ahead of the wall clock (:class:`RealTimePacer`): the
-   board is a real-time device on the host clock, so a world faster than real time would look
-   to the driver like a board sampling too slowly.
+3. wakes the board's thread (its clock advanced: a sample or an LED edge may be due; woken at
+   every tick rather than only when something is due, its samples reach the driver sooner on
+   a loaded machine: p99 age 8-18 ms against 40-59 ms), and lights the world's finger LED as
+   the board's LED schedule says for this tick (:meth:`WireBoardMock.led_on_at`), so the
+   finger camera sees the blinking that the board reports,
+4. keeps the simulation from running ahead of the wall clock (:class:`RealTimePacer`): the
+   board's thread, the pty and the driver's reader are real-time, and a world faster than
+   real time would leave them further behind in simulation time.
 
 Hand-over of the world state: the board runs in its own thread, and MuJoCo releases the GIL
 while it steps, so the board must never read ``MjData`` itself. The lockstep loop copies what
@@ -23,19 +31,22 @@ sees one whole tick's state or the previous one, never a torn or half-stepped va
 
 The driver's clock is the rig's clock (simulation time), as the sample contract asks:
 ``RewardSample.host_time``, staleness, the heartbeat watch and :meth:`outages` are in
-simulation seconds, on the trial's own time line; the board's own timestamps are its
-microsecond clock on the host's monotonic time.
+simulation seconds, on the trial's own time line.
 
 Limits (why ``lockstep`` stays the default):
 
-* **Not reproducible**: the board samples the published state at 100 Hz of host time, not of
-  simulation time, and a pty and two threads are not deterministic, so the same seed does not
-  give the same trial bit for bit. Keep ``lockstep`` for evaluations that must reproduce.
-* **Reward readings only**: the board's LED pattern runs and its edges are reported through
-  the driver, but they do not switch the finger LED in the world (the finger camera sees it
-  off), because the edges' board times cannot be put on the simulation clock without a
-  lockstep board; the LED labels and the contact point p_c are not meaningful on this
-  transport. Use ``lockstep`` for anything that needs the LED.
+* **Not reproducible**: the board's thread, the pty and the driver's reader run when the OS
+  and the GIL let them, so when a sample is taken, and when the driver receives it, varies by
+  a few ticks from run to run (more on a loaded machine: an odd reading arrives more than the
+  driver's three sample periods late and is stale). The same seed does not give the same
+  trial bit for bit; keep ``lockstep`` for evaluations that must reproduce.
+* **LED at tick resolution**: the world's finger LED switches at the first tick at or after
+  each of the board's edges, and an exposure straddling an edge sees the LED as it was at the
+  capture tick (the lockstep board integrates the lit fraction of each exposure instead).
+* **Late reports**: edge reports reach the driver a few ticks after the edge (more on a loaded
+  machine). A labeller must wait for them and should not fit the board clock to their receipt
+  times alone; the sensing pipeline does both, so it can mislabel a few LED frames on this
+  transport. Take LED and p_c figures on the lockstep board.
 """
 
 from __future__ import annotations
@@ -49,9 +60,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
+
 from pbhw.clock import Clock, SimClock
 from pbhw.drivers.sensor_board_serial import SerialSensorBoard
 from pbhw.errors import ConfigError
+from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import Device
 from pbhw.rig_config import RigConfig
 from pbhw.samples import Health
@@ -93,6 +107,10 @@ class PublishedWorldState:
     def read_angle_rad(self) -> float:
         """The published object angle [rad] (the board's ``read_angle_rad``)."""
         return self._snapshot.object_angle_rad
+
+    def time_s(self) -> float:
+        """The published simulation time [s] (the board's clock)."""
+        return self._snapshot.time_s
 
 
 class RealTimePacer:
@@ -204,6 +222,7 @@ class WireBoardBackend(Device):
                 drift_ppm=config.board.clock_drift_ppm,
                 seed=int(rng.integers(2**31)),
                 codec=config.board.wire_codec,
+                clock_s=self.state.time_s,
             )
         except (OSError, subprocess.CalledProcessError) as exc:
             shutil.rmtree(self._dir, ignore_errors=True)
@@ -215,6 +234,11 @@ class WireBoardBackend(Device):
         injector = FaultInjector(config.faults, name, rng, allowed_kinds=WIRE_FAULT_KINDS)
         self.faults = WireFaultSequencer(self.mock, injector, world.clock)
         self.pacer = RealTimePacer(world.clock)
+        led_id = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
+        if led_id < 0:
+            raise ConfigError("arm", f"the scene has no light {FINGER_LED!r} (the finger LED)")
+        self._led_id = led_id
+        self.led_switches = 0
         self._connected = False
         self._lock = threading.Lock()
 
@@ -241,6 +265,7 @@ class WireBoardBackend(Device):
             if not self._connected:
                 return
             self.world.remove_tick_hook(self._on_tick)
+            self._light(False)
             self.mock.stop()
             shutil.rmtree(self._dir, ignore_errors=True)
             self._connected = False
@@ -250,15 +275,25 @@ class WireBoardBackend(Device):
         counters = {
             "tx_bytes": m.tx_bytes, "corrupted_bytes": m.corrupted, "cable_pulls": m.cable_pulls,
             "power_cycles": m.power_cycles, "fault_edges": len(self.faults.applied),
+            "led_switches": self.led_switches,
         }  # fmt: skip
         if not self._connected:
             return Health(False, False, "stopped", counters)
         state = ("cable in" if m.cable_in else "cable pulled") + (", powered" if m.powered else ", powered off")
         return Health(True, True, state, counters)
 
+    def _light(self, on: bool) -> None:
+        """Switch the world's finger LED (counted when it changes)."""
+        active = self.world.model.light_active
+        if bool(active[self._led_id]) != on:
+            active[self._led_id] = 1 if on else 0
+            self.led_switches += 1
+
     def _on_tick(self) -> None:
         self.state.publish()
         self.faults()
+        self.mock.wake()
+        self._light(self.mock.led_on_at(self.mock.board_us()))
         self.pacer()
 
 

@@ -14,6 +14,7 @@ import dataclasses
 import re
 import shutil
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -23,9 +24,11 @@ from pbhw.errors import ConfigError, DeviceTimeoutError, StaleDataError
 from pbhw.eval_protocol import ProtocolConfig
 from pbhw.evaluation import make_config, parse_fault, run_evaluation
 from pbhw.interfaces import LedPattern
+from pbhw.led_sync import ClockMap, FrameLabel, LabelledFrame, LedSync
 from pbhw.rig import open_rig, resolve_config
 from pbhw.rig_config import FaultConfig, RigConfig, default_config_path
 from pbhw.samples import LedEdge
+from pbhw.sim.mock_camera import MockRgbCamera
 from pbhw.sim.wire_board_rig import WireBoardBackend
 from pbhw.trial_log import read_trial
 
@@ -108,13 +111,46 @@ def test_led_pattern_set_while_the_board_is_off_is_applied_after_it_boots() -> N
             board.set_led_pattern(LedPattern(period_s=0.04))
         assert board.led_edges() == []
         backend.mock.power_on()
-        deadline = time.monotonic() + 5.0
         edges: list[LedEdge] = []
-        while len(edges) < 4 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        deadline = time.monotonic() + 10.0
+        while len(edges) < 4 and time.monotonic() < deadline:  # the board runs on simulation time
+            state = rig.arm.read_state()
+            rig.arm.write_torque(state.tau_J_d)
             edges += board.led_edges()
         assert len(edges) >= 4 and board.health().counters["board_resets"] == 1, edges
         assert [e.on for e in edges[:4]] == [True, False, True, False]  # LED on first, as configured
+
+
+def test_the_boards_led_lights_the_world_and_its_edges_label_the_frames() -> None:
+    # Truth: the finger camera's own record of the LED light in each exposure; labels: the
+    # board's edge reports (pseudo-random pattern) through the driver and LedSync, with the
+    # board clock's known map to simulation time (it boots at 0 s and runs drift_ppm fast).
+    # The reports reach the driver a few ticks after the edge (not in lockstep), so frames are
+    # labelled at the end, once every report in their exposure has arrived. (The sensing
+    # pipeline estimates the map from the reports' receipt times instead, which a starved
+    # driver thread on a loaded machine skews.)
+    config = wire_config()
+    with open_rig(config=config) as rig:
+        board, camera = rig.board, rig.finger_camera
+        assert isinstance(camera, MockRgbCamera)
+        board.set_led_pattern(LedPattern(period_s=0.1, pseudo_random=True, seed=7))
+        sync = LedSync(clock_map=ClockMap(offset_s=0.0, drift_ppm=config.board.clock_drift_ppm))
+        while rig.clock.now() < 1.6:
+            state = rig.arm.read_state()
+            rig.arm.write_torque(state.tau_J_d)
+            frame = camera.latest()
+            if frame is not None and frame.time < 1.5:
+                sync.add_frame(frame)
+            sync.add_edges(board.led_edges())
+        labels: list[LabelledFrame] = sync.pop_labelled(1.5)
+        truth = {lf.seq: camera.led_on_fraction(lf.seq) for lf in labels}
+        switches = rig.backends[0].health().counters["led_switches"]
+    sure = [lf for lf in labels if lf.label in (FrameLabel.ON, FrameLabel.OFF)]
+    wrong = [(lf.seq, lf.label, truth[lf.seq]) for lf in sure if truth[lf.seq] != (lf.label is FrameLabel.ON)]
+    assert switches >= 20  # 50-75 ms halves for 1.6 s
+    why = Counter(f"{lf.label.value}: {lf.reason}" for lf in labels)
+    assert len(sure) >= 30 and {lf.label for lf in sure} == {FrameLabel.ON, FrameLabel.OFF}, why
+    assert not wrong, wrong
 
 
 def test_wire_faults_need_the_wire_transport() -> None:
