@@ -781,7 +781,7 @@ class DMP:
         goals: Mapping[str, ArrayLike] | None = None,
         hold_T: float = 3.0,
         targets: Mapping[str, ArrayLike] | None = None,
-        target_cross_terms: bool = False,
+        target_cross_terms: bool = True,
         **kwargs: float,
     ) -> DMP:
         """Weights by ridge linear regression of eq. 1–2 over all demonstrations.
@@ -804,10 +804,12 @@ class DMP:
                 that the x-weighted part of the forcing is fitted to vanish and the rest point
                 (x → 0) is the demonstration's end point. 0 disables.
             targets: Override the target priors.
-            target_cross_terms: Fit weights from each target component to every output axis.
-                False (default): component i of a target feature drives output axis i only —
-                the 10 demonstrations cannot pin down 6 cross couplings per basis, and fitted
-                ones generalise badly to new starts (the reach's end error in closed loop).
+            target_cross_terms: Fit weights from each target component to every output axis
+                (default). False: component i drives output axis i only. On the open_cap
+                demonstrations False generalises better open loop (leave-one-out end error reach
+                16 → 12 mm, adjust 5 → 4 mm) but worse in closed loop (baseline 1: adjust ended
+                1 cm off the tab in 3 of 7 trials, 4/7 success, against 10/12 with cross terms),
+                so the couplings are kept.
             **kwargs: Passed to the constructor (n_basis, alpha_z, width, ...).
         """
         if not demos:
@@ -844,17 +846,17 @@ class DMP:
         lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300)
         nk = dmp.n_basis + 1
         W = np.zeros((skill.n_phi * nk, OUT_DIM))  # (n_phi (K+1), 3)
-        for d in range(OUT_DIM):
-            # Output d's regressors: every feature row, except the other axes' target components
+        for axis in range(OUT_DIM):
+            # Output axis's regressors: every feature row, except the other axes' target components
             # unless cross terms are wanted (a target offset along x shapes the path along x).
             keep = np.ones(skill.n_phi, dtype=bool)
             if not target_cross_terms:
                 for f in skill.features:
                     if f.kind == "target":
                         i0 = skill.slices()[f.name].start
-                        keep[i0 : i0 + OUT_DIM] = np.arange(OUT_DIM) == d
+                        keep[i0 : i0 + OUT_DIM] = np.arange(OUT_DIM) == axis
             cols = np.repeat(keep, nk)
             sub = AtA[np.ix_(cols, cols)]
-            W[cols, d] = np.linalg.solve(sub + lam * np.eye(sub.shape[0]), A[:, cols].T @ B[:, d])
+            W[cols, axis] = np.linalg.solve(sub + lam * np.eye(sub.shape[0]), A[:, cols].T @ B[:, axis])
         dmp.weights = W.reshape(skill.n_phi, nk, OUT_DIM).transpose(0, 2, 1).copy()
         return dmp

@@ -261,8 +261,9 @@ def train_skills(
         trained = [FINAL_SKILL[task]] if base is not None else list(task_skills(task))
         dmps: dict[str, DMP] = {}
         metrics: dict[str, Any] = {"reproduction_rel_rmse": {}, "per_demo_fit_rel_rmse": {}}
+        demos_by_skill = {}
         for name in trained:
-            demos = skill_demonstrations(recorded, name)
+            demos_by_skill[name] = demos = skill_demonstrations(recorded, name)
             dmps[name] = fit_skill(name, demos)
             rel = [reproduction_rmse(dmps[name], d)[1] for d in demos]
             metrics["reproduction_rel_rmse"][name] = {"mean": float(np.mean(rel)), "max": float(np.max(rel))}
@@ -278,7 +279,14 @@ def train_skills(
             durations[name] = base.durations_s[name]
     skills = SkillSet(task, dmps, {k: durations[k] for k in task_skills(task)})
     if reps_iterations > 0:
-        raise ConfigError("train_skills.reps_iterations", "REPS refinement of the skills is not available yet; use 0")
+        from pbhw.skill_refinement import refine_skills
+        from pbhw.train_skills_cli import episode_progress
+
+        metrics["reps"] = refine_skills(
+            skills, trained, demos=demos_by_skill, iterations=reps_iterations, samples=reps_samples, seed=seed,
+            checkpoint_dir=checkpoint_dir, progress=(lambda name: episode_progress(f"[refine {task}/{name}]"))
+            if progress else None,
+        )  # fmt: skip
     skills.provenance = {
         "command": command or " ".join(sys.argv),
         "seed": seed,

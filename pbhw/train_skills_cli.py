@@ -42,7 +42,8 @@ TRANSFER_SOURCE = "open_cap"
 """The task whose reach / adjust / contact the other tasks reuse (paper Fig. 3)."""
 
 
-def _progress(label: str) -> Any:
+def episode_progress(label: str) -> Any:
+    """A progress bar on stderr for (episodes done, total, last result) callbacks."""
     t0 = time.perf_counter()
 
     def show(done: int, total: int, result: Any) -> None:
@@ -117,7 +118,7 @@ def train_baseline2_artifact(
     runner = EpisodeRunner(task, seed=seed)
     trained = train_baseline2(
         skills, runner, cfg, seed=seed, checkpoint=work / "checkpoint.json", resume=resume,
-        progress=_progress(f"[pbhw train baseline2] {task}"),
+        progress=episode_progress(f"[pbhw train baseline2] {task}"),
     )  # fmt: skip
     curve_files = trained.curve.save(work / "curve")
     last = trained.curve.rows[-cfg.samples :]

@@ -1,21 +1,24 @@
 """Baselines 1 and 2 as evaluation policies (pbhw.baselines) and the skill set they are built
 from (pbhw.task_skills): switching at the trigger times, artifacts that round-trip through
 pbhw.policy.load_policy, task-mismatch errors, and baseline 2's REPS learning trigger times on a
-toy return whose optimum is known."""
+toy return whose optimum is known, and REPS refinement of a skill on its own reward."""
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pbhw.baselines import Baseline2Config, SkillSequencePolicy, baseline1, save_baseline, train_baseline2
-from pbhw.blending_state import SIZES, BlendingState
-from pbhw.dmp import DMP, SKILLS
+from pbhw.blending_state import SIZES, BlendingState, Entry
+from pbhw.dmp import DMP, SKILLS, Demonstration
+from pbhw.eval_protocol import ProtocolConfig
 from pbhw.policy import PolicyArtifactError, PolicyContext, load_policy
 from pbhw.samples import RobotState
+from pbhw.skill_refinement import RefineConfig, SkillProbe, demonstrated_offset, refine_skill
 from pbhw.task_skills import SkillSet, SkillSetError, load_skills
 from pbhw.training_episode import EpisodeResult
 
@@ -163,3 +166,64 @@ def test_baseline2_reps_learns_the_trigger_times_on_a_toy_return(tmp_path: Path)
     again = _ToyRunner()
     resumed = train_baseline2(skills, again, cfg, seed=1, checkpoint=tmp_path / "ck.json", resume=True)  # type: ignore[arg-type]
     assert again.indices == [] and resumed.policy.switch_s == pytest.approx(out.policy.switch_s)
+
+
+@dataclass
+class _PointMassRunner:
+    """A double integrator in place of the arm: the policy's acceleration moves the end
+    effector, s_t carries d^f = target − p (always valid) and a zero contact force."""
+
+    target_m: np.ndarray
+    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+
+    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:
+        rng = np.random.default_rng(index)
+        p, v = np.array([0.4, 0.0, 0.45]) + rng.uniform(-0.05, 0.05, 3), np.zeros(3)
+        policy.reset(PolicyContext("open_cap", index, index))
+        dt = 0.01
+        for k in range(round(self.protocol.time_limit_s / dt)):
+            t = 100.0 + k * dt
+            entries = dict(BlendingState(t).entries)
+            entries["d_f"] = Entry(self.target_m - p, 0.0, True)
+            entries["f_c"] = Entry(np.zeros(3), 0.0, True)
+            a = policy.act(_state(t, p), BlendingState(t, entries, p_ee_m=p.copy())).a_des_m_s2
+            v = v + dt * a
+            p = p + dt * v
+        return EpisodeResult(index, False, 0.0, self.protocol.time_limit_s, (0.0, 0.0, 0.0), "timeout", 0.0, 0.0)
+
+
+def test_reach_refinement_with_reps_moves_the_end_to_the_demonstrated_offset(tmp_path: Path) -> None:
+    """The reach starts with zero weights and is cut after 1 s, short of its goal; its reward
+    is the end's distance from the demonstrated offset (10 cm above the sensed target). REPS on
+    the reach's 264 weights (its own reward only, 48 episodes) improves the mean return by more
+    than 20 % (measured: 28 → 20 cm), and the refined weights are the skill set's."""
+    target = np.array([0.6, 0.05, 0.1])
+    offset = np.array([0.0, 0.0, 0.1])
+    t = np.arange(0.0, 1.0, 0.01)
+    demo = Demonstration(0.01, np.tile(target + offset, (len(t), 1)), {"d_f": np.tile(-offset, (len(t), 1))})
+    np.testing.assert_allclose(demonstrated_offset([demo], "d_f"), offset)
+    skills = _skillset()
+    skills.durations_s["reach"] = 1.0  # a 1 s reach episode (the trial is cut after the skill)
+    skills.dmps["reach"].weights[:] = 0.0
+    runner = _PointMassRunner(target)
+    cfg = RefineConfig(iterations=6, samples=8, rel_std=0.0, abs_std=0.02)
+    before = skills.dmps["reach"].get_params()
+    res = refine_skill(skills, "reach", runner, cfg, demos=[demo], seed=2, checkpoint=tmp_path / "r.json")  # type: ignore[arg-type]
+    assert len(res.mean_returns) == 6 and all(kl == pytest.approx(0.5, abs=1e-3) for kl in res.kl)
+    assert res.mean_returns[-1] > 0.8 * res.mean_returns[0], res.mean_returns  # −error / 1 cm
+    assert not np.array_equal(skills.dmps["reach"].get_params(), before)
+    # Scored on its own: the refined reach ends nearer the demonstrated offset than the start.
+    probe_err = []
+    for w in (before, skills.dmps["reach"].get_params()):
+        skills.dmps["reach"].set_params(w)
+        probe = SkillProbe("reach", 0.0, offset)
+        policy = _probed(skills, probe)
+        runner.run(policy, 999)
+        probe_err.append(-probe.reward())
+    assert probe_err[1] < 0.85 * probe_err[0], probe_err
+
+
+def _probed(skills: SkillSet, probe: SkillProbe) -> SkillSequencePolicy:
+    from pbhw.skill_refinement import _ProbedPolicy
+
+    return _ProbedPolicy("baseline1", skills, {"reach": 1.0, "adjust": 1.4, "contact": 0.7}, probe)

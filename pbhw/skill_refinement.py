@@ -1,0 +1,268 @@
+"""REPS fine-tuning of one skill's DMP weights on that skill's own reward (paper III-E).
+
+After imitation (:mod:`pbhw.skill_sequence`) each skill is refined by episodic REPS
+(:class:`pbhw.reps.REPS`, diagonal Gaussian over the DMP's flat weights, mean = the regressed
+weights). An episode is one trial of the evaluation's protocol (start in the cube, reset check,
+policy, retract; :class:`pbhw.training_episode.EpisodeRunner`) with baseline 1's skill sequence
+in which the refined skill uses the sampled weights; the trial is cut short after that skill
+(``time_limit_s`` = the durations up to its end) except for the final skill. The skill's reward
+is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
+
+* reach / adjust: −‖(y_end − g) − o‖ / 1 cm — the end position relative to the sensed target g
+  (far / near plane, held like the DMP holds it) against the demonstrated end offset o (the mean
+  of y_end − g over the demonstrations, :func:`demonstrated_offset`);
+* contact: −|‖f_c,end‖ − ‖f_g‖| / 1 N − max(0, max ‖f_c‖ − 2 ‖f_g‖) / 1 N — reach the goal
+  force without overshoot;
+* final skill: the episode's task progress from the reward sensor (the runner's progress in
+  [0, 1] plus its success bonus).
+
+A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
+``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pbhw.baselines import SkillSequencePolicy
+from pbhw.blending_state import BlendingState
+from pbhw.dmp import Demonstration
+from pbhw.errors import ConfigError
+from pbhw.policy import PolicyAction
+from pbhw.reps import REPS
+from pbhw.samples import FloatArray, RobotState
+from pbhw.task_skills import SkillSet
+from pbhw.training_curve import TrainingCurve, read_checkpoint, write_checkpoint
+from pbhw.training_episode import EpisodeResult, EpisodeRunner
+
+TARGET_OF = {"reach": "d_f", "adjust": "d_n"}
+"""The distance entry whose sensed target a free-space skill's end is scored against."""
+FAILURE_CAUSES = ("safety_stop", "reflex", "arm_error")
+
+
+def demonstrated_offset(demos: Sequence[Demonstration], src: str) -> FloatArray:
+    """Mean over demonstrations of y_end − g [m] (3,), g = y + d at the last valid sample."""
+    offs = []
+    for d in demos:
+        ok = np.flatnonzero(d.valid(src))
+        if ok.size:
+            offs.append(d.y[-1] - (d.y[ok[-1]] + d.features[src][ok[-1]]))
+    if not offs:
+        raise ConfigError(f"refine.{src}", "no demonstration has a valid sensed target")
+    return np.asarray(np.mean(offs, axis=0))
+
+
+class SkillProbe:
+    """Records, for one skill of a :class:`SkillSequencePolicy`, what the policy sees while it
+    runs: the end-effector position, the held sensed target (y + d, last valid), the contact
+    force; :meth:`reward` scores the skill's end (module docstring)."""
+
+    def __init__(self, skill: str, goal_force_N: float = 0.0, offset_m: FloatArray | None = None) -> None:
+        self.skill = skill
+        self.goal_force_N = float(goal_force_N)
+        self.offset_m = None if offset_m is None else np.asarray(offset_m, dtype=float)
+        self.y_end: FloatArray | None = None
+        self.target_m: FloatArray | None = None
+        self.f_end_N = 0.0
+        self.f_max_N = 0.0
+
+    def observe(self, active: str | None, p_m: FloatArray, s_t: BlendingState) -> None:
+        if active != self.skill:
+            return
+        self.y_end = np.array(p_m, dtype=float)
+        src = TARGET_OF.get(self.skill)
+        if src is not None and s_t[src].valid:
+            self.target_m = p_m + s_t[src].value
+        f = s_t["f_c"]
+        if f.valid:
+            self.f_end_N = float(np.linalg.norm(f.value))
+            self.f_max_N = max(self.f_max_N, self.f_end_N)
+
+    def reward(self) -> float:
+        """The skill's reward (higher is better); −10 if the skill never ran or never saw its target."""
+        if self.y_end is None:
+            return -10.0
+        if self.skill in TARGET_OF:
+            if self.target_m is None or self.offset_m is None:
+                return -10.0
+            return -float(np.linalg.norm(self.y_end - self.target_m - self.offset_m)) / 0.01
+        over = max(0.0, self.f_max_N - 2.0 * self.goal_force_N)
+        return -abs(self.f_end_N - self.goal_force_N) - over
+
+
+class _ProbedPolicy(SkillSequencePolicy):
+    """Baseline 1's sequence that feeds a :class:`SkillProbe` every step."""
+
+    def __init__(self, method: str, skills: SkillSet, switch_s: Mapping[str, float], probe: SkillProbe) -> None:
+        super().__init__(method, skills, switch_s)
+        self.probe = probe
+
+    def act(self, state: RobotState, s_t: BlendingState) -> PolicyAction:
+        out = super().act(state, s_t)
+        self.probe.observe(self.active_skill, np.asarray(state.O_T_EE[:3, 3], dtype=float), s_t)
+        return out
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Budget and search of one skill's refinement.
+
+    Attributes:
+        iterations, samples: REPS updates and episodes per update.
+        epsilon: KL bound [nats].
+        rel_std: Search std per weight, × |w|, plus ``abs_std``.
+        abs_std: Search std floor per weight (weights are in metres of end offset per unit
+            feature, e.g. the constant feature's ψ_0 weight is the rest point's offset) [m].
+        failure_cost: Subtracted after a safety stop or reflex.
+        margin_s: Extra policy time after a non-final skill ends [s].
+    """
+
+    iterations: int = 3
+    samples: int = 6
+    epsilon: float = 0.5
+    rel_std: float = 0.1
+    abs_std: float = 0.005
+    failure_cost: float = 5.0
+    margin_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1 or self.samples < 2 or self.rel_std < 0 or not self.abs_std > 0:
+            raise ConfigError(
+                "refine", f"need iterations >= 1, samples >= 2, rel_std >= 0, abs_std > 0; got {asdict(self)}"
+            )
+
+
+@dataclass
+class Refinement:
+    """Outcome of one skill's refinement: the curve, returns per iteration, KL per update."""
+
+    skill: str
+    curve: TrainingCurve
+    mean_returns: list[float] = field(default_factory=list)
+    kl: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def refine_skill(
+    skills: SkillSet,
+    skill: str,
+    runner: EpisodeRunner,
+    cfg: RefineConfig | None = None,
+    *,
+    demos: Sequence[Demonstration] = (),
+    seed: int = 0,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    progress: Callable[[int, int, EpisodeResult | None], None] | None = None,
+) -> Refinement:
+    """Refine ``skills.dmps[skill]`` in place with REPS on its own reward (module docstring).
+
+    Args:
+        skills: The task's skill set (its other skills run as they are).
+        skill: Which skill.
+        runner: Training episodes (its protocol's time limit is cut for non-final skills).
+        cfg: Budget.
+        demos: The skill's demonstrations (reach / adjust: their end offset from the target).
+        seed: REPS seed; episode i of the refinement is trial i of the runner.
+        checkpoint, resume: JSON checkpoint after every episode; continue from it.
+        progress: Called with (episodes done, total, last result).
+    """
+    cfg = cfg or RefineConfig()
+    order = skills.skills
+    if skill not in order:
+        raise ConfigError("refine.skill", f"{skill!r} is not a skill of {skills.task}: {list(order)}")
+    dmp = skills.dmps[skill]
+    final = skill == order[-1]
+    k = order.index(skill)
+    switch = {n: skills.durations_s[n] for n in order[:-1]}
+    limit = runner.protocol.time_limit_s if final else sum(switch[n] for n in order[: k + 1]) + cfg.margin_s
+    run = replace(runner, protocol=replace(runner.protocol, time_limit_s=limit))
+    offset = demonstrated_offset(demos, TARGET_OF[skill]) if skill in TARGET_OF else None
+    goal_force = float(np.linalg.norm(dmp.goals["f_c"])) if "f_c" in dmp.goals else 0.0
+    w0 = dmp.get_params()
+    std = cfg.rel_std * np.abs(w0) + cfg.abs_std
+    reps = REPS(w0, std, cfg.epsilon, min_std=1e-3 * std, seed=seed)
+    curve = TrainingCurve(f"refine-{skill}", skills.task)
+    out = Refinement(skill, curve)
+    batch: list[list[float]] = []
+    returns: list[float] = []
+    wall0, wall_before = time.perf_counter(), 0.0
+    kind = f"refine-{skill}"
+    if resume and checkpoint is not None and Path(checkpoint).exists():
+        doc = read_checkpoint(checkpoint, kind, skills.task)
+        reps = REPS.from_state_dict(doc["reps"])
+        out.curve = curve = TrainingCurve.from_json(doc["curve"])
+        batch, returns, out.kl, out.mean_returns = doc["batch"], doc["returns"], doc["kl"], doc["mean_returns"]
+        wall_before = float(doc["wall_s"])
+
+    def save() -> None:
+        if checkpoint is not None:
+            write_checkpoint(
+                checkpoint,
+                {
+                    "kind": kind, "task": skills.task, "config": asdict(cfg), "reps": reps.state_dict(),
+                    "curve": curve.to_json(), "batch": batch, "returns": returns, "kl": out.kl,
+                    "mean_returns": out.mean_returns, "wall_s": wall_before + time.perf_counter() - wall0,
+                },
+            )  # fmt: skip
+
+    total = cfg.iterations * cfg.samples
+    while reps.iteration < cfg.iterations:
+        if not batch:
+            batch = reps.ask(cfg.samples).tolist()
+            returns = []
+        for j in range(len(returns), cfg.samples):
+            dmp.set_params(np.asarray(batch[j]))
+            probe = SkillProbe(skill, goal_force, offset)
+            policy = _ProbedPolicy("baseline1", skills, switch, probe)
+            result = run.run(policy, reps.iteration * cfg.samples + j)
+            r = result.ret if final else probe.reward()
+            if result.cause in FAILURE_CAUSES:
+                r -= cfg.failure_cost
+            returns.append(float(r) if math.isfinite(r) else -1e3)
+            curve.add(reps.iteration, replace(result, ret=returns[-1]))
+            save()
+            if progress is not None:
+                progress(len(curve.rows), total, result)
+        upd = reps.tell(np.asarray(batch), np.asarray(returns))
+        out.kl.append(upd.kl)
+        out.mean_returns.append(upd.mean_return)
+        batch, returns = [], []
+        save()
+    dmp.set_params(reps.mean)
+    out.wall_s = wall_before + time.perf_counter() - wall0
+    return out
+
+
+def refine_skills(
+    skills: SkillSet,
+    names: Sequence[str],
+    *,
+    demos: Mapping[str, Sequence[Demonstration]],
+    iterations: int,
+    samples: int,
+    seed: int = 0,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = True,
+    progress: Callable[[str], Callable[[int, int, EpisodeResult | None], None]] | None = None,
+) -> dict[str, Any]:
+    """Refine each of ``names`` in order (each after the previous ones are refined); returns
+    per skill the mean return per iteration, KL per update and wall time (for provenance)."""
+    runner = EpisodeRunner(skills.task, seed=seed)
+    cfg = RefineConfig(iterations=iterations, samples=samples)
+    metrics: dict[str, Any] = {}
+    for i, name in enumerate(names):
+        ck = None if checkpoint_dir is None else Path(checkpoint_dir) / f"refine_{skills.task}_{name}.json"
+        res = refine_skill(
+            skills, name, runner, cfg, demos=demos.get(name, ()), seed=seed + 101 * i, checkpoint=ck,
+            resume=resume, progress=None if progress is None else progress(name),
+        )  # fmt: skip
+        metrics[name] = {"mean_return_per_iteration": res.mean_returns, "kl_per_update": res.kl, "wall_s": res.wall_s}
+    return metrics
