@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 
+import mujoco
 from camera_calibration_runs import camera_run, ground_truth, pose_error
 
 from pbhw.calibration.hand_eye import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
+from pbhw.sim.charuco_target import T_flange_board, board_scene_extra
+from pbhw.sim.scene import build_scene, scene_extras
 from pbhw.triangulation import load_camera_calibration
 
 
@@ -26,3 +29,13 @@ def test_fixed_camera_compares_hand_eye_and_robot_world_methods() -> None:
     assert data["source"]["procedure"] == "eye_to_hand"
     assert (run.calibration_path.parent / data["source"]["views_data"]).exists()
     assert data["quality"]["hand_eye"]["views_used"] >= 12
+
+
+def test_carried_board_mount_matches_ground_truth() -> None:
+    """Eye-to-hand also measures where the board sits on the flange (never told to it)."""
+    with scene_extras(board_scene_extra("finger")):
+        model = build_scene("open_cap")
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    d_mm, d_deg = pose_error(camera_run("fixed").result.hand_eye.T_still, T_flange_board(model, data))
+    assert d_mm < 3.0 and d_deg < 0.5, (d_mm, d_deg)
