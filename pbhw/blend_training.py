@@ -21,9 +21,9 @@ the trial runs in a worker thread and its policy asks the agent for the ratios e
 holding them in between. The step reward is the episode return spread over time
 (:class:`~pbhw.training_episode.StepReward`). A timeout ends the episode as terminal: the time
 limit belongs to the task as the evaluation scores it. The agent's actor is first fitted by
-cross-entropy to a teacher's ratios (the trained time strategy: the states its rollouts visit
-and the ratios it chose there, also put in the replay buffer as actions), the critics are
-warmed up on those transitions with the actor held, then SAC runs on its own episodes.
+cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential prior: the states
+its rollouts visit and the ratios it chose there, also put in the replay buffer as actions), the
+critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes.
 """
 
 from __future__ import annotations
@@ -116,15 +116,18 @@ class TimeBlendConfig:
             It must be sharp: with L = 8 bases and logit 4 (≈ 5 % of the blend leaking to each
             other skill, transitions a basis wide) the skills that succeed one after the other
             failed 4/4 open_cap episodes (the press began off the tab and was stopped at 35 N);
-            L = 16 and logit 8 succeeded 2/2, like the one-hot schedule.
+            L = 16 and logit 8 succeeded 2/2, like the one-hot schedule. The search is kept
+            local (σ 0.5, ε 0.3, 4 × 8 episodes): with σ 1 and ε 0.5 over 6 × 8 the mean drifted
+            from the prior's 8/8 successes to 4/8 in the last batch (10 check episodes of the
+            final mean: 7/10, 0.3 s faster), trading success for speed on 8-sample batches.
         horizon_scale: The bases span this multiple of the summed skill durations.
     """
 
     n_bases: int = 16
-    iterations: int = 6
+    iterations: int = 4
     samples: int = 8
-    epsilon: float = 0.5
-    init_std: float = 1.0
+    epsilon: float = 0.3
+    init_std: float = 0.5
     min_std: float = 0.05
     prior_logit: float = 8.0
     horizon_scale: float = 1.0

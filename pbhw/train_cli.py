@@ -13,8 +13,8 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
    and only the final skill is trained (transfer, Fig. 3).
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
-   ``blend-state`` (imitation of the time strategy, then SAC on s_t; needs the task's
-   blend-time artifact, trained first if missing), ``no-blend`` (REPS on the monolithic DMP,
+   ``blend-state`` (imitation of the time strategy at its sequential prior, then SAC on
+   s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
    unchanged with the task's skill set (transfer); ``--episodes`` does not apply there.
@@ -185,31 +185,27 @@ def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.blend_policy import BlendPolicy
-    from pbhw.blend_training import StateBlendConfig, train_state_blending
-    from pbhw.blending import TimeBlendingStrategy
-    from pbhw.policy import PolicyUnavailableError, load_policy
+    from pbhw.blend_training import StateBlendConfig, TimeBlendConfig, time_strategy, train_state_blending
 
     wall0 = time.perf_counter()
     skills = ensure_skills(task, args)
     if task != SOURCE_TASK:
         return transfer_blend("blend-state", task, skills, args, wall0)
-    try:
-        teacher_policy = load_policy("blend-time", task, args.out)
-    except PolicyUnavailableError:
-        _say(args, "blend-state needs the blend-time strategy as its imitation teacher: training it first")
-        train_blend_time(task, args)
-        teacher_policy = load_policy("blend-time", task, args.out)
-    assert isinstance(teacher_policy, BlendPolicy) and isinstance(teacher_policy.strategy, TimeBlendingStrategy)
+    # The imitation teacher is the time strategy at its sequential prior (the demonstrated
+    # schedule of the skills), not the REPS-refined blend-time policy: the two learners stay
+    # independent (and can run side by side).
+    teacher = time_strategy([skills.durations_s[s] for s in skills.skills], TimeBlendConfig())
     defaults = StateBlendConfig()
     cfg = StateBlendConfig(episodes=defaults.episodes if args.episodes is None else args.episodes)
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
-            task, skills.fresh_dmps(), teacher_policy.strategy, _runner(task, args), cfg, seed=args.seed,
+            task, skills.fresh_dmps(), teacher, _runner(task, args), cfg, seed=args.seed,
             checkpoint=args.work / task / "blend-state.ckpt.pt", resume=args.resume, progress=progress,
         )  # fmt: skip
     metrics = _check(out.policy, task, args, out.episodes)
-    return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": "blend-time"})
+    return _finish(
+        out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": "time strategy at its sequential prior"}
+    )
 
 
 def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace, wall0: float) -> dict[str, Any]:
