@@ -31,6 +31,7 @@ from rich.console import Console
 from pbhw.calibration.arm_poser import ArmPoser
 from pbhw.calibration.calibration_file import CameraCalibration
 from pbhw.calibration.calibration_poses import (
+    MIN_AXIS_SPREAD_DEG,
     BeforeCameraPlan,
     OverBoardPlan,
     board_before_camera_poses,
@@ -177,7 +178,9 @@ def collect_camera_views(rig: Rig, setup: CameraSetup, options: ProcedureOptions
     poses = generate_poses(setup, options)
     poser = ArmPoser(rig)
     poser.set_home(poses[0])
-    criteria = CollectionCriteria(min_views=options.views, min_coverage=options.min_coverage)
+    criteria = CollectionCriteria(
+        min_views=options.views, min_coverage=options.min_coverage, min_axis_spread_deg=MIN_AXIS_SPREAD_DEG
+    )
     console.print(
         f"[bold]{setup.device}[/bold]: collecting {options.views} views of the {setup.board.squares_x}x"
         f"{setup.board.squares_y} board ({len(poses)} poses planned)",

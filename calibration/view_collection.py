@@ -3,9 +3,10 @@
 For each planned pose the robot moves (:class:`~pbhw.calibration.arm_poser.ArmPoser`), a frame
 is captured at rest, and the board is detected. The operator sees, per view: the corners
 found, the image coverage so far (the fraction of a grid of image cells that a detected corner
-has fallen into), the views accepted, and the running RMS reprojection error of a quick
-intrinsics fit. Collection stops as soon as at least ``min_views`` views are accepted and the
-coverage reaches ``min_coverage``; running out of poses first is a
+has fallen into), the pose coverage (how far apart the rotation axes between the kept views
+are), the views accepted, and the running RMS reprojection error of a quick intrinsics fit.
+Collection stops as soon as at least ``min_views`` views are accepted and the image coverage
+reaches ``min_coverage``; running out of poses first is a
 :class:`~pbhw.errors.CalibrationError` naming what is missing (too few views, too little
 coverage, or a board never detected).
 """
@@ -22,6 +23,7 @@ from numpy.typing import NDArray
 from rich.console import Console
 
 from pbhw.calibration.arm_poser import ArmPoser, PlannedPose
+from pbhw.calibration.calibration_poses import require_rotation_diversity, rotation_axis_spread_deg
 from pbhw.calibration.charuco_board import BoardDetection, CharucoBoardSpec
 from pbhw.errors import CalibrationError
 from pbhw.interfaces import RgbCamera
@@ -56,12 +58,15 @@ class CollectionCriteria:
         min_coverage: Fraction of the image grid cells a detected corner must have fallen in.
         min_corners: Corners a view needs to be accepted.
         grid: (columns, rows) of the coverage grid.
+        min_axis_spread_deg: Pose coverage needed: the kept views' rotation axes must spread
+            this much (hand-eye; 0 for intrinsics alone), [deg].
     """
 
     min_views: int = 12
     min_coverage: float = 0.8
     min_corners: int = 8
     grid: tuple[int, int] = (4, 3)
+    min_axis_spread_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -76,6 +81,8 @@ class ViewReport:
         views: Accepted views so far.
         coverage: Image coverage so far, in [0, 1].
         running_rms_px: RMS reprojection error of a quick intrinsics fit so far (NaN before 4 views).
+        axis_spread_deg: Pose coverage: how far apart the rotation axes between the kept views'
+            flange poses are so far (hand-eye needs them non-parallel), [deg].
     """
 
     index: int
@@ -85,6 +92,7 @@ class ViewReport:
     views: int
     coverage: float
     running_rms_px: float
+    axis_spread_deg: float = 0.0
 
 
 class CollectionFeedback(Protocol):
@@ -107,7 +115,7 @@ class ConsoleFeedback:
         rms = "-" if np.isnan(r.running_rms_px) else f"{r.running_rms_px:.3f} px"
         self.console.print(
             f"view {r.index:3d} {r.n_corners:3d} corners | views {r.views}/{self.target_views} | "
-            f"coverage {100 * r.coverage:3.0f} % | RMS {rms} | {status}",
+            f"coverage {100 * r.coverage:3.0f} % | rotation axes {r.axis_spread_deg:2.0f} deg | RMS {rms} | {status}",
             highlight=False,
         )
 
@@ -180,7 +188,7 @@ def collect_views(
     grid = CoverageGrid(size.width_px, size.height_px, criteria.grid)
     views: list[BoardView] = []
     captures = detected = 0
-    rms = float("nan")
+    rms, spread = float("nan"), 0.0
     plan, unreachable = plan_in_order(poser, poses)
     if not plan:
         raise CalibrationError(
@@ -204,8 +212,10 @@ def collect_views(
             grid.add(det.image_px)
             if len(views) >= 4:
                 rms = quick_rms_px(views, size.width_px, size.height_px)
-        feedback.view(ViewReport(index, det.n_corners, not reason, reason, len(views), grid.fraction, rms))
-        if len(views) >= criteria.min_views and grid.fraction >= criteria.min_coverage:
+            spread = rotation_axis_spread_deg([v.T_base_flange[:3, :3] for v in views])[0]
+        feedback.view(ViewReport(index, det.n_corners, not reason, reason, len(views), grid.fraction, rms, spread))
+        enough_poses = spread >= criteria.min_axis_spread_deg
+        if len(views) >= criteria.min_views and grid.fraction >= criteria.min_coverage and enough_poses:
             feedback.message(
                 f"{camera.name}: {len(views)} views, coverage {100 * grid.fraction:.0f} %: enough, collection done"
             )
@@ -222,6 +232,8 @@ def collect_views(
             f"need {criteria.min_views}. Run with more views (--views), or bring the board closer to the "
             "middle of the reachable workspace"
         )
+    if grid.fraction >= criteria.min_coverage:
+        require_rotation_diversity([v.T_base_flange[:3, :3] for v in views], f"{camera.name} views")
     raise CalibrationError(
         f"{camera.name}: the views cover only {100 * grid.fraction:.0f} % of the image (need "
         f"{100 * criteria.min_coverage:.0f} %); add views that put the board near the image corners"
