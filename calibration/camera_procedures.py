@@ -284,11 +284,44 @@ def _report(
 
 @dataclass(frozen=True)
 class ProcedureRun:
-    """A finished run: what it computed and where it wrote it."""
+    """A finished run: what it computed and where it wrote it.
+
+    Attributes:
+        result: The calibration.
+        calibration_path: The file written.
+        report_path: Its report.
+        sim_truth_errors: On the sim rig, its errors against the simulator's true camera
+            (``fx_err_pct``, ``fy_err_pct``, ``principal_point_err_px``, ``mount_err_mm``,
+            ``mount_err_deg``); empty on the bench.
+    """
 
     result: CameraViewsCalibration
     calibration_path: Path
     report_path: Path
+    sim_truth_errors: dict[str, float] = field(default_factory=dict)
+
+
+def sim_truth_errors(rig: Rig, setup: CameraSetup, result: CameraViewsCalibration) -> dict[str, float]:
+    """The calibration's errors against the sim's true camera (empty on the bench): a
+    diagnostic for the report only; nothing in the procedure uses the truth."""
+    if rig.world is None:
+        return {}
+    import pinocchio as pin
+
+    from pbhw.sim.ground_truth_calibration import SIM_CAMERAS, ground_truth_camera
+
+    spec = next(c for c in SIM_CAMERAS if c.device == setup.device)
+    k = result.intrinsics
+    true = ground_truth_camera(rig.world.model, spec, k.width_px, k.height_px)
+    K, K_true = k.K, true.intrinsics.K
+    T, T_true = result.hand_eye.T, true.T_mount_optical
+    return {
+        "fx_err_pct": 100.0 * float(K[0, 0] / K_true[0, 0] - 1.0),
+        "fy_err_pct": 100.0 * float(K[1, 1] / K_true[1, 1] - 1.0),
+        "principal_point_err_px": float(np.hypot(K[0, 2] - K_true[0, 2], K[1, 2] - K_true[1, 2])),
+        "mount_err_mm": 1e3 * float(np.linalg.norm(T[:3, 3] - T_true[:3, 3])),
+        "mount_err_deg": float(np.degrees(np.linalg.norm(pin.log3(T[:3, :3].T @ T_true[:3, :3])))),
+    }
 
 
 def _initial_intrinsics(options: ProcedureOptions, setup: CameraSetup, rig: Rig) -> CameraIntrinsics | None:
@@ -320,6 +353,7 @@ def run_camera_procedure(
             setup, views, k.width_px, k.height_px, initial=initial, refine_intrinsics=options.refine_intrinsics
         )
         kind = rig.config.kind
+        truth_errors = sim_truth_errors(rig, setup, result)
     name = "intrinsics" if intrinsics_only else ("handeye" if setup.eye_in_hand else "fixed")
     views_path = save_views(out / f"{setup.device}_{name}_views.npz", views)
     source = _source(setup, options, views_path, len(views))
@@ -343,6 +377,12 @@ def run_camera_procedure(
             out, setup.device, kind, camera_calibration, f"charuco_hand_eye:{he.method}", source, quality
         )
         extra = {"method": he.method, "consistency_mm": he.spread_mm, "consistency_deg": he.spread_deg}
+    extra.update({f"sim_truth_{key}": value for key, value in truth_errors.items()})
     report = _report(options, setup, name, result, extra)
+    if truth_errors:
+        console.print(
+            "against the simulator's truth: " + ", ".join(f"{k} {v:.3f}" for k, v in truth_errors.items()),
+            highlight=False,
+        )
     console.print(f"wrote {path} and {report}", highlight=False)
-    return ProcedureRun(result, path, report)
+    return ProcedureRun(result, path, report, truth_errors)

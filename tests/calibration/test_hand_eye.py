@@ -24,6 +24,9 @@ def test_hand_eye_matches_ground_truth() -> None:
     d_mm, d_deg = pose_error(calib.T_mount_optical, ground_truth("finger_camera").T_mount_optical)
     assert d_mm < 2.0, f"hand-eye translation off by {d_mm:.2f} mm"
     assert d_deg < 0.5, f"hand-eye rotation off by {d_deg:.3f} deg"
+    # The run's own report of its errors against the truth says the same.
+    assert run.sim_truth_errors["mount_err_mm"] == pytest.approx(d_mm, abs=1e-6)
+    assert "sim_truth_mount_err_mm" in run.report_path.read_text()
 
 
 def test_every_method_is_compared_and_the_choice_recorded() -> None:
