@@ -29,6 +29,14 @@ square: isolated noise pixels and slivers narrower than ``open_px`` go, among th
 bright edge that moved across a pixel during the three exposures). Fewer than
 ``min_area_px`` pixels left: nothing within reach, p_c is None.
 
+Colour gate: a part narrower than its motion between frames (a fin swept through the view in
+a fast reach) is brighter in the on frame than in both off frames, which no difference of
+frames can tell from the LED. Its colour can: the LED adds red and little green (12 % of
+its red in the sim model), a moving surface changes green by its own colour's share (65 % for
+the orange fin, 100 % for white). A pixel whose smoothed green rise (the smaller of its two differences)
+exceeds ``green_fraction_max`` (35 %) of its red rise plus ``green_noise_counts`` leaves the
+near field. A red part moving that fast still passes (its green share is as small as the LED's).
+
 Default threshold 0.05: in the sim LED model (``pbhw.sim.mock_camera``: the light at the skin
 ``gain_counts``, e-folding 3.5 mm, nothing beyond 15 mm) a surface 9.6 mm from the skin scores
 0.05, so "above threshold" is "within about 1 cm". The noise of the score is the camera noise
@@ -112,6 +120,12 @@ class ProximityConfig:
             (calibration; default the sim model's), to turn scores into gaps.
         motion_tolerance_counts: ``tau`` of the score [8-bit counts] (module doc): about 1.4 x
             the camera's pixel noise; 0 gives the plain minimum of the two differences.
+        green_fraction_max: Colour gate (module doc): a pixel whose green increase exceeds
+            this fraction of its red increase (plus ``green_noise_counts``) is not LED light
+            (the LED's own green is 12 % of its red in sim; calibration on the bench); 0: no
+            gate.
+        green_noise_counts: Allowance [8-bit counts] for the noise of the smoothed green
+            difference in the colour gate (about 4 sigma at 2 counts of pixel noise).
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).
@@ -129,6 +143,8 @@ class ProximityConfig:
     contact_band_m: float = DEFAULT_CONTACT_BAND_M
     falloff_m: float = 0.0035
     motion_tolerance_counts: float = 3.0
+    green_fraction_max: float = 0.35
+    green_noise_counts: float = 3.0
     max_neighbour_gap_s: float = 0.1
     require_both_neighbours: bool = True
     max_age_s: float = 0.2
@@ -147,6 +163,10 @@ class ProximityConfig:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be finite and > 0 [m], got {value}")
+        if not (np.isfinite(self.green_fraction_max) and self.green_fraction_max >= 0.0):
+            raise ValueError(f"green_fraction_max must be finite and >= 0, got {self.green_fraction_max}")
+        if not (np.isfinite(self.green_noise_counts) and self.green_noise_counts >= 0.0):
+            raise ValueError(f"green_noise_counts must be finite and >= 0 [counts], got {self.green_noise_counts}")
         tau = self.motion_tolerance_counts
         if not (np.isfinite(tau) and 0.0 <= tau <= 60.0):
             raise ValueError(f"motion_tolerance_counts must be in [0, 60] counts, got {tau}")
@@ -177,8 +197,13 @@ class ProximityResult:
     score: NDArray[np.float32] | None = field(default=None, repr=False)
 
 
+def _channel(frame: ImageSample, index: int) -> NDArray[np.uint8]:
+    """One colour channel (H, W) of a frame, contiguous."""
+    return np.asarray(cv2.extractChannel(np.asarray(frame.rgb), index), dtype=np.uint8)
+
+
 def _red(frame: ImageSample) -> NDArray[np.uint8]:
-    return np.ascontiguousarray(np.asarray(frame.rgb)[..., 0])
+    return _channel(frame, 0)
 
 
 def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
@@ -238,10 +263,33 @@ def proximity_score(
     return smooth_score(raw_score(on, offs, gain_counts, tolerance_counts), blur_px)
 
 
-def near_field_mask(score: NDArray[np.float32], config: ProximityConfig) -> NDArray[np.uint8]:
-    """Pixels (H, W) uint8 0/1 of the near field: smoothed ``score`` above the threshold,
-    opened by an ``open_px`` square (module doc)."""
+def near_field_mask(
+    score: NDArray[np.float32],
+    config: ProximityConfig,
+    green: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
+) -> NDArray[np.uint8]:
+    """Pixels (H, W) uint8 0/1 of the near field: smoothed ``score`` above the threshold, not
+    failing the colour gate (with ``green``: the on frame's and its neighbours' green
+    channels, module doc), opened by an ``open_px`` square. All zero when fewer than
+    ``min_area_px`` pixels pass the threshold (nothing more is computed then)."""
     mask: NDArray[np.uint8] = (score > np.float32(config.threshold)).view(np.uint8)
+    if cv2.countNonZero(mask) < config.min_area_px:
+        return np.zeros_like(mask)
+    if green is not None and config.green_fraction_max > 0.0:
+        # The gate is computed in the box of the candidate pixels only.
+        x0, y0, w, h = cv2.boundingRect(mask)
+        box = (slice(y0, y0 + h), slice(x0, x0 + w))
+        on_g, offs_g = green
+        brightest = offs_g[0][box] if len(offs_g) == 1 else cv2.max(offs_g[0][box], offs_g[1][box])
+        rise_counts = cv2.boxFilter(
+            cv2.subtract(on_g[box], brightest, dtype=cv2.CV_16S), cv2.CV_32F, (config.blur_px, config.blur_px)
+        )  # the smaller green difference, smoothed like the score [counts]
+        limit = cv2.addWeighted(
+            score[box], config.green_fraction_max * config.gain_counts, score[box], 0.0, config.green_noise_counts
+        )
+        not_led = cv2.compare(rise_counts, limit, cv2.CMP_GT)
+        mask = mask.copy()
+        mask[box] = cv2.bitwise_and(mask[box], cv2.bitwise_not(not_led))
     if config.open_px > 1:
         kernel = np.ones((config.open_px, config.open_px), np.uint8)
         mask = np.asarray(cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel), dtype=np.uint8)
@@ -274,12 +322,16 @@ def centre_of_pressure(
 
 
 def contact_from_score(
-    score: NDArray[np.float32], config: ProximityConfig, raw: NDArray[np.float32] | None = None
+    score: NDArray[np.float32],
+    config: ProximityConfig,
+    raw: NDArray[np.float32] | None = None,
+    green: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
 ) -> tuple[tuple[float, float] | None, int]:
     """The near field of a smoothed score image and its centre of pressure: (p_c (u, v) in
     [px] or None, near-field pixels). ``raw`` is the unsmoothed score the weights come from
-    (default: ``score`` itself)."""
-    mask = near_field_mask(score, config)
+    (default: ``score`` itself); ``green`` the green channels for the colour gate (on frame,
+    off neighbours; None: no gate)."""
+    mask = near_field_mask(score, config, green)
     area = int(cv2.countNonZero(mask))
     if area < config.min_area_px:
         return None, area
@@ -335,7 +387,8 @@ def contact_position(
             return bad("needs LED-off frames on both sides (a single difference reads motion as proximity)")
         raw = raw_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.motion_tolerance_counts)
         score = smooth_score(raw, cfg.blur_px)
-        p_c, area = contact_from_score(score, cfg, raw)
+        green = (_channel(on, 1), [_channel(f, 1) for f in offs])
+        p_c, area = contact_from_score(score, cfg, raw, green)
         peak = float(score.max())
     except Exception as exc:  # never raise in the loop
         return bad(f"error: {type(exc).__name__}: {exc}")

@@ -275,16 +275,20 @@ def test_per_frame_processing_time_at_320x240() -> None:
 
 # -- the estimator on synthetic frames ------------------------------------------------------
 def led_frames(gap_m: np.ndarray, scene: np.ndarray, seed: int) -> tuple[ImageSample, ImageSample, ImageSample]:
-    """Off, on, off frames of a static ``scene`` (H, W) red level whose on frame carries the
-    LED light of a surface ``gap_m`` (H, W) from the skin (pure exponential, sim gain and
-    falloff), with the sim camera's 2-count pixel noise."""
+    """Off, on, off frames of a static grey ``scene`` (H, W) whose on frame carries the LED
+    light of a surface ``gap_m`` (H, W) from the skin (pure exponential, sim gain and
+    falloff; 12 % of it in green and blue, as the mock renders it), with the sim camera's
+    2-count pixel noise."""
+    from pbhw.sim.mock_camera import LED_GREEN_BLUE_FRACTION
+
     rng = np.random.default_rng(seed)
     config = ProximityConfig()
     light = config.gain_counts * np.exp(-np.maximum(gap_m, 0.0) / config.falloff_m)
+    colour = np.array([1.0, LED_GREEN_BLUE_FRACTION, LED_GREEN_BLUE_FRACTION])
     frames = []
     for i, lit in enumerate((False, True, False)):
-        red = scene + (light if lit else 0.0) + rng.normal(0.0, 2.0, scene.shape)
-        rgb = np.repeat(np.clip(red + 0.5, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+        rgb = scene[..., None] + (light[..., None] * colour if lit else 0.0) + rng.normal(0.0, 2.0, (*scene.shape, 3))
+        rgb = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
         frames.append(ImageSample(time=0.03 * i, host_time=0.03 * i, seq=i, rgb=rgb, exposure_s=0.005))
     return frames[0], frames[1], frames[2]
 
@@ -342,3 +346,31 @@ def test_config_names_a_bad_field() -> None:
     for field_name, value in (("contact_band_m", 0.0), ("falloff_m", float("nan")), ("motion_tolerance_counts", -1.0)):
         with pytest.raises(ValueError, match=field_name):
             ProximityConfig(**{field_name: value})
+
+
+def test_colour_gate_rejects_a_part_swept_through_the_view() -> None:
+    """An orange bar seen by the on frame only (it moved farther than its width between the
+    exposures) is brighter than both off frames like LED light, but its green rose with its
+    red: not near. The LED's own light on the same orange (12 % green, as the sim renders it)
+    is near."""
+    background = np.full((240, 320, 3), 20.0)
+    orange = np.array([200.0, 130.0, 25.0])
+
+    def sample(k: int, rgb: np.ndarray) -> ImageSample:
+        return ImageSample(0.03 * k, 0.03 * k, k, np.clip(rgb + 0.5, 0, 255).astype(np.uint8), 0.005)
+
+    swept = background.copy()
+    swept[60:180, 140:170] = orange
+    r = contact_position(sample(1, swept), sample(0, background), sample(2, background))
+    assert r.status is ProximityStatus.NOTHING_NEAR, (r.area_px, r.peak_score)
+    ungated = contact_position(
+        sample(1, swept), sample(0, background), sample(2, background), ProximityConfig(green_fraction_max=0.0)
+    )
+    assert ungated.p_c is not None  # the gate is what rejects it
+    scene = background.copy()
+    scene[60:180, 140:170] = orange * 0.5
+    lit = scene.copy()
+    lit[60:180, 140:170] += DEFAULT_GAIN_COUNTS * np.array([1.0, 0.12, 0.12])
+    r = contact_position(sample(1, lit), sample(0, scene), sample(2, scene))
+    assert r.p_c is not None
+    np.testing.assert_allclose(r.p_c, (154.5, 119.5), atol=0.1)
