@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from pbhw.baselines import SkillSequencePolicy
+from pbhw.baselines import SkillSequencePolicy, run_training_episode
 from pbhw.blending_state import BlendingState
 from pbhw.dmp import Demonstration
 from pbhw.errors import ConfigError
@@ -222,7 +222,7 @@ def refine_skill(
             dmp.set_params(np.asarray(batch[j]))
             probe = SkillProbe(skill, goal_force, offset)
             policy = _ProbedPolicy("baseline1", skills, switch, probe)
-            result = run.run(policy, reps.iteration * cfg.samples + j)
+            result = run_training_episode(run, policy, reps.iteration * cfg.samples + j)
             r = result.ret if final else probe.reward()
             if result.cause in FAILURE_CAUSES:
                 r -= cfg.failure_cost
