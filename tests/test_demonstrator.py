@@ -21,6 +21,7 @@ from pbhw.demonstrator import (
     record_demonstrations,
     task_skills,
 )
+from pbhw.errors import ConfigError
 from pbhw.rig import open_rig
 from pbhw.trial_log import read_trial
 
@@ -100,3 +101,20 @@ def test_segment_reference_is_smooth_rest_to_rest() -> None:
     ps = np.array([seg.at(t)[0] for t in ts])
     vs = np.array([seg.at(t)[1] for t in ts])
     np.testing.assert_allclose(np.gradient(ps, ts, axis=0), vs, atol=2e-3)
+
+
+def test_action_kinds_for_imitation(cap_demo: tuple[DemoResult, RecordedDemonstration]) -> None:
+    """measured = ÿ from the recorded velocity; equivalent = ÿ − Λ⁻¹ f_c; press = equivalent
+    along z, measured laterally (the tab's lateral reaction is not imitated)."""
+    _, demo = cap_demo
+    ydd = np.gradient(demo.robot["v_ee_m_s"], demo.period_s, axis=0)
+    np.testing.assert_allclose(demo.action("measured"), ydd)
+    eq = demo.action("equivalent")
+    np.testing.assert_allclose(eq, ydd - demo.robot["a_ext_m_s2"])
+    press = demo.action("press")
+    np.testing.assert_allclose(press[:, :2], ydd[:, :2])
+    np.testing.assert_allclose(press[:, 2], eq[:, 2])
+    i0, i1 = demo.segments["open_cap"]
+    assert np.abs(demo.robot["a_ext_m_s2"][i0:i1, 0]).max() > 0.5  # the tab does shove laterally
+    with pytest.raises(ConfigError, match="unknown action 'bogus'"):
+        demo.action("bogus")  # type: ignore[arg-type]
