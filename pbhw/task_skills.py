@@ -211,6 +211,7 @@ def train_skills(
     base: SkillSet | None = None,
     reps_iterations: int = 0,
     reps_samples: int = 8,
+    refine: tuple[str, ...] | None = None,
     checkpoint_dir: str | Path | None = None,
     progress: bool = True,
     command: str | None = None,
@@ -227,6 +228,7 @@ def train_skills(
         base: Transfer: reach / adjust / contact unchanged from this set; fit only the final skill.
         reps_iterations: REPS iterations per trained skill (0: regression only).
         reps_samples: Episodes per REPS iteration.
+        refine: Which of the trained skills REPS refines (default all of them), in order.
         checkpoint_dir: REPS checkpoints (resume from them when present).
         progress: Progress bars on stderr.
         command: Recorded in the provenance (default the process's command line).
@@ -282,8 +284,12 @@ def train_skills(
         from pbhw.skill_refinement import refine_skills
         from pbhw.train_skills_cli import episode_progress
 
+        names = list(trained if refine is None else refine)
+        bad = [n for n in names if n not in trained]
+        if bad:
+            raise ConfigError("train_skills.refine", f"{bad} are not trained here; trained: {trained}")
         metrics["reps"] = refine_skills(
-            skills, trained, demos=demos_by_skill, iterations=reps_iterations, samples=reps_samples, seed=seed,
+            skills, names, demos=demos_by_skill, iterations=reps_iterations, samples=reps_samples, seed=seed,
             checkpoint_dir=checkpoint_dir, progress=(lambda name: episode_progress(f"[refine {task}/{name}]"))
             if progress else None,
         )  # fmt: skip

@@ -6,6 +6,7 @@ sub-commands for ``pbhw train``.
 sets ``func(args) -> int``)::
 
     pbhw train skills    --task T [--seed S] [--demos DIR] [--from-task open_cap]
+                         [--reps-iterations N --reps-samples M --refine adjust,open_cap]
     pbhw train baseline1 --task T [--seed S]
     pbhw train baseline2 --task T [--seed S] [--iterations N] [--samples N] [--resume]
 
@@ -14,7 +15,9 @@ It also runs on its own: ``python -m pbhw.train_skills_cli skills --task open_ca
 * :func:`train_skill_set` records (or reuses) demonstrations and fits the task's skill set into
   ``pbhw/policies/skills/<task>.pt`` + ``.json``. For ``turn_dial`` and ``turn_breaker`` it
   transfers by default (paper Fig. 3): reach / adjust / contact come unchanged from the
-  open_cap skill set and only the final skill is fitted (to that task's demonstrations).
+  open_cap skill set and only the final skill is fitted (to that task's demonstrations). With
+  ``--reps-iterations`` each trained skill is then refined by REPS on its own reward
+  (:mod:`pbhw.skill_refinement`; checkpoints in ``out/train/skills/<task>``, resumed).
 * :func:`train_baseline1_artifact` writes baseline 1 (the skill set at its demonstrated
   durations) to ``pbhw/policies/baseline1/<task>.pt``.
 * :func:`train_baseline2_artifact` learns baseline 2's trigger times with REPS (training
@@ -67,6 +70,10 @@ def train_skill_set(
     n_demos: int = 10,
     from_task: str | None = "auto",
     skills_dir: str | Path | None = None,
+    reps_iterations: int = 0,
+    reps_samples: int = 6,
+    refine: tuple[str, ...] | None = None,
+    train_dir: str | Path = DEFAULT_TRAIN_DIR,
 ) -> Path:
     """Fit and write the skill set of ``task``; returns its .pt path. ``from_task="auto"``
     transfers from open_cap for the other tasks; None fits every skill."""
@@ -75,7 +82,11 @@ def train_skill_set(
     out = Path(skills_dir or shipped_skills_dir())
     src = (TRANSFER_SOURCE if task != TRANSFER_SOURCE else None) if from_task == "auto" else from_task
     base = load_shipped_skills(src, out) if src else None
-    skills = train_skills(task, seed=seed, out_dir=out, n_demos=n_demos, demos_dir=demos_dir, base=base)
+    skills = train_skills(
+        task, seed=seed, out_dir=out, n_demos=n_demos, demos_dir=demos_dir, base=base,
+        reps_iterations=reps_iterations, reps_samples=reps_samples, refine=refine,
+        checkpoint_dir=Path(train_dir) / "skills" / task,
+    )  # fmt: skip
     m = skills.provenance["metrics"]["reproduction_rel_rmse"]
     print(f"[pbhw train skills] {task}: wrote {out / (task + '.pt')}; reproduction RMSE/amplitude {m}", file=sys.stderr)
     return out / f"{task}.pt"
@@ -153,7 +164,11 @@ def _tasks(value: str) -> list[str]:
 
 def _run_skills(args: argparse.Namespace) -> int:
     for task in args.task:
-        train_skill_set(task, seed=args.seed, demos_dir=args.demos, n_demos=args.demos_n, from_task=args.from_task)
+        train_skill_set(
+            task, seed=args.seed, demos_dir=args.demos, n_demos=args.demos_n, from_task=args.from_task,
+            reps_iterations=args.reps_iterations, reps_samples=args.reps_samples,
+            refine=tuple(args.refine.split(",")) if args.refine else None,
+        )  # fmt: skip
     return 0
 
 
@@ -181,6 +196,9 @@ def add_parsers(subparsers: Any) -> None:
     sk.add_argument("--demos", type=Path, default=DEFAULT_DEMOS_DIR, help="demonstrations dir (recorded if empty)")
     sk.add_argument("--demos-n", type=int, default=10, help="demonstrations to record when none exist (default 10)")
     sk.add_argument("--from-task", default="auto", help="reuse reach/adjust/contact of this task (default: open_cap)")
+    sk.add_argument("--reps-iterations", type=int, default=0, help="REPS refinement iterations per skill (0: none)")
+    sk.add_argument("--reps-samples", type=int, default=6, help="episodes per REPS iteration (default 6)")
+    sk.add_argument("--refine", default=None, help="comma-separated skills to refine (default: all trained ones)")
     sk.set_defaults(func=_run_skills)
     b1 = subparsers.add_parser("baseline1", parents=[common], help="baseline 1: skills for fixed durations")
     b1.add_argument("--policies", type=Path, default=None, help="artifact dir (default: shipped pbhw/policies)")
