@@ -29,13 +29,14 @@ square: isolated noise pixels and slivers narrower than ``open_px`` go, among th
 bright edge that moved across a pixel during the three exposures). Fewer than
 ``min_area_px`` pixels left: nothing within reach, p_c is None.
 
-Colour gate: a part narrower than its motion between frames (a fin swept through the view in
-a fast reach) is brighter in the on frame than in both off frames, which no difference of
-frames can tell from the LED. Its colour can: the LED adds red and little green (12 % of
-its red in the sim model), a moving surface changes green by its own colour's share (65 % for
-the orange fin, 100 % for white). A pixel whose smoothed green rise (the smaller of its two differences)
-exceeds ``green_fraction_max`` (35 %) of its red rise plus ``green_noise_counts`` leaves the
-near field. A red part moving that fast still passes (its green share is as small as the LED's).
+Colour gate (before the opening): a part narrower than its motion between frames (a fin
+swept through the view in a fast reach) is brighter in the on frame than in both off frames,
+which no difference of frames can tell from the LED. Its colour can: the LED adds red and
+little green (12 % of its red in the sim model), a moving surface changes green by its own
+colour's share (65 % for the orange fin, 100 % for white). A pixel whose smoothed green rise
+(the smaller of its two differences) exceeds ``green_fraction_max`` (35 %) of its red rise
+plus ``green_noise_counts`` leaves the near field. A red part moving that fast still passes
+(its green share is as small as the LED's).
 
 Default threshold 0.05: in the sim LED model (``pbhw.sim.mock_camera``: the light at the skin
 ``gain_counts``, e-folding 3.5 mm, nothing beyond 15 mm) a surface 9.6 mm from the skin scores
