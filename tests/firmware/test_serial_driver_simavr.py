@@ -77,7 +77,9 @@ def test_handshake_readings_and_clock(firmware_build: FirmwareBuild, tmp_path: P
     assert est is not None and est.n_samples >= 10
     true_offset = -h.clock0_s
     assert abs(est.offset_s - true_offset) < 2e-3 + lag_s, (est, true_offset, lag_s)
-    assert abs(est.drift_ppm) < 5000, est  # 3 s of a paced simulation; exact drift: test_board_clock_sync
+    # 3 s of a paced simulation (exact drift: test_board_clock_sync); falling behind by lag_s
+    # within those 3 s reads as up to lag_s / 3 s of extra drift.
+    assert abs(est.drift_ppm) < 5000 + 1e6 * lag_s / 3.0, (est, lag_s)
     assert est.min_delay_s < 5e-3, est
     latency = sorted(s.host_time - est.board_to_host(s.time) for s in samples)
     assert latency[0] > -2e-3 - lag_s, latency[:3]  # no sample arrives before it was taken
