@@ -267,23 +267,26 @@ def proximity_score(
 def near_field_mask(
     score: NDArray[np.float32],
     config: ProximityConfig,
-    green: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
+    colour: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
 ) -> NDArray[np.uint8]:
     """Pixels (H, W) uint8 0/1 of the near field: smoothed ``score`` above the threshold, not
-    failing the colour gate (with ``green``: the on frame's and its neighbours' green
-    channels, module doc), opened by an ``open_px`` square. All zero when fewer than
+    failing the colour gate (with ``colour``: the on frame's and its neighbours' RGB images
+    (H, W, 3), module doc), opened by an ``open_px`` square. All zero when fewer than
     ``min_area_px`` pixels pass the threshold (nothing more is computed then)."""
     mask: NDArray[np.uint8] = (score > np.float32(config.threshold)).view(np.uint8)
     if cv2.countNonZero(mask) < config.min_area_px:
         return np.zeros_like(mask)
-    if green is not None and config.green_fraction_max > 0.0:
+    if colour is not None and config.green_fraction_max > 0.0:
         # The gate is computed in the box of the candidate pixels only.
         x0, y0, w, h = cv2.boundingRect(mask)
         box = (slice(y0, y0 + h), slice(x0, x0 + w))
-        on_g, offs_g = green
-        brightest = offs_g[0][box] if len(offs_g) == 1 else cv2.max(offs_g[0][box], offs_g[1][box])
+        on_rgb, offs_rgb = colour
+        offs_g = [cv2.extractChannel(f[box], 1) for f in offs_rgb]
+        brightest = offs_g[0] if len(offs_g) == 1 else cv2.max(offs_g[0], offs_g[1])
         rise_counts = cv2.boxFilter(
-            cv2.subtract(on_g[box], brightest, dtype=cv2.CV_16S), cv2.CV_32F, (config.blur_px, config.blur_px)
+            cv2.subtract(cv2.extractChannel(on_rgb[box], 1), brightest, dtype=cv2.CV_16S),
+            cv2.CV_32F,
+            (config.blur_px, config.blur_px),
         )  # the smaller green difference, smoothed like the score [counts]
         limit = cv2.addWeighted(
             score[box], config.green_fraction_max * config.gain_counts, score[box], 0.0, config.green_noise_counts
@@ -326,13 +329,13 @@ def contact_from_score(
     score: NDArray[np.float32],
     config: ProximityConfig,
     raw: NDArray[np.float32] | None = None,
-    green: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
+    colour: tuple[NDArray[np.uint8], Sequence[NDArray[np.uint8]]] | None = None,
 ) -> tuple[tuple[float, float] | None, int]:
     """The near field of a smoothed score image and its centre of pressure: (p_c (u, v) in
     [px] or None, near-field pixels). ``raw`` is the unsmoothed score the weights come from
-    (default: ``score`` itself); ``green`` the green channels for the colour gate (on frame,
-    off neighbours; None: no gate)."""
-    mask = near_field_mask(score, config, green)
+    (default: ``score`` itself); ``colour`` the RGB images for the colour gate (on frame, off
+    neighbours; None: no gate)."""
+    mask = near_field_mask(score, config, colour)
     area = int(cv2.countNonZero(mask))
     if area < config.min_area_px:
         return None, area
@@ -388,8 +391,8 @@ def contact_position(
             return bad("needs LED-off frames on both sides (a single difference reads motion as proximity)")
         raw = raw_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.motion_tolerance_counts)
         score = smooth_score(raw, cfg.blur_px)
-        green = (_channel(on, 1), [_channel(f, 1) for f in offs])
-        p_c, area = contact_from_score(score, cfg, raw, green)
+        colour = (np.asarray(on.rgb), [np.asarray(f.rgb) for f in offs])
+        p_c, area = contact_from_score(score, cfg, raw, colour)
         peak = float(score.max())
     except Exception as exc:  # never raise in the loop
         return bad(f"error: {type(exc).__name__}: {exc}")
