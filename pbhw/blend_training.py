@@ -23,7 +23,8 @@ holding them in between. The step reward is the episode return spread over time
 limit belongs to the task as the evaluation scores it. The agent's actor is first fitted by
 cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential prior: the states
 its rollouts visit and the ratios it chose there, also put in the replay buffer as actions), the
-critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes.
+critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
+SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
 """
 
 from __future__ import annotations
@@ -399,10 +400,17 @@ class StateBlendConfig:
         decision_every: Policy steps per agent decision (action repeat).
         bc_steps: Gradient steps of the imitation fit (batch 256).
         bc_lr: Its Adam step size.
-        bc_log_std: Exploration log σ the imitation fit sets (the actor's log-σ head bias).
+        bc_log_std: Exploration log σ the imitation fit sets (the actor's log-σ head bias). Small:
+            the task does not forgive a leaky blend (a few % of another skill's output starts
+            the press off the tab), and with log σ = −1.5 (logit noise ≈ 1) 16 of 18 SAC
+            episodes failed while the imitated teacher had succeeded 6/6.
         critic_warmup: Critic-only updates on the teacher's transitions before SAC.
         updates_per_step: SAC updates per agent decision (run after each episode).
-        sac: SAC hyper-parameters (its seed is set from the training seed).
+        anchor_steps: Imitation steps on the teacher's data after every SAC update (0: none), a
+            behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor (18
+            episodes, 1900 updates) ended at 0/10 check successes where the teacher had 6/6.
+        sac: SAC hyper-parameters (its seed is set from the training seed): a low entropy
+            target (−5 nats per primitive) and actor step size keep SAC near the imitated policy.
     """
 
     teacher_episodes: int = 6
@@ -410,12 +418,13 @@ class StateBlendConfig:
     decision_every: int = 10
     bc_steps: int = 1500
     bc_lr: float = 1e-3
-    bc_log_std: float = -1.5
+    bc_log_std: float = -3.0
     critic_warmup: int = 1000
     updates_per_step: int = 1
+    anchor_steps: int = 1
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
-            gamma=0.98, batch_size=128, lr_actor=1e-4, init_alpha=0.02, buffer_size=50_000
+            gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
         )
     )
 
@@ -424,26 +433,40 @@ class StateBlendConfig:
             raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
 
 
-def _imitate(agent: SAC, states: FloatArray, ratios: FloatArray, cfg: StateBlendConfig, seed: int) -> float:
-    """Fit the actor's deterministic blend to the teacher's ratios (cross-entropy); returns the
-    final mean total-variation distance between the two."""
-    actor = agent.actor
-    obs = torch.as_tensor(states, dtype=torch.float32)
-    target = torch.as_tensor(ratios, dtype=torch.float32)
-    gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam([*actor.trunk.parameters(), *actor.mean.parameters()], lr=cfg.bc_lr)
-    for _ in range(cfg.bc_steps):
-        idx = torch.randint(0, len(obs), (min(256, len(obs)),), generator=gen)
-        logits = actor.logit_scale * actor.deterministic(obs[idx])
-        loss = -(target[idx] * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
-        opt.zero_grad(set_to_none=True)
+class _Imitation:
+    """Cross-entropy of the actor's deterministic blend to the teacher's ratios on the teacher's
+    states (its own Adam over the trunk and the mean head, batches of 256, seeded)."""
+
+    def __init__(self, agent: SAC, states: FloatArray, ratios: FloatArray, lr: float, seed: int) -> None:
+        self.actor = agent.actor
+        self.obs = torch.as_tensor(states, dtype=torch.float32)
+        self.target = torch.as_tensor(ratios, dtype=torch.float32)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.opt = torch.optim.Adam([*self.actor.trunk.parameters(), *self.actor.mean.parameters()], lr=lr)
+
+    def step(self) -> None:
+        idx = torch.randint(0, len(self.obs), (min(256, len(self.obs)),), generator=self.gen)
+        logits = self.actor.logit_scale * self.actor.deterministic(self.obs[idx])
+        loss = -(self.target[idx] * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
+        self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
+        self.opt.step()
+
+    def distance(self) -> float:
+        """Mean total-variation distance between the actor's blend and the teacher's."""
+        with torch.no_grad():
+            return float(0.5 * (self.actor.blend(self.obs) - self.target).abs().sum(-1).mean())
+
+
+def _imitate(imitation: _Imitation, cfg: StateBlendConfig) -> float:
+    """Fit the actor to the teacher (``cfg.bc_steps``), set its exploration σ; returns the
+    final total-variation distance."""
+    for _ in range(cfg.bc_steps):
+        imitation.step()
     with torch.no_grad():
-        torch.nn.init.zeros_(actor.log_std.weight)
-        torch.nn.init.constant_(actor.log_std.bias, cfg.bc_log_std)
-        tv = 0.5 * (actor.blend(obs) - target).abs().sum(-1).mean()
-    return float(tv)
+        torch.nn.init.zeros_(imitation.actor.log_std.weight)
+        torch.nn.init.constant_(imitation.actor.log_std.bias, cfg.bc_log_std)
+    return imitation.distance()
 
 
 def _run_sac_episode(
@@ -541,15 +564,18 @@ def train_state_blending(
         if phase == "teacher":
             st = np.asarray(teacher_states)
             agent.set_normalization(st.mean(axis=0), np.maximum(st.std(axis=0), 1e-2))
-            bc_tv = _imitate(agent, st, np.asarray(teacher_ratios), cfg, seed)
+            bc_tv = _imitate(_Imitation(agent, st, np.asarray(teacher_ratios), cfg.bc_lr, seed), cfg)
             for _ in range(cfg.critic_warmup):
                 agent.update(update_actor=False)
             phase = "sac"
             save()
+        anchor = _Imitation(agent, np.asarray(teacher_states), np.asarray(teacher_ratios), cfg.bc_lr, seed + 1)
         while done_eps < total:
             result, n, _, _ = _run_sac_episode(env, agent, agent_choice)
             for _ in range(n * cfg.updates_per_step):
                 agent.update()
+                for _ in range(cfg.anchor_steps):
+                    anchor.step()
             curve.add(1, result)
             done_eps += 1
             save()
