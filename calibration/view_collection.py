@@ -111,11 +111,11 @@ class ConsoleFeedback:
     target_views: int = 0
 
     def view(self, r: ViewReport) -> None:
-        status = "[green]kept[/green]" if r.accepted else f"[yellow]skipped: {r.reason}[/yellow]"
-        rms = "-" if np.isnan(r.running_rms_px) else f"{r.running_rms_px:.3f} px"
+        status = "[green]kept[/green]" if r.accepted else f"[yellow]skipped ({r.reason})[/yellow]"
+        rms = "-" if np.isnan(r.running_rms_px) else f"{r.running_rms_px:.2f} px"
         self.console.print(
-            f"view {r.index:3d} {r.n_corners:3d} corners | views {r.views}/{self.target_views} | "
-            f"coverage {100 * r.coverage:3.0f} % | rotation axes {r.axis_spread_deg:2.0f} deg | RMS {rms} | {status}",
+            f"view {r.index:2d}: {r.n_corners:2d} corners, {r.views}/{self.target_views} views, image "
+            f"{100 * r.coverage:3.0f} %, axes {r.axis_spread_deg:2.0f} deg, RMS {rms}: {status}",
             highlight=False,
         )
 
