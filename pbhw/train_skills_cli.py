@@ -22,7 +22,8 @@ It also runs on its own: ``python -m pbhw.train_skills_cli skills --task open_ca
   durations) to ``pbhw/policies/baseline1/<task>.pt``.
 * :func:`train_baseline2_artifact` learns baseline 2's trigger times with REPS (training
   episodes through the evaluation's trial protocol, :class:`pbhw.training_episode.EpisodeRunner`)
-  and writes ``pbhw/policies/baseline2/<task>.pt`` plus its training curve and checkpoint under
+  and writes ``pbhw/policies/baseline2/<task>.pt``, its training curve beside it
+  (``<task>_curve.csv/.json/.png``: success rate against episodes) and its checkpoint under
   ``out/train/baseline2/<task>``.
 
 Every artifact's JSON carries the command, seed, commit, the skill set's provenance and the
@@ -131,7 +132,8 @@ def train_baseline2_artifact(
         skills, runner, cfg, seed=seed, checkpoint=work / "checkpoint.json", resume=resume,
         progress=episode_progress(f"[pbhw train baseline2] {task}"),
     )  # fmt: skip
-    curve_files = trained.curve.save(work / "curve")
+    pdir = Path(policies_dir or default_policies_dir())
+    curve_files = trained.curve.save(pdir / "baseline2" / f"{task}_curve")  # shipped beside the artifact
     last = trained.curve.rows[-cfg.samples :]
     metrics = {
         "switch_s": trained.policy.switch_s,
@@ -144,7 +146,7 @@ def train_baseline2_artifact(
         seed=seed, config=cfg.__dict__, skills=skills.provenance, metrics=metrics, train_wall_s=trained.wall_s,
         curve=[str(p) for p in curve_files],
     )  # fmt: skip
-    path = save_baseline(trained.policy, policies_dir or default_policies_dir(), prov)
+    path = save_baseline(trained.policy, pdir, prov)
     print(f"[pbhw train baseline2] {task}: wrote {path} (trigger durations {trained.policy.switch_s})", file=sys.stderr)
     return path
 
