@@ -7,7 +7,9 @@ what they wrote with the simulator's ground truth (the MJCF's camera placements 
 
 from __future__ import annotations
 
+import atexit
 import functools
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -28,8 +30,10 @@ SEED = 0
 
 @functools.cache
 def calibration_dir() -> Path:
-    """The session's calibration output folder (removed with the interpreter's temp files)."""
-    return Path(tempfile.mkdtemp(prefix="pbhw_camera_calibration_"))
+    """The session's calibration output folder (removed when the test session's interpreter exits)."""
+    path = Path(tempfile.mkdtemp(prefix="pbhw_camera_calibration_"))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
 
 
 @functools.cache
