@@ -6,6 +6,8 @@ toy return whose optimum is known, and REPS refinement of a skill on its own rew
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -227,3 +229,18 @@ def _probed(skills: SkillSet, probe: SkillProbe) -> SkillSequencePolicy:
     from pbhw.skill_refinement import _ProbedPolicy
 
     return _ProbedPolicy("baseline1", skills, {"reach": 1.0, "adjust": 1.4, "contact": 0.7}, probe)
+
+
+def test_shipped_baseline_artifacts_load_through_pbhw_policy_alone() -> None:
+    """In a fresh interpreter that imports only pbhw.policy, load_policy finds the baselines'
+    loaders (imported on first use) and every shipped artifact loads for its own task."""
+    code = (
+        "from pbhw.policy import load_policy\n"
+        "for m in ('baseline1', 'baseline2'):\n"
+        "    for t in ('open_cap', 'turn_dial', 'turn_breaker'):\n"
+        "        p = load_policy(m, t)\n"
+        "        assert type(p).__name__ == 'SkillSequencePolicy' and p.name == m and p.skills.task == t\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
