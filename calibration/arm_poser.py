@@ -212,26 +212,38 @@ class ArmPoser:
         """One control tick holding the current end-effector position."""
         return self._tick(self._state.O_T_EE[:3, 3].copy(), np.zeros(3), np.zeros(3))
 
-    def capture(self, camera: RgbCamera, timeout_s: float = 1.0) -> CapturedFrame:
-        """Hold the pose until ``camera`` delivers a frame exposed now or later; the frame
-        with the joint positions at its exposure."""
+    def capture(self, camera: RgbCamera, timeout_s: float = 1.0, max_speed_m_s: float = 0.01) -> CapturedFrame:
+        """Hold the pose until ``camera`` delivers a frame exposed now or later with the
+        end-effector slower than ``max_speed_m_s`` at its exposure (a frame taken while the arm
+        still moves would pair the image with joints of another instant); the frame with the
+        joint positions at its exposure."""
         hold = self._state.O_T_EE[:3, 3].copy()
         zero = np.zeros(3)
         t_start = self._state.time
         dt = self.rig.arm.control_period_s
+        seen = -1
+        fastest = 0.0
         with realtime_loop():
             for _ in range(max(1, math.ceil(timeout_s / dt))):
                 self._tick(hold, zero, zero)
                 frame = camera.latest()
-                if frame is not None and frame.time >= t_start:
-                    at = min(self._history, key=lambda s: abs(s.time - frame.time))
-                    dyn = self.kin.compute(at.q, at.dq)
-                    return CapturedFrame(
-                        image=frame,
-                        q_rad=np.array(at.q),
-                        T_base_flange=self.kin.pose(at.q, FLANGE_SITE),
-                        speed_m_s=float(np.linalg.norm(dyn.J[:3] @ at.dq)),
-                    )
+                if frame is None or frame.time < t_start or frame.seq == seen:
+                    continue
+                seen = frame.seq
+                at = min(self._history, key=lambda s: abs(s.time - frame.time))
+                dyn = self.kin.compute(at.q, at.dq)
+                speed = float(np.linalg.norm(dyn.J[:3] @ at.dq))
+                if speed > max_speed_m_s:
+                    fastest = max(fastest, speed)
+                    continue
+                return CapturedFrame(
+                    image=frame, q_rad=np.array(at.q), T_base_flange=self.kin.pose(at.q, FLANGE_SITE), speed_m_s=speed
+                )
+        if seen < 0:
+            raise CalibrationError(
+                f"{camera.name}: no frame within {timeout_s} s of holding a pose; check that the camera streams"
+            )
         raise CalibrationError(
-            f"{camera.name}: no frame within {timeout_s} s of holding a pose; check that the camera streams"
+            f"the arm did not come to rest within {timeout_s} s at a calibration pose (end-effector at "
+            f"{fastest * 1e3:.1f} mm/s, limit {max_speed_m_s * 1e3:.0f} mm/s); check the controller gains and payload"
         )
