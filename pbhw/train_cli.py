@@ -393,10 +393,68 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _add_step_parsers(steps: Any) -> None:
-    """The skill and baseline steps of :mod:`pbhw.train_skills_cli` as sub-commands."""
+    """The skill and baseline steps of :mod:`pbhw.train_skills_cli` as sub-commands, and
+    ``check``."""
     from pbhw.train_skills_cli import add_parsers
 
     add_parsers(steps)
+    check = steps.add_parser(
+        "check",
+        help="a trained policy on the evaluation's starts, counting an unrecoverable arm error as a failed trial",
+        description="Run the evaluation's trial protocol on the evaluation's starts (as `pbhw eval --seed S`) "
+        "with the shipped (or --policies) artifact; a trial that ends in an arm error the protocol cannot recover "
+        "from counts as a failure (cause 'crash') instead of ending the run. Prints and writes the Table II figures.",
+    )
+    check.add_argument("--task", default=SOURCE_TASK, choices=TASKS)
+    check.add_argument("--method", required=True, choices=TRAIN_METHODS)
+    check.add_argument("--trials", type=int, default=25, help="trials 0..N-1 (default 25)")
+    check.add_argument("--seed", type=int, default=0, help="the evaluation's run seed (default 0)")
+    check.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    check.add_argument("--policies", default=None, metavar="DIR", help="artifacts (default: the shipped ones)")
+    check.add_argument("--json", type=Path, default=None, help="also write the figures and per-trial rows here")
+    check.set_defaults(func=_cmd_check)
+
+
+def _check_trial(job: tuple[str, str, int, int, str | None]) -> dict[str, Any]:
+    from pbhw.policy import load_policy
+    from pbhw.training_episode import EpisodeRunner
+
+    method, task, seed, index, policies = job
+    policy = load_policy(method, task, policies)
+    return EpisodeRunner(task, seed=seed, eval_starts=True).run(policy, index).to_json()
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    import json
+    import multiprocessing
+
+    from pbhw.metrics import TrialOutcome, summarize
+    from pbhw.policy import load_policy
+
+    if args.trials < 1:
+        raise ConfigError("train.check.trials", f"must be >= 1, got {args.trials}")
+    load_policy(args.method, args.task, args.policies)  # fail early on a missing or wrong artifact
+    jobs = [(args.method, args.task, args.seed, i, args.policies) for i in range(args.trials)]
+    t0 = time.perf_counter()
+    with multiprocessing.get_context("fork").Pool(max(1, args.workers)) as pool:
+        rows = pool.map(_check_trial, jobs, chunksize=1)
+    s = summarize([TrialOutcome(r["success"], r["duration_s"], np.asarray(r["max_accel_m_s2"]), r["cause"])
+                   for r in rows])  # fmt: skip
+    ok = [r for r in rows if r["success"]]
+    figures = {
+        "task": args.task, "method": args.method, "seed": args.seed, "trials": s.trials, "successes": s.successes,
+        "success_rate": s.success_rate, "wilson95": list(s.wilson95),
+        "duration_mean_s": s.duration_mean_s, "duration_std_s": s.duration_std_s,
+        "success_duration_mean_s": float(np.mean([r["duration_s"] for r in ok])) if ok else math.nan,
+        "max_accel_mean": s.max_accel_mean.round(4).tolist(), "max_accel_std": s.max_accel_std.round(4).tolist(),
+        "causes": {c: sum(1 for r in rows if r["cause"] == c) for c in sorted({r["cause"] for r in rows})},
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }  # fmt: skip
+    print(json.dumps({k: v for k, v in figures.items()}, indent=1))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({**figures, "rows": rows}, indent=1) + "\n")
+    return 0
 
 
 __all__ = ["TRAINERS", "TRAIN_METHODS", "add_train_parser"]

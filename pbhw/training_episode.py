@@ -148,6 +148,8 @@ class EpisodeRunner:
         protocol: The trial protocol (the evaluation's defaults).
         rig: ``"sim"`` or a sim rig config file.
         log_dir: Where the episodes' trial logs go (default: a temporary folder, deleted).
+        eval_starts: Use the evaluation's starts (run seed ``seed``, as ``pbhw eval --seed``)
+            instead of the training ones: for measuring a trained policy, never for training.
     """
 
     task: str
@@ -156,11 +158,13 @@ class EpisodeRunner:
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     rig: str = "sim"
     log_dir: str | None = None
+    eval_starts: bool = False
 
     def spec(self, index: int, method: str, log_path: str) -> TrialSpec:
         """The trial spec of episode ``index``."""
         return TrialSpec(
-            task=self.task, method=method, ablation="all", index=index, run_seed=TRAIN_SEED_OFFSET + self.seed,
+            task=self.task, method=method, ablation="all", index=index,
+            run_seed=self.seed if self.eval_starts else TRAIN_SEED_OFFSET + self.seed,
             rig=self.rig, log_path=log_path, protocol=self.protocol,
         )  # fmt: skip
 
@@ -199,7 +203,7 @@ class EpisodeRunner:
         progress = progress_of(self.task, runner.best_value)
         duration = self.protocol.time_limit_s
         ret = self.reward.episode_return(False, progress, duration, (0.0, 0.0, 0.0))
-        return EpisodeResult(index, False, progress, duration, (0.0, 0.0, 0.0), f"crash: {exc}", ret, 0.0)
+        return EpisodeResult(index, False, progress, duration, (0.0, 0.0, 0.0), "crash", ret, 0.0)
 
 
 class StepReward:

@@ -240,3 +240,18 @@ def test_train_cli_trains_then_transfers(tmp_path: Path) -> None:
     np.testing.assert_array_equal(dial.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
     dial_meta = json.loads((tmp_path / "blend-time" / "turn_dial.json").read_text())
     assert dial_meta["transferred_from"] == TASK and dial_meta["trained_episodes"] == 0
+
+
+def test_training_starts_are_disjoint_from_the_evaluation_starts() -> None:
+    from pbhw.eval_protocol import start_position
+    from pbhw.rig import resolve_config
+
+    conf = resolve_config("sim", task=TASK, seed=0)
+    center, size = np.array(conf.start_cube_center_m), conf.start_cube_size_m
+    train = EpisodeRunner(TASK, seed=0).spec(3, "blend-time", "x.h5")
+    check = EpisodeRunner(TASK, seed=0, eval_starts=True).spec(3, "blend-time", "x.h5")
+    assert check.run_seed == 0 and train.run_seed != check.run_seed
+    eval_starts = {tuple(start_position(center, size, 0, i).round(9)) for i in range(100)}
+    train_starts = {tuple(start_position(center, size, train.run_seed, i).round(9)) for i in range(100)}
+    assert not eval_starts & train_starts
+    assert tuple(start_position(center, size, check.run_seed, 3).round(9)) in eval_starts
