@@ -56,8 +56,9 @@ CONTACT_ALPHA_Z = 50.0
 the primitive's only lateral hold in contact (its forcing is fitted to the demonstrated lateral
 *motion*, not to the part's reaction, see :meth:`RecordedDemonstration.action`): with α_z = 25
 it is 10 /s² for the 2 s press (a 2 cm slip costs 0.2 m/s², against ~2.5 m/s² of lateral shove
-from the tab), with 50 four times that. Measured on open_cap (6 trials, seeds of
-``pbhw.baselines.evaluate(…, 7)``): 6/6 with both changes, 1/3 with neither."""
+from the tab), with 50 four times that. Measured on open_cap (baseline 1, trial protocol
+starts of run seed 7): 6/6 with both changes, 1/3 with neither, and the "press" action alone
+(α_z = 25) ended in a reflex the protocol could not recover from."""
 
 
 def default_action(skill: str) -> ActionKind:
