@@ -23,7 +23,7 @@ It also runs on its own: ``python -m pbhw.train_skills_cli skills --task open_ca
 * :func:`train_baseline2_artifact` learns baseline 2's trigger times with REPS (training
   episodes through the evaluation's trial protocol, :class:`pbhw.training_episode.EpisodeRunner`)
   and writes ``pbhw/policies/baseline2/<task>.pt``, its training curve beside it
-  (``<task>_curve.csv/.json/.png``: success rate against episodes) and its checkpoint under
+  (``<task>.curve.csv/.json/.png``: success rate against episodes) and its checkpoint under
   ``out/train/baseline2/<task>``.
 
 Every artifact's JSON carries the command, seed, commit, the skill set's provenance and the
@@ -133,7 +133,7 @@ def train_baseline2_artifact(
         progress=episode_progress(f"[pbhw train baseline2] {task}"),
     )  # fmt: skip
     pdir = Path(policies_dir or default_policies_dir())
-    curve_files = trained.curve.save(pdir / "baseline2" / f"{task}_curve")  # shipped beside the artifact
+    curve_files = trained.curve.save(pdir / "baseline2" / f"{task}.curve")  # shipped beside the artifact
     last = trained.curve.rows[-cfg.samples :]
     metrics = {
         "switch_s": trained.policy.switch_s,
