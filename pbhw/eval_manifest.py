@@ -10,7 +10,10 @@ A run directory holds::
 A trial counts as done when its final ``.h5`` exists and reads back (the logs are renamed
 into place only after an fsync; see :mod:`pbhw.trial_log`); a leftover ``.h5.partial`` is the
 interrupted trial, deleted and redone on resume. The fingerprint is a hash of the config, so
-an output directory that holds a different run is refused.
+an output directory that holds a different run is refused. The config includes a digest of
+every policy artifact the run uses: retrained policies are a different run (a new default
+output folder), and resuming a run whose artifacts changed since it started is refused rather
+than mixing trials of two policies.
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ class EvalConfig:
         faults: Injected faults.
         policies_dir: Trained policies (None: the shipped ones).
         calibration_dir: Camera calibrations (None: sim ground truth).
+        policy_digests: ``("method/task", sha256 prefix)`` of each policy artifact used.
     """
 
     rig: str
@@ -77,6 +81,7 @@ class EvalConfig:
     faults: tuple[InjectedFault, ...] = ()
     policies_dir: str | None = None
     calibration_dir: str | None = None
+    policy_digests: tuple[tuple[str, str], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -95,6 +100,7 @@ class EvalConfig:
                 faults=tuple(InjectedFault(int(f["trial"]), FaultConfig(**f["fault"])) for f in data["faults"]),
                 policies_dir=data.get("policies_dir"),
                 calibration_dir=data.get("calibration_dir"),
+                policy_digests=tuple((str(k), str(v)) for k, v in data.get("policy_digests", ())),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RunDirError(f"malformed run config in the manifest ({exc})") from exc

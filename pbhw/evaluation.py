@@ -18,6 +18,7 @@ For every task x method x ablation it runs ``trials`` trials of the protocol
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -36,7 +37,7 @@ from pbhw.blending_state import AblationMask
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.eval_manifest import EvalConfig, InjectedFault, RunDir
 from pbhw.eval_protocol import ProtocolConfig, TrialInterruptedError, TrialRecord, TrialSpec, run_sim_trial, run_trial
-from pbhw.policy import PAPER_METHODS, check_method, load_policy
+from pbhw.policy import PAPER_METHODS, artifact_paths, check_method, default_policies_dir, load_policy
 from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, TASKS, FaultConfig
 
 __all__ = [
@@ -160,7 +161,35 @@ def make_config(
         faults=faults,
         policies_dir=policies_dir,
         calibration_dir=calibration_dir,
+        policy_digests=policy_digests(task_list, method_list, policies_dir),
     )
+
+
+def policy_digests(
+    tasks: tuple[str, ...], methods: tuple[str, ...], policies_dir: str | None
+) -> tuple[tuple[str, str], ...]:
+    """``("method/task", sha256 prefix)`` of every existing policy artifact of the run (a missing
+    one is reported by :func:`check_policies`; ``scripted`` has none)."""
+    base = policies_dir or default_policies_dir()
+    out = []
+    for task in tasks:
+        for method in methods:
+            artifact, _ = artifact_paths(base, method, task)
+            if method in PAPER_METHODS and artifact.is_file():
+                out.append((f"{method}/{task}", hashlib.sha256(artifact.read_bytes()).hexdigest()[:16]))
+    return tuple(out)
+
+
+def check_artifacts_unchanged(config: EvalConfig, where: str | Path) -> None:
+    """Refuse to resume a run whose policy artifacts changed since it started."""
+    now, then = dict(policy_digests(config.tasks, config.methods, config.policies_dir)), dict(config.policy_digests)
+    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
+    if changed:
+        raise ConfigError(
+            "policies",
+            f"the policy artifacts of {where} changed since the run started ({', '.join(changed)}); "
+            "its finished trials belong to the old policies: start a new run (another --out)",
+        )
 
 
 def check_policies(config: EvalConfig) -> None:
@@ -394,6 +423,7 @@ def run_evaluation(
         run = RunDir.open(Path(resume))
         if config is not None and config.fingerprint != run.config.fingerprint:
             raise RunDirError(f"{resume} holds a different run than the options given; resume it without them")
+        check_artifacts_unchanged(run.config, resume)
     else:
         if config is None or out_dir is None:
             raise ConfigError("out", "a new run needs a config and an output directory")

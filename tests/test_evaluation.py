@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,10 +17,10 @@ import pytest
 
 from pbhw.cli import main
 from pbhw.errors import ConfigError
-from pbhw.eval_manifest import RunDirError
+from pbhw.eval_manifest import RunDir, RunDirError
 from pbhw.eval_protocol import SUCCESS_ANGLE_RAD, ProtocolConfig, start_position
 from pbhw.evaluation import EvalSummary, make_config, parse_fault, run_evaluation
-from pbhw.policy import PolicyArtifactError, PolicyError, PolicyUnavailableError, load_policy
+from pbhw.policy import PolicyArtifactError, PolicyError, PolicyUnavailableError, default_policies_dir, load_policy
 from pbhw.sim.scene import TASK_OBJECTS
 from pbhw.trial_log import read_trial
 
@@ -133,8 +134,12 @@ def test_bad_input_errors(run_one_worker: EvalSummary, tmp_path: Path, capsys: p
     with pytest.raises(RunDirError, match="already holds this run"):
         run_evaluation(_config(), run_one_worker.run_dir, quiet=True)  # type: ignore[arg-type]
     # A paper method without its trained artifact: the file and the command that creates it.
+    empty = tmp_path / "no_policies"
+    empty.mkdir()
     with pytest.raises(PolicyUnavailableError, match=r"blend-state/open_cap\.pt.*pbhw train --method blend-state"):
-        run_evaluation(make_config(methods=["blend-state"], trials=1), tmp_path / "y", quiet=True)
+        run_evaluation(
+            make_config(methods=["blend-state"], trials=1, policies_dir=str(empty)), tmp_path / "y", quiet=True
+        )
     assert not (tmp_path / "y").exists()
     # An artifact trained for another task.
     art = tmp_path / "policies" / "blend-state"
@@ -157,3 +162,19 @@ def test_protocol_pieces() -> None:
     assert np.all(np.abs(a - c) <= 0.1)
     with pytest.raises(ConfigError):
         parse_fault("x:arm:reflex")
+
+
+def test_retrained_policies_are_a_new_run_and_resuming_across_them_is_refused(tmp_path: Path) -> None:
+    policies = tmp_path / "policies"
+    (policies / "baseline1").mkdir(parents=True)
+    for suffix in (".pt", ".json"):
+        shutil.copy(default_policies_dir() / "baseline1" / f"open_cap{suffix}", policies / "baseline1")
+    config = make_config(methods=["baseline1"], trials=1, policies_dir=str(policies))
+    assert [k for k, _ in config.policy_digests] == ["baseline1/open_cap"]
+    RunDir.create(tmp_path / "run", config)
+    artifact = policies / "baseline1" / "open_cap.pt"
+    artifact.write_bytes(artifact.read_bytes() + b"\0")  # "retrained"
+    retrained = make_config(methods=["baseline1"], trials=1, policies_dir=str(policies))
+    assert retrained.fingerprint != config.fingerprint
+    with pytest.raises(ConfigError, match=r"changed since the run started \(baseline1/open_cap\)"):
+        run_evaluation(resume=tmp_path / "run", quiet=True)
