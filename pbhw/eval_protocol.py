@@ -165,6 +165,9 @@ class TrialRecord:
         log_path: The written log.
         wall_s: Wall-clock time the trial took [s].
         sim_s: Rig time the trial took [s].
+        arm_recovered: False when the arm could not be recovered after the failure (it kept
+            faulting while braking): the trial is recorded as failed; a sim run goes on with
+            the next trial's fresh rig, a bench run stops for the operator.
     """
 
     key: str
@@ -173,6 +176,7 @@ class TrialRecord:
     log_path: str
     wall_s: float
     sim_s: float
+    arm_recovered: bool = True
 
 
 def trial_seed(run_seed: int, index: int) -> int:
@@ -561,6 +565,17 @@ class TrialRunner:
             except DeviceError as exc:
                 self.log.event(self._last_state.time, "board:reconnect_failed", str(exc))
 
+    def _try_recover(self, cause: str) -> str:
+        """:meth:`_recover`; '' when the arm is back, else why it is not (the trial is then
+        recorded as failed, with no retract)."""
+        assert self._last_state is not None
+        try:
+            self._recover(cause)
+        except ArmError as exc:
+            self.log.event(self._last_state.time, "arm:unrecovered", str(exc))
+            return str(exc)
+        return ""
+
     def _brake(self, max_recoveries: int = 3) -> None:
         """Brake (joint damping, rate-limited, through the safety layer) until at rest; an arm
         error while braking (e.g. a reflex again, still in contact) is recovered and braking
@@ -625,6 +640,7 @@ class TrialRunner:
         self.log.attrs["start_m"] = start.tolist()
         success, duration, cause, detail = False, 0.0, "", ""
         t_policy: float | None = None
+        unrecovered = ""
         try:
             with realtime_loop():
                 try:
@@ -642,12 +658,13 @@ class TrialRunner:
                     duration = 0.0 if t_policy is None else self._last_state.time - t_policy
                     self.log.event(self._last_state.time, f"fail:{cause}", detail)
                     if cause not in ("timeout", "reset_failed"):
-                        self._recover(cause)
-                try:
-                    self._retract()
-                except _TrialAbortError as abort:  # a failure while retracting: recover, note it
-                    self.log.event(self._last_state.time, f"retract:{abort.cause}", abort.detail)
-                    self._recover(abort.cause)
+                        unrecovered = self._try_recover(cause)
+                if not unrecovered:
+                    try:
+                        self._retract()
+                    except _TrialAbortError as abort:  # a failure while retracting: recover, note it
+                        self.log.event(self._last_state.time, f"retract:{abort.cause}", abort.detail)
+                        unrecovered = self._try_recover(abort.cause)
         except TrialInterruptedError:
             self.brake_for_interrupt()
             self.log.discard()
@@ -656,6 +673,10 @@ class TrialRunner:
             self.brake_for_interrupt()
             self.log.discard()
             raise
+        if unrecovered:
+            detail = f"{detail}; the arm could not be recovered: {unrecovered}" if detail else unrecovered
+            cause = cause or "arm_error"
+            success = False
         outcome = TrialOutcome(success, duration, self._max_accel(t_policy), cause)
         record_attrs: dict[str, Any] = {
             "success": success,
@@ -666,11 +687,13 @@ class TrialRunner:
             "safety_counts": dict(self.safety.counts),
             "sim_s": float(self._last_state.time - sim0),
             "board_counters": self._board_report(),
+            "arm_recovered": not unrecovered,
         }
         path = self.log.close(**record_attrs)
         return TrialRecord(
-            spec.key, outcome, detail, str(path), time.perf_counter() - wall0, self._last_state.time - sim0
-        )
+            spec.key, outcome, detail, str(path), time.perf_counter() - wall0, self._last_state.time - sim0,
+            arm_recovered=not unrecovered,
+        )  # fmt: skip
 
     def _board_report(self) -> dict[str, int]:
         """The board's counters now; a driver's link outages (``outages()``) go to the events."""

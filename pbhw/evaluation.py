@@ -287,9 +287,16 @@ def _run_local(specs: list[TrialSpec], stop: threading.Event, on_done: ProgressF
             if rig_task != spec.task:
                 raise PbhwError(f"the bench rig is set up for task {rig_task!r}; run --task {rig_task} on it")
             try:
-                on_done(run_trial(rig, spec, None, stop))
+                record = run_trial(rig, spec, None, stop)
             except TrialInterruptedError:
                 return False
+            on_done(record)
+            if not record.arm_recovered:
+                raise PbhwError(
+                    f"trial {spec.key}: the arm could not be recovered ({record.detail}); bring it back by hand "
+                    f"(Desk: unlock, clear the error, free it from contact), then continue with "
+                    f"`pbhw eval --resume {Path(spec.log_path).parents[4]}`"
+                )
     return True
 
 

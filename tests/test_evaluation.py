@@ -106,17 +106,23 @@ def test_sigkill_then_resume_gives_the_same_results(run_one_worker: EvalSummary,
 
 
 def test_injected_reflex_and_sensor_disconnect_fail_one_trial_each(tmp_path: Path) -> None:
-    faults = (parse_fault("0:arm:reflex:2.0"), parse_fault("1:board:disconnect:1.5"))
-    summary = run_evaluation(_config(faults=faults), tmp_path / "faults", workers=1, quiet=True, plots=False)  # type: ignore[arg-type]
+    # Trial 2: reflexes every 50 ms keep faulting the arm while it brakes after the first one,
+    # past the recoveries the protocol allows: that trial fails, and the run still completes.
+    burst = tuple(parse_fault(f"2:arm:reflex:{2.0 + 0.05 * k:.2f}") for k in range(6))
+    faults = (parse_fault("0:arm:reflex:2.0"), parse_fault("1:board:disconnect:1.5"), *burst)
+    summary = run_evaluation(_config(faults=faults, trials=3), tmp_path / "faults", workers=1, quiet=True, plots=False)  # type: ignore[arg-type]
     (row,) = summary.rows
-    assert row["trials"] == 2 and row["successes"] == 0
-    assert row["failures"] == {"reflex": 1, "sensor_fault": 1}
-    logs = [read_trial(tmp_path / f"faults/trials/open_cap/scripted/all/trial_00{i}.h5") for i in range(2)]
+    assert row["trials"] == 3 and row["successes"] == 0
+    assert row["failures"] == {"reflex": 2, "sensor_fault": 1}
+    logs = [read_trial(tmp_path / f"faults/trials/open_cap/scripted/all/trial_00{i}.h5") for i in range(3)]
     assert logs[0]["attrs"]["cause"] == "reflex" and "injected reflex" in logs[0]["attrs"]["cause_detail"]
     assert logs[1]["attrs"]["cause"] == "sensor_fault"
     kinds = [[k for _, k, _ in log["events"]] for log in logs]
     assert "fail:reflex" in kinds[0] and "arm:recovered" in kinds[0] and "phase:retract" in kinds[0]
     assert "fail:sensor_fault" in kinds[1] and "phase:retract" in kinds[1]
+    assert logs[0]["attrs"]["arm_recovered"] and logs[1]["attrs"]["arm_recovered"]
+    assert not logs[2]["attrs"]["arm_recovered"] and "could not be recovered" in logs[2]["attrs"]["cause_detail"]
+    assert "arm:unrecovered" in kinds[2] and "phase:retract" not in kinds[2]
     assert (tmp_path / "faults/results.json").exists()
 
 
