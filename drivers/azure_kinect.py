@@ -245,9 +245,9 @@ class DepthRegistration:
         u0 = np.floor(uv[:, 0]).astype(np.intp) + 1
         v0 = np.floor(uv[:, 1]).astype(np.intp) + 1
         ok = (u0 >= 0) & (u0 <= w) & (v0 >= 0) & (v0 <= h)
-        nearest = np.full((h + 1) * (w + 1), np.inf, dtype=np.float32)
-        np.minimum.at(nearest, v0[ok] * (w + 1) + u0[ok], p[ok, 2])
-        nearest = nearest.reshape(h + 1, w + 1)
+        flat = np.full((h + 1) * (w + 1), np.inf, dtype=np.float32)
+        np.minimum.at(flat, v0[ok] * (w + 1) + u0[ok], p[ok, 2])
+        nearest = flat.reshape(h + 1, w + 1)
         out = np.minimum(np.minimum(nearest[1:, 1:], nearest[1:, :-1]), np.minimum(nearest[:-1, 1:], nearest[:-1, :-1]))
         out[np.isinf(out)] = 0.0
         return out
