@@ -1,11 +1,12 @@
-# pbhw: the two README commands are `make demo` (set up + run the main job on the sim rig)
-# and `make test` (set up + lint + type check + the whole test suite).
+# pbhw: the two README commands are `make eval` (set up + run the main job on the sim rig: the
+# default 25-trial evaluation with the shipped trained policies) and `make test` (set up +
+# lint + type check + the whole test suite). `make demo` is the closed-loop reaching demo.
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 
-.PHONY: setup demo test lint typecheck pytest bench clean
+.PHONY: setup eval demo test lint typecheck pytest bench clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -16,6 +17,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+eval: setup
+	$(VENV)/bin/pbhw eval
 
 demo: setup
 	$(VENV)/bin/pbhw demo

@@ -1,9 +1,10 @@
 """The ``pbhw`` command line.
 
-pbhw demo                      closed-loop reaching demo on the sim rig (the main job for now)
+pbhw eval [--rig sim|bench] [--task T|all] [--method M|all] [--trials N] [--out DIR | --resume DIR]
+                               the main job: with no options, blend-state on open_cap, 25 sim trials
+pbhw demo                      closed-loop reaching demo on the sim rig
 pbhw sim export --task T --out DIR
 pbhw bench control|sim|render [--json PATH]
-pbhw eval [--rig sim|bench] [--task T|all] [--method M|all] [--trials N] [--out DIR | --resume DIR]
 pbhw train [skills] --task T|all --method M|all [--seed S] [--episodes N] [--out DIR] [--resume]
 """
 
@@ -93,7 +94,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         seed=args.seed or 0, protocol=protocol, faults=tuple(parse_fault(f) for f in args.fault or ()),
         policies_dir=args.policies, calibration_dir=args.calibration,
     )  # fmt: skip
-    out = args.out or Path("out") / "eval" / f"{config.fingerprint}"
+    if args.out is None:
+        # The default folder is named after the run's fingerprint: if it is there, it is this
+        # very run (same options, same policy artifacts): continue it, or just report it again.
+        out = Path("out") / "eval" / config.fingerprint
+        if (out / "manifest.json").exists():
+            run_evaluation(config, resume=out, workers=args.workers, ray_address=args.ray, quiet=args.quiet)
+            return 0
+    else:
+        out = args.out
     run_evaluation(config, out, workers=args.workers, ray_address=args.ray, quiet=args.quiet)
     return 0
 

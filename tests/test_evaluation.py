@@ -184,3 +184,18 @@ def test_retrained_policies_are_a_new_run_and_resuming_across_them_is_refused(tm
     assert retrained.fingerprint != config.fingerprint
     with pytest.raises(ConfigError, match=r"changed since the run started \(baseline1/open_cap\)"):
         run_evaluation(resume=tmp_path / "run", quiet=True)
+
+
+def test_default_output_folder_is_the_run_and_running_again_reports_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    args = ["eval", "--method", "scripted", "--trials", "1", "--time-limit", "0.5", "--workers", "1"]
+    assert main(args) == 0
+    (run,) = (tmp_path / "out" / "eval").iterdir()
+    log = run / "trials/open_cap/scripted/all/trial_000.h5"
+    mtime = log.stat().st_mtime_ns
+    capsys.readouterr()
+    assert main(args) == 0  # the same run: reported again, nothing rerun
+    assert "1/1 trials kept, 0 to run" in capsys.readouterr().out
+    assert log.stat().st_mtime_ns == mtime and (run / "results.json").exists()
