@@ -25,6 +25,18 @@ cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential pri
 its rollouts visit and the ratios it chose there, also put in the replay buffer as actions), the
 critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
 SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
+
+Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs;
+``pbhw train check`` = the evaluation's trial protocol on its starts, run seed 0):
+blend-time, 4 × 8 REPS episodes in 228 s, 35/50 successes (Wilson 95 % 0.56–0.81), 5.17 s to
+success, peak |ÿ| x/y/z 1.13/0.42/0.91 m/s²; 19/25 on the first 25 starts, where baseline 1
+had 21/25 (4.99 s) and baseline 2 23/25 (4.55 s). The sequential prior alone was 6/10 on
+training starts 32–41, so REPS kept, not raised, the skills' success rate. blend-state: the
+imitation fits the teacher to a total-variation distance of 0.006 on its states (teacher
+5/6), but the SAC episodes fail (2/18 and 1/18 in two runs; off the teacher's states the
+network's hand-overs leak or come late) and the final network is below the teacher: see the
+artifacts' JSON for its check. Transfer of the time strategy: turn_breaker 10/12, turn_dial
+2/12 (mostly reflexes in the final skill).
 """
 
 from __future__ import annotations

@@ -436,7 +436,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
     load_policy(args.method, args.task, args.policies)  # fail early on a missing or wrong artifact
     jobs = [(args.method, args.task, args.seed, i, args.policies) for i in range(args.trials)]
     t0 = time.perf_counter()
-    with multiprocessing.get_context("fork").Pool(max(1, args.workers)) as pool:
+    # spawn, not fork: a child forked from a process that has run torch can deadlock in its
+    # first forward pass (the state network's check hung that way).
+    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
         rows = pool.map(_check_trial, jobs, chunksize=1)
     s = summarize([TrialOutcome(r["success"], r["duration_s"], np.asarray(r["max_accel_m_s2"]), r["cause"])
                    for r in rows])  # fmt: skip
