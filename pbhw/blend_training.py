@@ -34,9 +34,10 @@ had 21/25 (4.99 s) and baseline 2 23/25 (4.55 s). The sequential prior alone was
 training starts 32–41, so REPS kept, not raised, the skills' success rate. blend-state: the
 imitation fits the teacher to a total-variation distance of 0.006 on its states (teacher
 5/6), but the SAC episodes fail (2/18 and 1/18 in two runs; off the teacher's states the
-network's hand-overs leak or come late) and the final network is below the teacher: see the
-artifacts' JSON for its check. Transfer of the time strategy: turn_breaker 10/12, turn_dial
-2/12 (mostly reflexes in the final skill).
+network's hand-overs leak or come late) and the final network is below the teacher: 8/25 on
+the evaluation's starts (the shipped artifact), 3/25 when retrained on the shipped skill sets.
+Transfer of the time strategy: turn_breaker 10/12, turn_dial 2/12 (mostly reflexes in the
+final skill; baseline 1 on turn_dial: 0/12).
 """
 
 from __future__ import annotations
