@@ -27,14 +27,13 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pbhw.durable_file import write_text_durably
 from pbhw.errors import CalibrationError
 from pbhw.samples import CameraIntrinsics, FloatArray
 
@@ -97,20 +96,7 @@ def finite_array(value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
 
 def write_calibration(path: str | Path, calib: CalibrationFile) -> Path:
     """Write ``calib`` to ``path`` atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(calib.to_json(), indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_durably(path, json.dumps(calib.to_json(), indent=2, allow_nan=False) + "\n")
 
 
 def load_calibration(

@@ -28,8 +28,6 @@ module is imported (:func:`pbhw.policy.load_policy` imports it).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,6 +45,7 @@ from pbhw.blending import (
 )
 from pbhw.blending_state import AblationMask, BlendingState
 from pbhw.dmp import DMP
+from pbhw.durable_file import write_durably
 from pbhw.policy import (
     ARTIFACT_FORMAT,
     PolicyAction,
@@ -213,20 +212,6 @@ def load_blend_policy(path: Path, meta: Mapping[str, object]) -> BlendPolicy:
 # --------------------------------------------------------------------------- writing artifacts
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_artifact(
     policies_dir: str | Path, method: str, task: str, payload: Mapping[str, Any], provenance: Mapping[str, Any]
 ) -> tuple[Path, Path]:
@@ -239,9 +224,9 @@ def write_artifact(
             f"payload is for {payload.get('method')!r} on {payload.get('task')!r}, not {method!r} on {task!r}"
         )
     pt, meta = artifact_paths(policies_dir, method, task)
-    _atomic_write(pt, lambda f: torch.save(dict(payload), f))
+    write_durably(pt, lambda f: torch.save(dict(payload), f))
     doc = {"format": ARTIFACT_FORMAT, "method": method, "task": task, **dict(provenance)}
-    _atomic_write(meta, lambda f: f.write((json.dumps(doc, indent=2, sort_keys=False) + "\n").encode()))
+    write_durably(meta, lambda f: f.write((json.dumps(doc, indent=2, sort_keys=False) + "\n").encode()))
     return pt, meta
 
 

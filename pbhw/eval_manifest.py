@@ -21,13 +21,13 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import re
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pbhw.durable_file import write_text_durably
 from pbhw.errors import PbhwError
 from pbhw.eval_protocol import ProtocolConfig, TrialSpec, trial_key
 from pbhw.rig_config import FaultConfig
@@ -164,12 +164,7 @@ def git_commit() -> str:
 
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON to ``path`` via a temporary file, fsync and rename."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=2, sort_keys=False) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_text_durably(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
 @dataclass

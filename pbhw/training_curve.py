@@ -14,14 +14,13 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pbhw.durable_file import write_text_durably
 from pbhw.errors import ConfigError
 
 __all__ = ["TrainingCurve", "read_checkpoint", "write_checkpoint"]
@@ -118,19 +117,7 @@ class TrainingCurve:
 
 def write_checkpoint(path: str | Path, doc: dict[str, Any]) -> Path:
     """Write a JSON checkpoint durably (temporary name, fsync, rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_text_durably(path, json.dumps(doc))
 
 
 def read_checkpoint(path: str | Path, kind: str, task: str) -> dict[str, Any]:
