@@ -64,6 +64,8 @@ class ArmKinematics:
         self.ee_frame = ee_frame
         self.ee_id = self.model.getFrameId(ee_frame)
         self.damping = np.array(self.model.damping, dtype=float)
+        self.friction = np.array(self.model.friction, dtype=float)
+        """Coulomb friction per joint [Nm] (the model file's ``frictionloss``)."""
         self.task_damping = task_damping
 
     def frame_id(self, name: str) -> int:

@@ -7,10 +7,16 @@ reference R_ref, with a posture task in the null space:
     xdd_task = [a_des; Kp_o log(R_ref R^T) - Kd_o w] - Jdot dq
     Lambda   = (J M^-1 J^T + lambda I)^-1   (ArmDynamics.Lambda)
     tau      = J^T Lambda xdd_task + (M - J^T Lambda J) qdd_posture + C dq + D dq
+               + F_c tanh((dq + t_look qdd) / eps)
 
 with qdd_posture = Kp_q (q_posture - q) - Kd_q dq. (M - J^T Lambda J) = M N is the posture
 acceleration projected into the dynamically consistent null space. Gravity is not in tau:
-the robot adds it (libfranka's torque contract). D dq compensates the model's joint damping.
+the robot adds it (libfranka's torque contract). D dq compensates the model's joint damping
+and the last term its Coulomb friction F_c (both from the arm's model file, the friction left
+after Franka's joint-torque loop), fed forward towards the velocity the command heads for
+(qdd the commanded joint acceleration), so that it is also broken from rest. Without it a
+commanded 0.3 m/s² stalled the finger 1–2 cm short of a DMP's goal (the primitive's spring
+is soft: α_z β_z τ² ≈ 17 /s² for adjust), which put presses on the cap's lid instead of its tab.
 """
 
 from __future__ import annotations
@@ -61,8 +67,11 @@ class CartesianAccelerationController:
                 config.orientation_kd_per_s,
                 config.nullspace_kp_per_s2,
                 config.nullspace_kd_per_s,
+                config.friction_lookahead_s,
+                config.friction_velocity_eps_rad_s,
             ]
         )
+        self.joint_coulomb = config.coulomb_compensation * np.asarray(kinematics.friction, dtype=float)
 
     def hold_orientation(self, R_ref: ArrayLike) -> None:
         """Set the end-effector orientation to hold (rotation matrix, base frame)."""
@@ -80,8 +89,8 @@ class CartesianAccelerationController:
         if self.R_ref is None:
             self.R_ref = R.copy()
         tau, a_cmd = osc_torque(
-            dyn.J, dyn.dJ_dq, dyn.Lambda, dyn.M, dyn.c, self.kin.damping, dyn.O_T_EE, self.R_ref, a_des,
-            cfg.max_accel_m_s2, state.q, state.dq, self.q_posture, self._gains,
+            dyn.J, dyn.dJ_dq, dyn.Lambda, dyn.M, dyn.c, self.kin.damping, self.joint_coulomb, dyn.Minv,
+            dyn.O_T_EE, self.R_ref, a_des, cfg.max_accel_m_s2, state.q, state.dq, self.q_posture, self._gains,
         )  # fmt: skip
         return OscCommand(tau_Nm=tau, a_cmd_m_s2=a_cmd, dynamics=dyn)
 

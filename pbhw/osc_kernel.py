@@ -148,6 +148,8 @@ def osc_torque(
     M: FloatArray,
     c: FloatArray,
     joint_damping: FloatArray,
+    joint_coulomb: FloatArray,
+    Minv: FloatArray,
     O_T_EE: FloatArray,
     R_ref: FloatArray,
     a_des: FloatArray,
@@ -162,7 +164,10 @@ def osc_torque(
     a = a_des clipped to norm max_accel; xdd = [a; kp_rot log(R_ref R^T) - kd_rot w] with R
     the rotation of ``O_T_EE`` (4, 4);
     qdd0 = kp_q (q_posture - q) - kd_q dq; tau = J^T Lambda (xdd - Jdot dq - J qdd0)
-    + M qdd0 + c + D dq. ``gains`` = (kp_rot, kd_rot, kp_q, kd_q).
+    + M qdd0 + c + D dq + F_c tanh(v_ref / eps), with v_ref = dq + t_look qdd the joint
+    velocity the command heads for (qdd = M^-1 (tau - c - D dq), the commanded joint
+    acceleration): Coulomb friction is fed forward in the direction of the intended motion, so
+    it is broken from rest too. ``gains`` = (kp_rot, kd_rot, kp_q, kd_q, t_look [s], eps [rad/s]).
     """
     a = a_des.copy()
     norm = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
@@ -179,7 +184,11 @@ def osc_torque(
     for i in range(3):
         y[i] += a[i]
         y[3 + i] += gains[0] * e_rot[i] - gains[1] * Jdq[3 + i]
-    tau = _mtv(J, _mv(Lambda, y)) + _mv(M, qdd0) + c + joint_damping * dq
+    tau_task = _mtv(J, _mv(Lambda, y))
+    qdd = _mv(Minv, tau_task) + qdd0
+    tau = tau_task + _mv(M, qdd0) + c + joint_damping * dq
+    for i in range(dq.shape[0]):
+        tau[i] += joint_coulomb[i] * math.tanh((dq[i] + gains[4] * qdd[i]) / gains[5])
     return tau, a
 
 

@@ -127,6 +127,11 @@ class ControlConfig:
     reach_kp_per_s2: float = param(400.0, bounds=(1.0, 1e4), doc="demo target stiffness")
     reach_kd_per_s: float = param(40.0, bounds=(0.1, 1e3))
     force_filter_cutoff_Hz: float = param(20.0, bounds=(0.1, 500.0), doc="f_c low-pass")
+    coulomb_compensation: float = param(
+        1.0, bounds=(0.0, 1.5), doc="fraction of the model's joint Coulomb friction fed forward (0: none)"
+    )
+    friction_lookahead_s: float = param(0.02, bounds=(0.0, 1.0), doc="how far ahead the friction's direction is taken")
+    friction_velocity_eps_rad_s: float = param(0.01, bounds=(1e-4, 1.0), doc="tanh width of the friction's sign")
 
 
 @dataclass(frozen=True)

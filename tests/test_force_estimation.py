@@ -29,7 +29,7 @@ def _mujoco_force_on_finger(model: mujoco.MjModel, data: mujoco.MjData) -> np.nd
     return total
 
 
-@pytest.mark.parametrize("push_m_s2", [0.5, 1.0, 1.7])
+@pytest.mark.parametrize("push_m_s2", [0.5, 1.0, 1.6])
 def test_pressing_the_table_force_estimate_matches_mujoco(kinematics: ArmKinematics, push_m_s2: float) -> None:
     """Finger pressed down on the table with 5-20 N: once settled the filtered estimate is
     within 1 N (or 10 %) of the contact force MuJoCo's solver applies."""

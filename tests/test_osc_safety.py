@@ -6,10 +6,12 @@ from __future__ import annotations
 import types
 
 import numpy as np
+import pytest
 from arm_bench import make_bench
 
 from pbhw.demo import reach_targets, rotation_angle_deg
 from pbhw.kinematics import ArmKinematics
+from pbhw.osc import CartesianAccelerationController
 from pbhw.safety import SafetyLayer
 from pbhw.samples import RobotState
 from pbhw.workspace import sample_in_cube
@@ -143,3 +145,34 @@ def test_fast_joint_is_braked_before_the_robot_limit(kinematics: ArmKinematics) 
     assert res.tau_Nm[3] < 0 and np.all(res.tau_Nm[[0, 1, 2, 4, 5, 6]] == 0)
     slow = safety.filter(_state_at(kinematics, Q_READY_RAD, dq=0.5 * dq), np.zeros(7))
     assert "joint_velocity" not in slow.interventions
+
+
+@pytest.mark.parametrize("compensation", [1.0, 0.0])
+def test_small_acceleration_from_rest_is_tracked_despite_joint_friction(
+    kinematics: ArmKinematics, compensation: float
+) -> None:
+    """A constant 0.3 m/s² commanded from rest: with the model's Coulomb friction fed forward
+    the finger covers the kinematic distance a t² / 2 (within 15 %); without it the mock's
+    joint friction (the model file's ``frictionloss``) eats most of it. This is what left DMP
+    goals 1-2 cm short before the compensation."""
+    from arm_bench import make_bench
+
+    b = make_bench(kinematics, control={"coulomb_compensation": compensation})
+    p0 = np.array([0.45, 0.0, 0.35])
+    b.place(p0)
+    state = b.arm.read_state()
+    ctrl = CartesianAccelerationController(kinematics, b.config.control, state.q, state.O_T_EE[:3, :3])
+    a = np.array([0.3, 0.0, 0.0])
+    t_s = 0.4
+    start = state.O_T_EE[:3, 3].copy()
+    tau_prev = np.zeros(7)
+    for _ in range(round(t_s / b.arm.control_period_s)):
+        state = b.arm.read_state()
+        tau_prev = np.clip(ctrl.compute(state, a).tau_Nm, tau_prev - 0.9, tau_prev + 0.9)
+        b.arm.write_torque(tau_prev)
+    moved = b.arm.read_state().O_T_EE[0, 3] - start[0]
+    ideal = 0.5 * a[0] * t_s**2
+    if compensation > 0:
+        assert abs(moved - ideal) <= 0.15 * ideal, f"moved {moved * 1e3:.2f} mm, a t²/2 = {ideal * 1e3:.2f} mm"
+    else:
+        assert moved < 0.7 * ideal, f"without compensation moved {moved * 1e3:.2f} mm of {ideal * 1e3:.2f} mm"
