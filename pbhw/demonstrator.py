@@ -313,10 +313,18 @@ class Variation:
     """Human-like variation of the scripted operator (ranges are sampled uniformly per demo).
 
     Lengths in [m], times in [s], speeds in [m/s], forces in [N], gains in [1/s²] and [1/s].
+
+    The hover point (where reach ends and adjust starts) varies widely, 5.5–14 cm above the
+    press point and ±2.5 cm laterally, as a person's does: adjust then learns to come in from
+    anywhere around its target, which is what a transferred chain needs (the reach's offset from
+    the far target learnt on the cap ends 13 cm above and 3 cm aside the dial's fin). With the
+    earlier 5.5–6.5 cm / ±0.8 cm, adjust extrapolated from such a start and drove the finger into
+    the dial's knob (a joint reflex in 4 of 4 baseline-1 dial trials); with this variation it
+    arrives above the fin in all four, and open_cap is unchanged (8/8).
     """
 
-    hover_height_m: tuple[float, float] = (0.055, 0.065)
-    hover_lateral_err_m: float = 0.008
+    hover_height_m: tuple[float, float] = (0.055, 0.14)
+    hover_lateral_err_m: float = 0.025
     adjust_height_m: tuple[float, float] = (0.013, 0.017)
     adjust_lateral_err_m: float = 0.001
     reach_duration_s: tuple[float, float] = (1.6, 2.4)
