@@ -782,6 +782,7 @@ class DMP:
         hold_T: float = 3.0,
         targets: Mapping[str, ArrayLike] | None = None,
         target_cross_terms: bool = True,
+        feature_ridge: Mapping[str, float] | None = None,
         **kwargs: float,
     ) -> DMP:
         """Weights by ridge linear regression of eq. 1–2 over all demonstrations.
@@ -810,10 +811,19 @@ class DMP:
                 16 → 12 mm, adjust 5 → 4 mm) but worse in closed loop (baseline 1: adjust ended
                 1 cm off the tab in 3 of 7 trials, 4/7 success, against 10/12 with cross terms),
                 so the couplings are kept.
+            feature_ridge: Multiplier of ``ridge`` per feature name (default 1 for every
+                feature), e.g. ``{"b_f_err": 100}``: the image-box feedback then carries only
+                what the target feature cannot.
             **kwargs: Passed to the constructor (n_basis, alpha_z, width, ...).
         """
         if not demos:
             raise ConfigError("dmp.fit", "no demonstrations")
+        names = [f.name for f in skill.features]
+        for name, mult in (feature_ridge or {}).items():
+            if name not in names:
+                raise ConfigError(f"dmp.fit.feature_ridge.{name}", f"not a feature of {skill.name}; valid: {names}")
+            if not mult >= 0:
+                raise ConfigError(f"dmp.fit.feature_ridge.{name}", f"must be >= 0, got {mult}")
         for i, d in enumerate(demos):
             missing = [s for s in skill.sources if s not in d.features]
             if missing:
@@ -843,8 +853,11 @@ class DMP:
         A = np.concatenate(rows)
         B = np.concatenate(targets_f)
         AtA = A.T @ A
-        lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300)
         nk = dmp.n_basis + 1
+        mult = np.ones(skill.n_phi)
+        for f in skill.features:
+            mult[skill.slices()[f.name]] = (feature_ridge or {}).get(f.name, 1.0)
+        lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300) * np.repeat(mult, nk)
         W = np.zeros((skill.n_phi * nk, OUT_DIM))  # (n_phi (K+1), 3)
         for axis in range(OUT_DIM):
             # Output axis's regressors: every feature row, except the other axes' target components
@@ -857,6 +870,6 @@ class DMP:
                         keep[i0 : i0 + OUT_DIM] = np.arange(OUT_DIM) == axis
             cols = np.repeat(keep, nk)
             sub = AtA[np.ix_(cols, cols)]
-            W[cols, axis] = np.linalg.solve(sub + lam * np.eye(sub.shape[0]), A[:, cols].T @ B[:, axis])
+            W[cols, axis] = np.linalg.solve(sub + np.diag(lam[cols]), A[:, cols].T @ B[:, axis])
         dmp.weights = W.reshape(skill.n_phi, nk, OUT_DIM).transpose(0, 2, 1).copy()
         return dmp

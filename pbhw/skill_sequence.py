@@ -61,6 +61,16 @@ starts of run seed 7): 6/6 with both changes, 1/3 with neither, and the "press" 
 (α_z = 25) ended in a reflex the protocol could not recover from."""
 
 
+FEATURE_RIDGE: dict[str, dict[str, float]] = {"reach": {"b_f_err": 1e4}}
+"""Per skill, ridge multipliers of features (:meth:`pbhw.dmp.DMP.fit`'s ``feature_ridge``).
+Reach's image-box feedback b_g^f − b_c^f is nearly collinear with its target feature d^f on the
+demonstrations, and the plain ridge split the motion between them; from the start cube's low
+corner (the finger 4–5 cm above the cap and 15 cm short of it, the box seen at a grazing angle)
+the box term then drove the reach 15 cm past the bottle or into it (baseline 1, evaluation starts
+22 and 24: a joint-velocity stop and a 74 N reflex). Penalised 10⁴× harder, d^f carries the
+motion and the box only what d^f cannot: 16/16 on starts 0–11, 22, 24, 4, 15."""
+
+
 def default_action(skill: str) -> ActionKind:
     """The regression target of a skill: ``"press"`` for the contact skills, else
     ``"measured"`` (free space: the equivalent would add only the force sensor's noise)."""
@@ -112,7 +122,10 @@ def fit_skill(
         raise ConfigError(f"fit.{spec.name}", "no demonstrations")
     if alpha_z is None:
         alpha_z = CONTACT_ALPHA_Z if spec.name in CONTACT_SKILLS else 25.0
-    return DMP.fit(spec, demos, ridge=ridge, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s, alpha_z=alpha_z)
+    return DMP.fit(
+        spec, demos, ridge=ridge, hold_T=hold_T, n_basis=n_basis, max_dt_s=period_s, alpha_z=alpha_z,
+        feature_ridge=FEATURE_RIDGE.get(spec.name),
+    )  # fmt: skip
 
 
 def fit_skills(recorded: Sequence[RecordedDemonstration], **kwargs: Any) -> dict[str, DMP]:

@@ -17,6 +17,7 @@ from pbhw.dmp import (
     FeatureHold,
     min_jerk,
 )
+from pbhw.errors import ConfigError
 from pbhw.samples import FloatArray
 
 DT = 0.01
@@ -234,3 +235,18 @@ def test_briefly_invalid_entries_are_held_with_their_age() -> None:
     assert not ok["b_f"] and ok["d_f"]
     dmp = DMP(REACH, goals={"b_f": b})
     np.testing.assert_array_equal(dmp.phi(raw, ok, y2, y)[REACH.slices()["b_f_err"]], 0.0)
+
+
+def test_feature_ridge_silences_one_feature_and_names_a_wrong_one(reach: tuple[DMP, list[Demonstration]]) -> None:
+    """A large ridge multiplier on the box feedback drives its weights to ~0 while the target
+    feature still carries the reach to its goal; an unknown feature name is refused by name."""
+    _, demos = reach
+    plain = DMP.fit(REACH, demos, ridge=1e-5, n_basis=15, max_dt_s=0.005)
+    quiet = DMP.fit(REACH, demos, ridge=1e-5, n_basis=15, max_dt_s=0.005, feature_ridge={"b_f_err": 1e8})
+    box = REACH.slices()["b_f_err"]
+    assert np.abs(quiet.weights[box]).max() < 1e-3 * np.abs(plain.weights[box]).max()
+    d = demos[0]
+    _, y, _ = quiet.integrate(quiet.demo_phi(d), d.t[-1], d.dt_s, y0=d.y[0])
+    assert np.linalg.norm(y[-1] - d.y[-1]) < 0.01  # still arrives (within 1 cm) on the target feature
+    with pytest.raises(ConfigError, match=r"feature_ridge\.b_n_err"):
+        DMP.fit(REACH, demos, feature_ridge={"b_n_err": 10.0})
