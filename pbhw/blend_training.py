@@ -408,7 +408,10 @@ class StateBlendConfig:
     """SAC over the state-blending network.
 
     Attributes:
-        teacher_episodes: Rollouts of the teacher (time strategy) for imitation and replay.
+        teacher_episodes: Rollouts of the teacher (time strategy) for imitation and replay. 16:
+            with 6 the network had seen no start from the cube's low corner and ran the final
+            skill from the first step there (open_cap, 19/25 on the evaluation's starts, 4 of
+            the 6 failures so); with 16 teacher + 16 SAC episodes 24/25.
         episodes: SAC's own episodes after that.
         decision_every: Policy steps per agent decision (action repeat).
         bc_steps: Gradient steps of the imitation fit (batch 256).
@@ -426,8 +429,8 @@ class StateBlendConfig:
             target (−5 nats per primitive) and actor step size keep SAC near the imitated policy.
     """
 
-    teacher_episodes: int = 6
-    episodes: int = 18
+    teacher_episodes: int = 16
+    episodes: int = 16
     decision_every: int = 10
     bc_steps: int = 1500
     bc_lr: float = 1e-3

@@ -16,6 +16,7 @@ from pbhw.demonstrator import (
     FreeDriveOperator,
     RecordedDemonstration,
     Segment,
+    Variation,
     load_demonstration,
     record_demonstration,
     record_demonstrations,
@@ -50,9 +51,11 @@ def test_segments_are_the_skills_in_order(cap_demo: tuple[DemoResult, RecordedDe
     for (_, end), (start, _) in itertools.pairwise(bounds):
         assert end == start
     p = demo.robot["p_ee_m"]
-    # reach ends ~6 cm above the press point, adjust ~1.5 cm, contact at a few N of force.
+    # reach ends 5.5-14 cm above the press point (Variation.hover_height_m), adjust ~1.5 cm,
+    # contact at a few N of force.
     press = p[demo.segments["open_cap"][0]]
-    assert 0.04 < p[demo.segments["reach"][1] - 1, 2] - press[2] < 0.08
+    lo, hi = Variation().hover_height_m
+    assert lo - 0.015 < p[demo.segments["reach"][1] - 1, 2] - press[2] < hi + 0.015
     assert 0.005 < p[demo.segments["adjust"][1] - 1, 2] - press[2] < 0.025
     f = np.linalg.norm(demo.state["f_c"][demo.segments["contact"][1]], axis=-1)
     assert f >= 2.0
