@@ -26,18 +26,17 @@ its rollouts visit and the ratios it chose there, also put in the replay buffer 
 critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
 SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
 
-Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs;
-``pbhw train check`` = the evaluation's trial protocol on its starts, run seed 0):
-blend-time, 4 × 8 REPS episodes in 228 s, 35/50 successes (Wilson 95 % 0.56–0.81), 5.17 s to
-success, peak |ÿ| x/y/z 1.13/0.42/0.91 m/s²; 19/25 on the first 25 starts, where baseline 1
-had 21/25 (4.99 s) and baseline 2 23/25 (4.55 s). The sequential prior alone was 6/10 on
-training starts 32–41, so REPS kept, not raised, the skills' success rate. blend-state: the
-imitation fits the teacher to a total-variation distance of 0.006 on its states (teacher
-5/6), but the SAC episodes fail (2/18 and 1/18 in two runs; off the teacher's states the
-network's hand-overs leak or come late) and the final network is below the teacher: 8/25 on
-the evaluation's starts (the shipped artifact), 3/25 when retrained on the shipped skill sets.
-Transfer of the time strategy: turn_breaker 10/12, turn_dial 2/12 (mostly reflexes in the
-final skill; baseline 1 on turn_dial: 0/12).
+Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
+eval --method blend-state --method blend-time --trials 100``, run seed 0): blend-time, 4 × 8
+REPS episodes in 205 s (32/32 training successes), **100/100** (Wilson 95 % 0.96–1.00),
+5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²; blend-state, 16 teacher + 16 SAC episodes
+in 226 s (32/32), **97/100** (0.92–0.99; three timeouts where the network hesitates between
+skills in contact), 5.86 ± 1.12 s, 1.03/0.24/1.00 m/s². Baseline 1 on the first 25 of those
+starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach
+short from the start cube's low corner, three reflexes). Both blends started from baseline 2's
+schedule instead (prior and teacher) were as fast (3.3–3.9 s) but inherited its low-start
+collisions (21/25, 22/25), so they start from the demonstrated one. Transfer of the strategies
+to turn_dial fails: the state network, trained on the cap, never hands over from reach there.
 """
 
 from __future__ import annotations

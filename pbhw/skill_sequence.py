@@ -16,13 +16,12 @@ adjust are goal-relative: their distance feature moves the attractor to the sens
 (:mod:`pbhw.dmp`).
 
 Before the press fix (equivalent action on all axes, α_z = 25 everywhere) baseline 1 succeeded
-on 3/10 open_cap trials: reach and adjust ended within ~1 cm of the press point, the final
-press drifted 2–3 cm in −x off the tab (replaying the operator's push against the tab's lateral
-reaction) and was stopped at 35 N. With it, ``pbhw eval --method baseline1 --trials 20``
-(seed 0): 17/20 (Wilson 95 % [0.64, 0.95]), 5.11 ± 0.29 s; the three failures are presses
-started ~1 cm towards the hinge (adjust's end error) that reach the 35 N contact limit on the
-lid. Running the skills in closed loop is the evaluation's trial
-protocol with :class:`pbhw.baselines.SkillSequencePolicy` (baseline 1 and 2), not a loop here.
+on 3/10 open_cap trials (the final press replayed the operator's push against the tab's lateral
+reaction and drifted off the tab). With it and the OSC's friction compensation
+(:mod:`pbhw.osc`), ``pbhw eval --method baseline1 --trials 25`` (seed 0): 25/25, 5.03 ± 0.05 s;
+adjust ends within 1.4 mm (x) and 2.4 mm (y) of the press point. Running the skills in closed
+loop is the evaluation's trial protocol with :class:`pbhw.baselines.SkillSequencePolicy`
+(baseline 1 and 2), not a loop here.
 """
 
 from __future__ import annotations
