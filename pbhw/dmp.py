@@ -854,10 +854,10 @@ class DMP:
         B = np.concatenate(targets_f)
         AtA = A.T @ A
         nk = dmp.n_basis + 1
-        mult = np.ones(skill.n_phi)
+        per_row = np.ones(skill.n_phi)
         for f in skill.features:
-            mult[skill.slices()[f.name]] = (feature_ridge or {}).get(f.name, 1.0)
-        lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300) * np.repeat(mult, nk)
+            per_row[skill.slices()[f.name]] = (feature_ridge or {}).get(f.name, 1.0)
+        lam = ridge * max(float(np.mean(np.diag(AtA))), 1e-300) * np.repeat(per_row, nk)
         W = np.zeros((skill.n_phi * nk, OUT_DIM))  # (n_phi (K+1), 3)
         for axis in range(OUT_DIM):
             # Output axis's regressors: every feature row, except the other axes' target components
