@@ -14,7 +14,12 @@ is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
 * contact: −|‖f_c,end‖ − ‖f_g‖| / 1 N − max(0, max ‖f_c‖ − 2 ‖f_g‖) / 1 N — reach the goal
   force without overshoot;
 * final skill: the episode's task progress from the reward sensor (the runner's progress in
-  [0, 1] plus its success bonus).
+  [0, 1] plus its success bonus), plus ``press_weight`` × the press made after the first touch
+  (‖f_c‖ ≥ half the contact skill's goal force) along the demonstrated press, as a fraction of
+  it (:func:`demonstrated_press`), capped at ``press_cap``. The press term gives the search a gradient where
+  the reward sensor has none: the breaker reads only off / on, so a final skill that starts
+  short of the rocker (the transferred chain's contact ends 5–10 mm above it) and pushes too
+  little scores 0 in every episode however close it came.
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
@@ -59,15 +64,44 @@ def demonstrated_offset(demos: Sequence[Demonstration], src: str) -> FloatArray:
     return np.asarray(np.mean(offs, axis=0))
 
 
+TRANSFER_REFINE: dict[str, RefineConfig] = {}
+"""Filled below: the default refinement of a transferred task's final skill, per task."""
+
+
+def demonstrated_press(demos: Sequence[Demonstration]) -> FloatArray:
+    """Mean over demonstrations of the press [m] (3,): the displacement from the skill's first
+    sample (the touch) to its sample farthest from it."""
+    if not demos:
+        raise ConfigError("refine.demos", "the final skill's press needs its demonstrations")
+    presses = []
+    for d in demos:
+        disp = d.y - d.y[0]
+        presses.append(disp[int(np.argmax(np.linalg.norm(disp, axis=1)))])
+    return np.asarray(np.mean(presses, axis=0))
+
+
 class SkillProbe:
     """Records, for one skill of a :class:`SkillSequencePolicy`, what the policy sees while it
     runs: the end-effector position, the held sensed target (y + d, last valid), the contact
     force; :meth:`reward` scores the skill's end (module docstring)."""
 
-    def __init__(self, skill: str, goal_force_N: float = 0.0, offset_m: FloatArray | None = None) -> None:
+    def __init__(
+        self,
+        skill: str,
+        goal_force_N: float = 0.0,
+        offset_m: FloatArray | None = None,
+        press_m: FloatArray | None = None,
+        touch_force_N: float = 0.0,
+        press_cap: float = 1.0,
+    ) -> None:
         self.skill = skill
         self.goal_force_N = float(goal_force_N)
         self.offset_m = None if offset_m is None else np.asarray(offset_m, dtype=float)
+        self.press_m = None if press_m is None else np.asarray(press_m, dtype=float)
+        self.touch_force_N = float(touch_force_N)
+        self.press_cap = float(press_cap)
+        self.touch_m: FloatArray | None = None
+        self.pressed = 0.0
         self.y_end: FloatArray | None = None
         self.target_m: FloatArray | None = None
         self.f_end_N = 0.0
@@ -84,9 +118,15 @@ class SkillProbe:
         if f.valid:
             self.f_end_N = float(np.linalg.norm(f.value))
             self.f_max_N = max(self.f_max_N, self.f_end_N)
+            if self.touch_m is None and self.press_m is not None and self.f_end_N >= self.touch_force_N:
+                self.touch_m = self.y_end.copy()
+        if self.touch_m is not None and self.press_m is not None:
+            along = float(np.dot(self.y_end - self.touch_m, self.press_m)) / float(np.dot(self.press_m, self.press_m))
+            self.pressed = max(self.pressed, min(along, self.press_cap))
 
     def reward(self) -> float:
-        """The skill's reward (higher is better); −10 if the skill never ran or never saw its target."""
+        """The skill's reward (higher is better); −10 if the skill never ran or never saw its
+        target. The final skill's is the episode return plus :attr:`pressed` (the caller's)."""
         if self.y_end is None:
             return -10.0
         if self.skill in TARGET_OF:
@@ -122,15 +162,21 @@ class RefineConfig:
             feature, e.g. the constant feature's ψ_0 weight is the rest point's offset) [m].
         failure_cost: Subtracted after a safety stop or reflex.
         margin_s: Extra policy time after a non-final skill ends [s].
+        press_weight: Weight of the final skill's press term (module docstring) [-].
+        press_cap: Its cap, in demonstrated presses: above 1 the search keeps a margin (the
+            breaker's rocker latched on in training episodes pressed just to the demonstrated
+            depth, and not from starts a few mm higher) [-].
     """
 
     iterations: int = 3
-    samples: int = 6
+    samples: int = 8
     epsilon: float = 0.5
     rel_std: float = 0.1
     abs_std: float = 0.005
     failure_cost: float = 5.0
     margin_s: float = 0.05
+    press_weight: float = 0.5
+    press_cap: float = 1.5
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.samples < 2 or self.rel_std < 0 or not self.abs_std > 0:
@@ -186,6 +232,9 @@ def refine_skill(
     run = replace(runner, protocol=replace(runner.protocol, time_limit_s=limit))
     offset = demonstrated_offset(demos, TARGET_OF[skill]) if skill in TARGET_OF else None
     goal_force = float(np.linalg.norm(dmp.goals["f_c"])) if "f_c" in dmp.goals else 0.0
+    press = demonstrated_press(demos) if final else None
+    contact_goals = skills.dmps[order[-2]].goals
+    touch_force = 0.5 * float(np.linalg.norm(contact_goals["f_c"])) if "f_c" in contact_goals else 1.0
     w0 = dmp.get_params()
     std = cfg.rel_std * np.abs(w0) + cfg.abs_std
     reps = REPS(w0, std, cfg.epsilon, min_std=1e-3 * std, seed=seed)
@@ -220,10 +269,10 @@ def refine_skill(
             returns = []
         for j in range(len(returns), cfg.samples):
             dmp.set_params(np.asarray(batch[j]))
-            probe = SkillProbe(skill, goal_force, offset)
+            probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
             policy = _ProbedPolicy("baseline1", skills, switch, probe)
             result = run_training_episode(run, policy, reps.iteration * cfg.samples + j)
-            r = result.ret if final else probe.reward()
+            r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
             if result.cause in FAILURE_CAUSES:
                 r -= cfg.failure_cost
             returns.append(float(r) if math.isfinite(r) else -1e3)
@@ -246,8 +295,7 @@ def refine_skills(
     names: Sequence[str],
     *,
     demos: Mapping[str, Sequence[Demonstration]],
-    iterations: int,
-    samples: int,
+    cfg: RefineConfig,
     seed: int = 0,
     checkpoint_dir: str | Path | None = None,
     resume: bool = True,
@@ -256,7 +304,6 @@ def refine_skills(
     """Refine each of ``names`` in order (each after the previous ones are refined); returns
     per skill the mean return per iteration, KL per update and wall time (for provenance)."""
     runner = EpisodeRunner(skills.task, seed=seed)
-    cfg = RefineConfig(iterations=iterations, samples=samples)
     metrics: dict[str, Any] = {}
     for i, name in enumerate(names):
         ck = None if checkpoint_dir is None else Path(checkpoint_dir) / f"refine_{skills.task}_{name}.json"
@@ -266,3 +313,14 @@ def refine_skills(
         )  # fmt: skip
         metrics[name] = {"mean_return_per_iteration": res.mean_returns, "kl_per_update": res.kl, "wall_s": res.wall_s}
     return metrics
+
+
+TRANSFER_REFINE.update(
+    {
+        # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
+        # updates. Not the dial: there the transferred chain leaves the finger ~8 mm beside and
+        # ~18 mm along the fin from where the demonstrations touched it, and neither this search
+        # nor a wider one (rel_std 0.2, abs_std 12 mm: more reflexes) raised the mean return.
+        "turn_breaker": RefineConfig(iterations=16, samples=8),
+    }
+)

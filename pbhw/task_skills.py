@@ -34,7 +34,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -44,6 +44,9 @@ from pbhw.blending_state import AblationMask
 from pbhw.demonstrator import FINAL_SKILL, SKILL_CHAIN, task_skills
 from pbhw.dmp import DMP
 from pbhw.errors import ConfigError
+
+if TYPE_CHECKING:
+    from pbhw.skill_refinement import RefineConfig
 
 SKILLSET_FORMAT = "pbhw.skillset/1"
 FREE_SPACE_SKILLS = ("reach", "adjust")
@@ -209,8 +212,7 @@ def train_skills(
     n_demos: int = 10,
     demos_dir: str | Path | None = None,
     base: SkillSet | None = None,
-    reps_iterations: int = 0,
-    reps_samples: int = 8,
+    refine_config: RefineConfig | None = None,
     refine: tuple[str, ...] | None = None,
     checkpoint_dir: str | Path | None = None,
     progress: bool = True,
@@ -226,8 +228,8 @@ def train_skills(
         demos_dir: Directory with ``demo_*.h5`` of this task to reuse, or where to record them
             (default ``<out_dir>/demonstrations/<task>``, or a temporary one).
         base: Transfer: reach / adjust / contact unchanged from this set; fit only the final skill.
-        reps_iterations: REPS iterations per trained skill (0: regression only).
-        reps_samples: Episodes per REPS iteration.
+        refine_config: REPS refinement of the trained skills (None: regression only;
+            :data:`pbhw.skill_refinement.TRANSFER_REFINE` holds the transferred tasks' defaults).
         refine: Which of the trained skills REPS refines (default all of them), in order.
         checkpoint_dir: REPS checkpoints (resume from them when present).
         progress: Progress bars on stderr.
@@ -280,7 +282,7 @@ def train_skills(
             dmps[name] = base.dmps[name].copy()
             durations[name] = base.durations_s[name]
     skills = SkillSet(task, dmps, {k: durations[k] for k in task_skills(task)})
-    if reps_iterations > 0:
+    if refine_config is not None:
         from pbhw.skill_refinement import refine_skills
         from pbhw.train_skills_cli import episode_progress
 
@@ -289,7 +291,7 @@ def train_skills(
         if bad:
             raise ConfigError("train_skills.refine", f"{bad} are not trained here; trained: {trained}")
         metrics["reps"] = refine_skills(
-            skills, names, demos=demos_by_skill, iterations=reps_iterations, samples=reps_samples, seed=seed,
+            skills, names, demos=demos_by_skill, cfg=refine_config, seed=seed,
             checkpoint_dir=checkpoint_dir, progress=(lambda name: episode_progress(f"[refine {task}/{name}]"))
             if progress else None,
         )  # fmt: skip

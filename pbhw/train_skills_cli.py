@@ -71,26 +71,59 @@ def train_skill_set(
     n_demos: int = 10,
     from_task: str | None = "auto",
     skills_dir: str | Path | None = None,
-    reps_iterations: int = 0,
-    reps_samples: int = 6,
+    reps_iterations: int | None = None,
+    reps_samples: int | None = None,
+    reps_rel_std: float | None = None,
+    reps_abs_std: float | None = None,
     refine: tuple[str, ...] | None = None,
     train_dir: str | Path = DEFAULT_TRAIN_DIR,
 ) -> Path:
     """Fit and write the skill set of ``task``; returns its .pt path. ``from_task="auto"``
-    transfers from open_cap for the other tasks; None fits every skill."""
+    transfers from open_cap for the other tasks; None fits every skill. The REPS refinement
+    (:func:`refine_config`) is the task's default unless given."""
     from pbhw.task_skills import load_shipped_skills, shipped_skills_dir, train_skills
 
     out = Path(skills_dir or shipped_skills_dir())
     src = (TRANSFER_SOURCE if task != TRANSFER_SOURCE else None) if from_task == "auto" else from_task
     base = load_shipped_skills(src, out) if src else None
+    cfg = refine_config(task, base is not None, reps_iterations, reps_samples, reps_rel_std, reps_abs_std)
     skills = train_skills(
         task, seed=seed, out_dir=out, n_demos=n_demos, demos_dir=demos_dir, base=base,
-        reps_iterations=reps_iterations, reps_samples=reps_samples, refine=refine,
-        checkpoint_dir=Path(train_dir) / "skills" / task,
+        refine_config=cfg, refine=refine, checkpoint_dir=Path(train_dir) / "skills" / task,
     )  # fmt: skip
     m = skills.provenance["metrics"]["reproduction_rel_rmse"]
     print(f"[pbhw train skills] {task}: wrote {out / (task + '.pt')}; reproduction RMSE/amplitude {m}", file=sys.stderr)
     return out / f"{task}.pt"
+
+
+def refine_config(
+    task: str,
+    transferred: bool,
+    iterations: int | None = None,
+    samples: int | None = None,
+    rel_std: float | None = None,
+    abs_std: float | None = None,
+) -> Any:
+    """The REPS refinement of a skill-set training (a :class:`pbhw.skill_refinement.RefineConfig`,
+    or None for regression only). Default: a transferred task's final skill is refined with
+    that task's :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry (its reward sensor is all
+    that the transferred chain has to adapt to); open_cap's skills are not. Given values
+    override the default; ``iterations=0`` turns the refinement off."""
+    from dataclasses import replace
+
+    from pbhw.skill_refinement import TRANSFER_REFINE, RefineConfig
+
+    base = TRANSFER_REFINE.get(task) if transferred else None
+    if iterations == 0 or (base is None and iterations is None):
+        return None
+    cfg = base or RefineConfig()
+    return replace(
+        cfg,
+        iterations=cfg.iterations if iterations is None else iterations,
+        samples=cfg.samples if samples is None else samples,
+        rel_std=cfg.rel_std if rel_std is None else rel_std,
+        abs_std=cfg.abs_std if abs_std is None else abs_std,
+    )
 
 
 def train_baseline1_artifact(
@@ -164,19 +197,31 @@ def _tasks(value: str) -> list[str]:
     return [value]
 
 
+def _policies(args: argparse.Namespace) -> Path | None:
+    """The step's artifact dir: its ``--policies``, else ``pbhw train --out``, else None (shipped)."""
+    chosen = args.policies if args.policies is not None else getattr(args, "out", None)
+    return None if chosen is None else Path(chosen)
+
+
+def _skills_dir(args: argparse.Namespace) -> Path | None:
+    p = _policies(args)
+    return None if p is None else p / "skills"
+
+
 def _run_skills(args: argparse.Namespace) -> int:
     for task in args.task:
         train_skill_set(
             task, seed=args.seed, demos_dir=args.demos, n_demos=args.demos_n, from_task=args.from_task,
-            reps_iterations=args.reps_iterations, reps_samples=args.reps_samples,
-            refine=tuple(args.refine.split(",")) if args.refine else None,
+            reps_iterations=args.reps_iterations, reps_samples=args.reps_samples, reps_rel_std=args.reps_rel_std,
+            reps_abs_std=args.reps_abs_std, refine=tuple(args.refine.split(",")) if args.refine else None,
+            skills_dir=_skills_dir(args),
         )  # fmt: skip
     return 0
 
 
 def _run_baseline1(args: argparse.Namespace) -> int:
     for task in args.task:
-        train_baseline1_artifact(task, seed=args.seed, policies_dir=args.policies)
+        train_baseline1_artifact(task, seed=args.seed, skills_dir=_skills_dir(args), policies_dir=_policies(args))
     return 0
 
 
@@ -184,7 +229,7 @@ def _run_baseline2(args: argparse.Namespace) -> int:
     for task in args.task:
         train_baseline2_artifact(
             task, seed=args.seed, iterations=args.iterations, samples=args.samples, resume=args.resume,
-            policies_dir=args.policies,
+            skills_dir=_skills_dir(args), policies_dir=_policies(args),
         )  # fmt: skip
     return 0
 
@@ -198,8 +243,15 @@ def add_parsers(subparsers: Any) -> None:
     sk.add_argument("--demos", type=Path, default=DEFAULT_DEMOS_DIR, help="demonstrations dir (recorded if empty)")
     sk.add_argument("--demos-n", type=int, default=10, help="demonstrations to record when none exist (default 10)")
     sk.add_argument("--from-task", default="auto", help="reuse reach/adjust/contact of this task (default: open_cap)")
-    sk.add_argument("--reps-iterations", type=int, default=0, help="REPS refinement iterations per skill (0: none)")
-    sk.add_argument("--reps-samples", type=int, default=6, help="episodes per REPS iteration (default 6)")
+    sk.add_argument(
+        "--reps-iterations", type=int, default=None,
+        help="REPS refinement iterations per trained skill (0: none; default: a transferred task's final skill "
+        "is refined with its pbhw.skill_refinement.TRANSFER_REFINE entry, open_cap's skills are not)",
+    )  # fmt: skip
+    sk.add_argument("--reps-samples", type=int, default=None, help="episodes per REPS iteration (default 8)")
+    sk.add_argument("--reps-rel-std", type=float, default=None, help="REPS search std per weight, x |w|")
+    sk.add_argument("--reps-abs-std", type=float, default=None, help="REPS search std floor per weight [m]")
+    sk.add_argument("--policies", type=Path, default=None, help="artifact dir (default: shipped pbhw/policies)")
     sk.add_argument("--refine", default=None, help="comma-separated skills to refine (default: all trained ones)")
     sk.set_defaults(func=_run_skills)
     b1 = subparsers.add_parser("baseline1", parents=[common], help="baseline 1: skills for fixed durations")

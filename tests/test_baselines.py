@@ -17,10 +17,18 @@ import pytest
 from pbhw.baselines import Baseline2Config, SkillSequencePolicy, baseline1, save_baseline, train_baseline2
 from pbhw.blending_state import SIZES, BlendingState, Entry
 from pbhw.dmp import DMP, SKILLS, Demonstration
+from pbhw.errors import ConfigError
 from pbhw.eval_protocol import ProtocolConfig
 from pbhw.policy import PolicyArtifactError, PolicyContext, load_policy
 from pbhw.samples import RobotState
-from pbhw.skill_refinement import RefineConfig, SkillProbe, demonstrated_offset, refine_skill
+from pbhw.skill_refinement import (
+    TRANSFER_REFINE,
+    RefineConfig,
+    SkillProbe,
+    demonstrated_offset,
+    demonstrated_press,
+    refine_skill,
+)
 from pbhw.task_skills import SkillSet, SkillSetError, load_skills
 from pbhw.training_episode import EpisodeResult
 
@@ -223,6 +231,56 @@ def test_reach_refinement_with_reps_moves_the_end_to_the_demonstrated_offset(tmp
         runner.run(policy, 999)
         probe_err.append(-probe.reward())
     assert probe_err[1] < 0.85 * probe_err[0], probe_err
+
+
+def test_final_skill_press_term_counts_only_the_press_after_the_touch_along_the_demonstrated_press() -> None:
+    """The breaker's reward sensor reads only off / on, so the final skill's refinement also
+    scores how far it pressed after touching, as a fraction of the demonstrated press (capped).
+    The approach before the touch, and motion across the press, count nothing."""
+    t = np.arange(0.0, 0.5, 0.01)
+    press = np.array([0.0, 0.0, -0.012])
+    demos = [
+        Demonstration(
+            0.01, np.outer(np.sin(np.pi * t / 0.5) * k, press) + np.array([0.5, 0.0, 0.2]), {}
+        )  # down and back up
+        for k in (0.8, 1.2)
+    ]
+    np.testing.assert_allclose(demonstrated_press(demos), press, atol=1e-4)  # the deepest point, averaged
+    with pytest.raises(ConfigError, match="demonstrations"):
+        demonstrated_press([])
+
+    def run(path_m: np.ndarray, force_N: np.ndarray, cap: float = 1.5) -> float:
+        probe = SkillProbe("turn_breaker", press_m=press, touch_force_N=1.5, press_cap=cap)
+        for k, (p, f) in enumerate(zip(path_m, force_N, strict=True)):
+            entries = dict(BlendingState(k * 0.01).entries)
+            entries["f_c"] = Entry(np.array([0.0, 0.0, f]), 0.0, True)
+            probe.observe("turn_breaker", p, BlendingState(k * 0.01, entries))
+        return probe.pressed
+
+    z = np.linspace(0.2, 0.18, 21)  # 2 cm down
+    path = np.column_stack([np.full(21, 0.5), np.zeros(21), z])
+    touch_at = 10  # touches 1 cm down: the last 1 cm is the press
+    force = np.where(np.arange(21) >= touch_at, 3.0, 0.0)
+    assert run(path, force) == pytest.approx(0.010 / 0.012, abs=1e-6)
+    assert run(path, np.zeros(21)) == 0.0  # never touched: no press
+    assert run(path, force, cap=0.5) == pytest.approx(0.5)
+    sideways = path.copy()
+    sideways[touch_at:, 2] = sideways[touch_at, 2]
+    sideways[touch_at:, 0] += np.linspace(0.0, 0.02, 21 - touch_at)
+    assert run(sideways, force) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skills_are_not() -> None:
+    from pbhw.train_skills_cli import refine_config
+
+    assert refine_config("open_cap", transferred=False) is None
+    assert refine_config("turn_dial", transferred=True) is None  # no entry: regression only
+    for task in TRANSFER_REFINE:
+        assert refine_config(task, transferred=True) == TRANSFER_REFINE[task]
+        assert refine_config(task, transferred=True, iterations=0) is None
+        given = refine_config(task, transferred=True, iterations=2, samples=3)
+        assert (given.iterations, given.samples, given.abs_std) == (2, 3, TRANSFER_REFINE[task].abs_std)
+    assert refine_config("open_cap", transferred=False, iterations=2) == RefineConfig(iterations=2)
 
 
 def _probed(skills: SkillSet, probe: SkillProbe) -> SkillSequencePolicy:
