@@ -412,6 +412,7 @@ class StateBlendConfig:
             skill from the first step there (open_cap, 19/25 on the evaluation's starts, 4 of
             the 6 failures so); with 16 teacher + 16 SAC episodes 24/25.
         episodes: SAC's own episodes after that.
+        mask: The entries of s_t the network sees (:meth:`AblationMask.parse`).
         decision_every: Policy steps per agent decision (action repeat).
         bc_steps: Gradient steps of the imitation fit (batch 256).
         bc_lr: Its Adam step size.
@@ -430,6 +431,7 @@ class StateBlendConfig:
 
     teacher_episodes: int = 16
     episodes: int = 16
+    mask: str = "all"
     decision_every: int = 10
     bc_steps: int = 1500
     bc_lr: float = 1e-3
@@ -446,6 +448,7 @@ class StateBlendConfig:
     def __post_init__(self) -> None:
         if self.teacher_episodes < 1 or self.episodes < 0 or self.decision_every < 1:
             raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
+        AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 
 class _Imitation:
@@ -522,7 +525,8 @@ def train_state_blending(
     episode and, with ``resume``, continued from."""
     cfg = cfg or StateBlendConfig()
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": seed})
-    agent = SAC(BlendingState.size(), len(dmps), sac_cfg)
+    mask = AblationMask.parse(cfg.mask)
+    agent = SAC(BlendingState.size(), len(dmps), sac_cfg, mask)
     curve = TrainingCurve("blend-state", task)
     teacher_states: list[FloatArray] = []
     teacher_ratios: list[FloatArray] = []
@@ -539,7 +543,7 @@ def train_state_blending(
         phase, done_eps, wall_before, bc_tv = ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"]
     wall0 = time.perf_counter()
     total = cfg.teacher_episodes + cfg.episodes
-    env = TrialBlendEnv(task, dmps, runner, cfg.decision_every, first_index=done_eps)
+    env = TrialBlendEnv(task, dmps, runner, cfg.decision_every, mask=mask, first_index=done_eps)
 
     def save() -> None:
         if checkpoint is None:

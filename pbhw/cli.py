@@ -193,6 +193,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    if args.command == "train" and not args.verbose:
+        # Each episode's safety interventions are counted in its result (and the curve); one
+        # warning per rate-limited tick would bury the progress bars.
+        logging.getLogger("pbhw.safety").setLevel(logging.ERROR)
     try:
         return int(args.func(args))
     except PbhwError as exc:

@@ -196,7 +196,10 @@ def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
     # independent (and can run side by side).
     teacher = time_strategy([skills.durations_s[s] for s in skills.skills], TimeBlendConfig())
     defaults = StateBlendConfig()
-    cfg = StateBlendConfig(episodes=defaults.episodes if args.episodes is None else args.episodes)
+    cfg = StateBlendConfig(
+        episodes=defaults.episodes if args.episodes is None else args.episodes,
+        mask=defaults.mask if args.mask is None else args.mask,
+    )
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
             task, skills.fresh_dmps(), teacher, _runner(task, args), cfg, seed=args.seed,
@@ -378,6 +381,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     train.add_argument("--check-trials", type=int, default=10,
                        help="episodes of the final policy on held-out training starts (default 10)")  # fmt: skip
     train.add_argument("--time-limit", type=float, default=10.0, help="policy time limit per episode [s] (default 10)")
+    train.add_argument("--mask", default=None, metavar="ENTRIES",
+                       help="blend-state: the entries of s_t its network sees, e.g. 'all', '-b^f,-b^r' "
+                       "(default: the StateBlendConfig's)")  # fmt: skip
     train.add_argument("--out", default=None, metavar="DIR",
                        help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
     train.add_argument("--work", default="out/train", metavar="DIR",

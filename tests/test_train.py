@@ -25,6 +25,7 @@ from pbhw.blending import StateBlendingStrategy, TimeBlendingStrategy, softmax
 from pbhw.blending_state import BlendingState, Entry
 from pbhw.demonstrator import task_skills
 from pbhw.dmp import DMP, SKILLS
+from pbhw.errors import ConfigError
 from pbhw.eval_protocol import ProtocolConfig
 from pbhw.no_blend import monolithic_skill, no_blend_policy, policy_state_dict
 from pbhw.policy import Policy, PolicyArtifactError, PolicyContext, load_policy
@@ -240,6 +241,24 @@ def test_train_cli_trains_then_transfers(tmp_path: Path) -> None:
     np.testing.assert_array_equal(dial.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
     dial_meta = json.loads((tmp_path / "blend-time" / "turn_dial.json").read_text())
     assert dial_meta["transferred_from"] == TASK and dial_meta["trained_episodes"] == 0
+
+
+def test_train_steps_write_into_train_out_not_the_shipped_policies(tmp_path: Path) -> None:
+    """``pbhw train --out DIR baseline1`` reads DIR's skills and writes DIR's artifact (the steps
+    once ignored --out and overwrote the shipped ones); a bad --mask names the entry."""
+    from pbhw.cli import main
+    from pbhw.policy import default_policies_dir
+
+    shipped = default_policies_dir() / "baseline1" / f"{TASK}.pt"
+    before = shipped.read_bytes()
+    _skillset(TASK, tmp_path)
+    assert main(["train", "--out", str(tmp_path), "baseline1", "--task", TASK]) == 0
+    policy = load_policy("baseline1", TASK, tmp_path)
+    assert policy.switch_s == {"reach": 1.0, "adjust": 0.8, "contact": 0.6}  # type: ignore[attr-defined]
+    assert shipped.read_bytes() == before
+    with pytest.raises(ConfigError, match="unknown entry 'b\\^q'"):
+        StateBlendConfig(mask="-b^q")
+    assert StateBlendConfig(mask="-b^f,-b^r").mask == "-b^f,-b^r"
 
 
 def test_training_starts_are_disjoint_from_the_evaluation_starts() -> None:
