@@ -21,6 +21,12 @@ is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
   short of the rocker (the transferred chain's contact ends 5–10 mm above it) and pushes too
   little scores 0 in every episode however close it came.
 
+Measured (turn_breaker, the shipped refinement, 16 × 8 episodes in baseline 1's chain, seed 0;
+``pbhw eval --task turn_breaker --method all --trials 25``): baseline 1 0/25 → 19/25; the
+blend-time transfer 0/25 → 10/25, with 5 reflexes (contact force over 60 N): its chain hands
+over lower than baseline 1's, and the press, a position target, then bears harder. The press
+is learnt for the chain it is refined in.
+
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
 """
