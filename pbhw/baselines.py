@@ -40,6 +40,7 @@ from pbhw.blending_state import BlendingState
 from pbhw.dmp import DMP
 from pbhw.errors import ArmError, ConfigError
 from pbhw.policy import (
+    Policy,
     PolicyAction,
     PolicyArtifactError,
     PolicyContext,
@@ -297,7 +298,7 @@ def train_baseline2(
     )  # fmt: skip
 
 
-def run_training_episode(runner: EpisodeRunner, policy: SkillSequencePolicy, index: int) -> EpisodeResult:
+def run_training_episode(runner: EpisodeRunner, policy: Policy, index: int) -> EpisodeResult:
     """``runner.run(policy, index)``, with an arm error that escapes the trial protocol's own
     recovery (e.g. a reflex again on every recovery while the finger is jammed in the part)
     scored as a failed episode (return −1, cause ``arm_error``) instead of ending training."""

@@ -16,16 +16,18 @@ is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
 * final skill: the episode's task progress from the reward sensor (the runner's progress in
   [0, 1] plus its success bonus), plus ``press_weight`` × the press made after the first touch
   (‖f_c‖ ≥ half the contact skill's goal force) along the demonstrated press, as a fraction of
-  it (:func:`demonstrated_press`), capped at ``press_cap``. The press term gives the search a gradient where
-  the reward sensor has none: the breaker reads only off / on, so a final skill that starts
-  short of the rocker (the transferred chain's contact ends 5–10 mm above it) and pushes too
-  little scores 0 in every episode however close it came.
+  it (:func:`demonstrated_press`), capped at ``press_cap``. The press term gives the search a
+  gradient where the reward sensor has none: the breaker reads only off / on, so a final skill
+  that starts short of the rocker (the transferred chain's contact ends 5–10 mm above it) and
+  pushes too little scores 0 in every episode however close it came.
 
-Measured (turn_breaker, the shipped refinement, 16 × 8 episodes in baseline 1's chain, seed 0;
-``pbhw eval --task turn_breaker --method all --trials 25``): baseline 1 0/25 → 19/25; the
-blend-time transfer 0/25 → 10/25, with 5 reflexes (contact force over 60 N): its chain hands
-over lower than baseline 1's, and the press, a position target, then bears harder. The press
-is learnt for the chain it is refined in.
+Measured (turn_breaker, seed 0, ``pbhw eval --task turn_breaker --method M --trials 25``): the
+skill set's final skill, refined in baseline 1's chain (16 × 8 episodes): baseline 1 0/25 →
+19/25, baseline 2 13/25 (11 contact reflexes). Run as it is in the blend-time transfer it gave
+10/25 with 10 reflexes: that chain hands over lower and sooner, and the press, a position
+target, then bears into the rocker's stop. The press is learnt for the chain it is refined
+in, so the blend-time transfer refines it once more in its own chain (``chain``,
+:data:`pbhw.train_cli.REFINED_IN_CHAIN`): 20/25, 2 reflexes.
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
@@ -46,7 +48,7 @@ from pbhw.baselines import SkillSequencePolicy, run_training_episode
 from pbhw.blending_state import BlendingState
 from pbhw.dmp import Demonstration
 from pbhw.errors import ConfigError
-from pbhw.policy import PolicyAction
+from pbhw.policy import Policy, PolicyAction, PolicyContext
 from pbhw.reps import REPS
 from pbhw.samples import FloatArray, RobotState
 from pbhw.task_skills import SkillSet
@@ -143,6 +145,35 @@ class SkillProbe:
         return -abs(self.f_end_N - self.goal_force_N) - over
 
 
+class _ProbedChain:
+    """Any policy over the skill set (e.g. a transferred blend) that feeds a :class:`SkillProbe`;
+    the active skill is the one with the largest blending ratio."""
+
+    def __init__(self, policy: Policy, probe: SkillProbe) -> None:
+        self.policy = policy
+        self.probe = probe
+
+    @property
+    def name(self) -> str:
+        return self.policy.name
+
+    @property
+    def primitives(self) -> tuple[str, ...]:
+        return self.policy.primitives
+
+    def check_artifact(self, task: str) -> None:
+        self.policy.check_artifact(task)
+
+    def reset(self, context: PolicyContext) -> None:
+        self.policy.reset(context)
+
+    def act(self, state: RobotState, s_t: BlendingState) -> PolicyAction:
+        out = self.policy.act(state, s_t)
+        active = max(out.ratios, key=lambda k: out.ratios[k]) if out.ratios else None
+        self.probe.observe(active, np.asarray(state.O_T_EE[:3, 3], dtype=float), s_t)
+        return out
+
+
 class _ProbedPolicy(SkillSequencePolicy):
     """Baseline 1's sequence that feeds a :class:`SkillProbe` every step."""
 
@@ -213,6 +244,7 @@ def refine_skill(
     checkpoint: str | Path | None = None,
     resume: bool = False,
     progress: Callable[[int, int, EpisodeResult | None], None] | None = None,
+    chain: Callable[[SkillSet], Policy] | None = None,
 ) -> Refinement:
     """Refine ``skills.dmps[skill]`` in place with REPS on its own reward (module docstring).
 
@@ -225,11 +257,18 @@ def refine_skill(
         seed: REPS seed; episode i of the refinement is trial i of the runner.
         checkpoint, resume: JSON checkpoint after every episode; continue from it.
         progress: Called with (episodes done, total, last result).
+        chain: The final skill only: the policy its episodes run, built from the skill set with
+            the sampled weights (default: baseline 1's sequence). The press is learnt for the
+            chain that hands over to it (:data:`TRANSFER_REFINE`).
     """
     cfg = cfg or RefineConfig()
     order = skills.skills
     if skill not in order:
         raise ConfigError("refine.skill", f"{skill!r} is not a skill of {skills.task}: {list(order)}")
+    if chain is not None and skill != order[-1]:
+        raise ConfigError(
+            "refine.chain", f"only the final skill ({order[-1]}) is refined in another chain, not {skill}"
+        )
     dmp = skills.dmps[skill]
     final = skill == order[-1]
     k = order.index(skill)
@@ -276,7 +315,11 @@ def refine_skill(
         for j in range(len(returns), cfg.samples):
             dmp.set_params(np.asarray(batch[j]))
             probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
-            policy = _ProbedPolicy("baseline1", skills, switch, probe)
+            policy: Policy = (
+                _ProbedPolicy("baseline1", skills, switch, probe)
+                if chain is None
+                else _ProbedChain(chain(skills), probe)
+            )
             result = run_training_episode(run, policy, reps.iteration * cfg.samples + j)
             r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
             if result.cause in FAILURE_CAUSES:

@@ -11,13 +11,17 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    :func:`pbhw.train_skills_cli.train_skill_set` records the scripted demonstrations (into
    ``out/demonstrations``), fits a DMP per skill and writes ``<out>/skills/<task>.pt``. For
    turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
-   and only the final skill is trained (transfer, Fig. 3).
+   and only the final skill is trained (transfer, Fig. 3): fitted to the task's
+   demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
+   (turn_breaker), REPS-refined in baseline 1's chain.
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
    ``blend-state`` (imitation of the time strategy at its sequential prior, then SAC on
    s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
-   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there.
+   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. The
+   blend-time transfer refines its final skill once more in its own chain
+   (:data:`REFINED_IN_CHAIN`).
 3. A short check of the final policy (``--check-trials``, on training starts after the
    training episodes, never the evaluation's), then the artifact
    ``<out>/<method>/<task>.pt`` + ``.json`` with provenance (command, seed, git commit, final
@@ -223,13 +227,52 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
         TRAINERS[method](SOURCE_TASK, args)
         source = load_policy(method, SOURCE_TASK, args.out)
     assert isinstance(source, BlendPolicy)
+    refined = _refine_final_in_chain(method, task, skills, source, args)
     policy = BlendPolicy(method, task, skills.fresh_dmps(), source.strategy)
     metrics = _check(policy, task, args, 0)
-    prov = _provenance(args, wall0, transferred_from=SOURCE_TASK, trained_episodes=0,
-                       skills=skills.provenance.get("trained_skills"), final_metrics=metrics)  # fmt: skip
+    episodes = refined["final_skill_refined_in_chain"]["episodes"] if refined else 0
+    prov = _provenance(args, wall0, transferred_from=SOURCE_TASK, trained_episodes=episodes,
+                       skills=skills.provenance.get("trained_skills"), final_metrics=metrics,
+                       **refined)  # fmt: skip
     pt, meta = write_artifact(args.out, method, task, policy.state_dict(), prov)
     _say(args, f"wrote {pt} and {meta} ({method}: {SOURCE_TASK} strategy over the {task} skills)")
     return prov
+
+
+REFINED_IN_CHAIN = ("blend-time",)
+"""Transfers whose final skill is REPS-refined again in their own chain (with the task's
+:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry): the skill set's final skill was refined in
+baseline 1's chain, and the time blend hands over lower and sooner; on the breaker it then
+pressed into the rocker's stop (a contact reflex in 10 of 25 trials, 10/25 successes).
+blend-state is not: on dial and breaker it never leaves reach, so its final skill never runs."""
+
+
+def _refine_final_in_chain(
+    method: str, task: str, skills: Any, source: Any, args: argparse.Namespace
+) -> dict[str, Any]:
+    """Refine ``skills``' final skill in place in ``method``'s transferred chain (see
+    :data:`REFINED_IN_CHAIN`); returns its provenance entries (none if not refined)."""
+    from pbhw.blend_policy import BlendPolicy
+    from pbhw.skill_refinement import TRANSFER_REFINE, refine_skill
+    from pbhw.skill_sequence import skill_demonstrations
+
+    cfg = TRANSFER_REFINE.get(task)
+    if method not in REFINED_IN_CHAIN or cfg is None:
+        return {}
+    final = skills.final_skill
+    demos = skill_demonstrations(_demonstrations(task, args, method), final)
+    with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:
+        res = refine_skill(
+            skills, final, _runner(task, args), cfg, demos=demos, seed=args.seed,
+            checkpoint=args.work / task / f"{method}.refine.json", resume=args.resume, progress=progress,
+            chain=lambda s: BlendPolicy(method, task, s.fresh_dmps(), source.strategy),
+        )  # fmt: skip
+    return {
+        "final_skill_refined_in_chain": {
+            "config": _asdict(cfg), "episodes": len(res.curve.rows), "mean_return_per_iteration": res.mean_returns,
+            "kl_per_update": res.kl, "wall_s": res.wall_s,
+        }
+    }  # fmt: skip
 
 
 def _asdict(cfg: Any) -> dict[str, Any]:
@@ -262,21 +305,27 @@ def _finish(
     return prov
 
 
+def _demonstrations(task: str, args: argparse.Namespace, who: str) -> Any:
+    """The task's successful demonstrations in ``out/demonstrations/<task>``, recorded first
+    (10, seeded) when there are none."""
+    from pbhw.demonstrator import load_demonstrations, record_demonstrations
+
+    demos_dir = DEMOS_DIR / task
+    if not sorted(demos_dir.glob("demo_*.h5")):
+        _say(args, f"{who}: recording the {task} demonstrations into {demos_dir}")
+        record_demonstrations(task, n=10, seed=args.seed, out_dir=demos_dir.parent)
+    recorded = load_demonstrations(demos_dir)
+    if not recorded:
+        raise ConfigError(f"train.{who}", f"no successful demonstrations in {demos_dir}")
+    return recorded
+
+
 def train_no_blend_step(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.demonstrator import load_demonstrations
     from pbhw.no_blend import NoBlendConfig, fit_monolithic, train_no_blend
 
     wall0 = time.perf_counter()
     ensure_skills(task, args)
-    demos_dir = DEMOS_DIR / task
-    if not sorted(demos_dir.glob("demo_*.h5")):
-        from pbhw.demonstrator import record_demonstrations
-
-        _say(args, f"no-blend: recording the {task} demonstrations into {demos_dir}")
-        record_demonstrations(task, n=10, seed=args.seed, out_dir=demos_dir.parent)
-    recorded = load_demonstrations(demos_dir)
-    if not recorded:
-        raise ConfigError("train.no-blend", f"no successful demonstrations in {demos_dir}")
+    recorded = _demonstrations(task, args, "no-blend")
     dmp = fit_monolithic(recorded)
     iterations, samples = _budget(args, NoBlendConfig().iterations)
     cfg = NoBlendConfig(iterations=iterations, samples=samples)

@@ -19,7 +19,7 @@ from pbhw.blending_state import SIZES, BlendingState, Entry
 from pbhw.dmp import DMP, SKILLS, Demonstration
 from pbhw.errors import ConfigError
 from pbhw.eval_protocol import ProtocolConfig
-from pbhw.policy import PolicyArtifactError, PolicyContext, load_policy
+from pbhw.policy import PolicyAction, PolicyArtifactError, PolicyContext, load_policy
 from pbhw.samples import RobotState
 from pbhw.skill_refinement import (
     TRANSFER_REFINE,
@@ -268,6 +268,36 @@ def test_final_skill_press_term_counts_only_the_press_after_the_touch_along_the_
     sideways[touch_at:, 2] = sideways[touch_at, 2]
     sideways[touch_at:, 0] += np.linspace(0.0, 0.02, 21 - touch_at)
     assert run(sideways, force) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_final_skill_refined_in_another_chain_is_scored_on_what_that_chain_runs(tmp_path: Path) -> None:
+    """``refine_skill(chain=...)`` runs its episodes with the given policy (a transferred blend
+    in ``pbhw train``) and the probe follows that policy's dominant skill; a non-final skill
+    cannot be refined so."""
+    from pbhw.skill_refinement import _ProbedChain
+
+    class _Fixed:
+        name, primitives = "blend-time", ("contact", "turn_breaker")
+
+        def __init__(self, ratios: dict[str, float]) -> None:
+            self.ratios = ratios
+
+        def check_artifact(self, task: str) -> None: ...
+
+        def reset(self, context: PolicyContext) -> None: ...
+
+        def act(self, state: RobotState, s_t: BlendingState) -> PolicyAction:
+            return PolicyAction(np.zeros(3), self.ratios)
+
+    seen = []
+    for ratios in ({"contact": 0.6, "turn_breaker": 0.4}, {"contact": 0.3, "turn_breaker": 0.7}):
+        probe = SkillProbe("turn_breaker")
+        _ProbedChain(_Fixed(ratios), probe).act(_state(0.0, np.array([0.5, 0.0, 0.2])), BlendingState(0.0))
+        seen.append(probe.y_end is not None)
+    assert seen == [False, True]  # observed only while the final skill dominates
+    skills = _skillset("turn_breaker")
+    with pytest.raises(ConfigError, match="only the final skill"):
+        refine_skill(skills, "adjust", _PointMassRunner(np.zeros(3)), RefineConfig(), chain=lambda s: _Fixed({}))  # type: ignore[arg-type]
 
 
 def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skills_are_not() -> None:
