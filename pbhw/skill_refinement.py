@@ -72,10 +72,6 @@ def demonstrated_offset(demos: Sequence[Demonstration], src: str) -> FloatArray:
     return np.asarray(np.mean(offs, axis=0))
 
 
-TRANSFER_REFINE: dict[str, RefineConfig] = {}
-"""Filled below: the default refinement of a transferred task's final skill, per task."""
-
-
 def demonstrated_press(demos: Sequence[Demonstration]) -> FloatArray:
     """Mean over demonstrations of the press [m] (3,): the displacement from the skill's first
     sample (the touch) to its sample farthest from it."""
@@ -145,9 +141,10 @@ class SkillProbe:
         return -abs(self.f_end_N - self.goal_force_N) - over
 
 
-class _ProbedChain:
-    """Any policy over the skill set (e.g. a transferred blend) that feeds a :class:`SkillProbe`;
-    the active skill is the one with the largest blending ratio."""
+class _Probed:
+    """A policy over the skill set (baseline 1's sequence, a transferred blend) that feeds a
+    :class:`SkillProbe` every step; the active skill is the one with the largest ratio (the
+    sequence's ratios are one-hot on its running skill)."""
 
     def __init__(self, policy: Policy, probe: SkillProbe) -> None:
         self.policy = policy
@@ -174,19 +171,6 @@ class _ProbedChain:
         return out
 
 
-class _ProbedPolicy(SkillSequencePolicy):
-    """Baseline 1's sequence that feeds a :class:`SkillProbe` every step."""
-
-    def __init__(self, method: str, skills: SkillSet, switch_s: Mapping[str, float], probe: SkillProbe) -> None:
-        super().__init__(method, skills, switch_s)
-        self.probe = probe
-
-    def act(self, state: RobotState, s_t: BlendingState) -> PolicyAction:
-        out = super().act(state, s_t)
-        self.probe.observe(self.active_skill, np.asarray(state.O_T_EE[:3, 3], dtype=float), s_t)
-        return out
-
-
 @dataclass(frozen=True)
 class RefineConfig:
     """Budget and search of one skill's refinement.
@@ -200,9 +184,8 @@ class RefineConfig:
         failure_cost: Subtracted after a safety stop or reflex.
         margin_s: Extra policy time after a non-final skill ends [s].
         press_weight: Weight of the final skill's press term (module docstring) [-].
-        press_cap: Its cap, in demonstrated presses: above 1 the search keeps a margin (the
-            breaker's rocker latched on in training episodes pressed just to the demonstrated
-            depth, and not from starts a few mm higher) [-].
+        press_cap: Its cap, in demonstrated presses [-] (on the breaker it was not reached in
+            the first 6 updates: their returns equal those with a cap of 1).
     """
 
     iterations: int = 3
@@ -220,6 +203,17 @@ class RefineConfig:
             raise ConfigError(
                 "refine", f"need iterations >= 1, samples >= 2, rel_std >= 0, abs_std > 0; got {asdict(self)}"
             )
+
+
+TRANSFER_REFINE: dict[str, RefineConfig] = {
+    # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
+    # updates. Not the dial: there the transferred chain leaves the finger ~8 mm beside and
+    # ~18 mm along the fin from where the demonstrations touched it, and neither this search
+    # nor a wider one (rel_std 0.2, abs_std 12 mm: more reflexes) raised the mean return.
+    "turn_breaker": RefineConfig(iterations=16, samples=8),
+}
+"""The default refinement of a transferred task's final skill, per task (regression only where
+there is no entry)."""
 
 
 @dataclass
@@ -315,11 +309,8 @@ def refine_skill(
         for j in range(len(returns), cfg.samples):
             dmp.set_params(np.asarray(batch[j]))
             probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
-            policy: Policy = (
-                _ProbedPolicy("baseline1", skills, switch, probe)
-                if chain is None
-                else _ProbedChain(chain(skills), probe)
-            )
+            inner = SkillSequencePolicy("baseline1", skills, switch) if chain is None else chain(skills)
+            policy = _Probed(inner, probe)
             result = run_training_episode(run, policy, reps.iteration * cfg.samples + j)
             r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
             if result.cause in FAILURE_CAUSES:
@@ -362,14 +353,3 @@ def refine_skills(
         )  # fmt: skip
         metrics[name] = {"mean_return_per_iteration": res.mean_returns, "kl_per_update": res.kl, "wall_s": res.wall_s}
     return metrics
-
-
-TRANSFER_REFINE.update(
-    {
-        # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
-        # updates. Not the dial: there the transferred chain leaves the finger ~8 mm beside and
-        # ~18 mm along the fin from where the demonstrations touched it, and neither this search
-        # nor a wider one (rel_std 0.2, abs_std 12 mm: more reflexes) raised the mean return.
-        "turn_breaker": RefineConfig(iterations=16, samples=8),
-    }
-)

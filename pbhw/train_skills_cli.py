@@ -36,9 +36,12 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pbhw.policy import default_policies_dir
+
+if TYPE_CHECKING:
+    from pbhw.skill_refinement import RefineConfig
 
 DEFAULT_DEMOS_DIR = Path("out/demonstrations")
 DEFAULT_TRAIN_DIR = Path("out/train")
@@ -103,7 +106,7 @@ def refine_config(
     samples: int | None = None,
     rel_std: float | None = None,
     abs_std: float | None = None,
-) -> Any:
+) -> RefineConfig | None:
     """The REPS refinement of a skill-set training (a :class:`pbhw.skill_refinement.RefineConfig`,
     or None for regression only). Default: a transferred task's final skill is refined with
     that task's :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry (its reward sensor is all

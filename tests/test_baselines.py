@@ -274,7 +274,7 @@ def test_a_final_skill_refined_in_another_chain_is_scored_on_what_that_chain_run
     """``refine_skill(chain=...)`` runs its episodes with the given policy (a transferred blend
     in ``pbhw train``) and the probe follows that policy's dominant skill; a non-final skill
     cannot be refined so."""
-    from pbhw.skill_refinement import _ProbedChain
+    from pbhw.skill_refinement import _Probed
 
     class _Fixed:
         name, primitives = "blend-time", ("contact", "turn_breaker")
@@ -292,7 +292,7 @@ def test_a_final_skill_refined_in_another_chain_is_scored_on_what_that_chain_run
     seen = []
     for ratios in ({"contact": 0.6, "turn_breaker": 0.4}, {"contact": 0.3, "turn_breaker": 0.7}):
         probe = SkillProbe("turn_breaker")
-        _ProbedChain(_Fixed(ratios), probe).act(_state(0.0, np.array([0.5, 0.0, 0.2])), BlendingState(0.0))
+        _Probed(_Fixed(ratios), probe).act(_state(0.0, np.array([0.5, 0.0, 0.2])), BlendingState(0.0))
         seen.append(probe.y_end is not None)
     assert seen == [False, True]  # observed only while the final skill dominates
     skills = _skillset("turn_breaker")
@@ -314,9 +314,10 @@ def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skil
 
 
 def _probed(skills: SkillSet, probe: SkillProbe) -> SkillSequencePolicy:
-    from pbhw.skill_refinement import _ProbedPolicy
+    from pbhw.skill_refinement import _Probed
 
-    return _ProbedPolicy("baseline1", skills, {"reach": 1.0, "adjust": 1.4, "contact": 0.7}, probe)
+    inner = SkillSequencePolicy("baseline1", skills, {"reach": 1.0, "adjust": 1.4, "contact": 0.7})
+    return _Probed(inner, probe)  # type: ignore[return-value]
 
 
 def test_shipped_baseline_artifacts_load_through_pbhw_policy_alone() -> None:
