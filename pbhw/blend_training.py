@@ -425,8 +425,17 @@ class StateBlendConfig:
         anchor_steps: Imitation steps on the teacher's data after every SAC update (0: none), a
             behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor (18
             episodes, 1900 updates) ended at 0/10 check successes where the teacher had 6/6.
-        sac: SAC hyper-parameters (its seed is set from the training seed): a low entropy
-            target (−5 nats per primitive) and actor step size keep SAC near the imitated policy.
+        teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
+            hands over from reach when the demonstrations' reach had covered this fraction of its
+            path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the
+            other skills keep their demonstrated durations). At the demonstrated end the arm has
+            been still for half a second: s_t no longer changes, and the network learnt the
+            hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
+            never left reach (0/25 on dial and breaker); with 0.6 (1.17 s) it does.
+        geometry_copies: Copies of the teacher's states in the imitation data with the object's
+            shape varied (:func:`geometry_augmented`; 0: none).
+        geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
+        geometry_box_px: Largest shift [px] of a plane's box centre in a copy.
     """
 
     teacher_episodes: int = 16
@@ -439,6 +448,10 @@ class StateBlendConfig:
     critic_warmup: int = 1000
     updates_per_step: int = 1
     anchor_steps: int = 1
+    teacher_reach_path_fraction: float = 0.6
+    geometry_copies: int = 8
+    geometry_offset_m: float = 0.06
+    geometry_box_px: float = 40.0
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -448,6 +461,11 @@ class StateBlendConfig:
     def __post_init__(self) -> None:
         if self.teacher_episodes < 1 or self.episodes < 0 or self.decision_every < 1:
             raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
+        if self.geometry_copies < 0 or not (self.geometry_offset_m >= 0 and self.geometry_box_px >= 0):
+            raise ConfigError("train.blend-state.geometry", "copies, offset and box range must be >= 0")
+        fraction = self.teacher_reach_path_fraction
+        if not 0.0 < fraction <= 1.0:
+            raise ConfigError("train.blend-state.teacher_reach_path_fraction", f"must be in (0, 1], got {fraction}")
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 
@@ -474,6 +492,53 @@ class _Imitation:
         """Mean total-variation distance between the actor's blend and the teacher's."""
         with torch.no_grad():
             return float(0.5 * (self.actor.blend(self.obs) - self.target).abs().sum(-1).mean())
+
+
+def geometry_augmented(
+    states: FloatArray, ratios: FloatArray, cfg: StateBlendConfig, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray]:
+    """The teacher's (states, ratios) and ``cfg.geometry_copies`` copies of them as if the
+    object were shaped otherwise, each copy with its own draw:
+
+    * where the teacher ran reach (primitive 0), the *near*-plane entries move: d^n by an offset
+      (uniform within ``geometry_offset_m`` per axis), b^n's centre by up to
+      ``geometry_box_px`` and its size by a factor in [0.5, 1.5];
+    * everywhere else the *far*-plane entries move the same way (d^f, b^f), or, in half the
+      copies, are lost (invalid, as when the far part leaves the finger camera's view), and
+      b^n's size is scaled (b^n's centre and d^n, which end adjust, stay exact).
+
+    The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
+    contact) so stay exact, but the network cannot key on what one object has and another has
+    not: the fixed offset between its far and near parts, the size of its near part, the moment
+    its far part leaves the view (the causes of a transferred state blend that never left
+    reach, or never left adjust). Invalid (zeroed) entries stay zero."""
+    out_s, out_r = [states], [ratios]
+    reach = np.argmax(ratios, axis=1) == 0
+
+    def move(s: FloatArray, rows: Any, box: str, dist: str | None) -> None:
+        bs, bflag = BlendingState.vector_slice(box)
+        on_b = rows & (s[:, bflag] > 0)
+        s[on_b, bs.start + 2 : bs.stop] *= rng.uniform(0.5, 1.5)
+        if dist is None:
+            return
+        ds, dflag = BlendingState.vector_slice(dist)
+        s[on_b, bs.start : bs.start + 2] += rng.uniform(-cfg.geometry_box_px, cfg.geometry_box_px, 2)
+        s[rows & (s[:, dflag] > 0), ds] += rng.uniform(-cfg.geometry_offset_m, cfg.geometry_offset_m, 3)
+
+    for _ in range(cfg.geometry_copies):
+        s = states.copy()
+        move(s, reach, "b_n", "d_n")
+        if rng.random() < 0.5:
+            move(s, ~reach, "b_f", "d_f")
+        else:
+            for name in ("b_f", "d_f"):
+                values, flag = BlendingState.vector_slice(name)
+                s[~reach, values] = 0.0
+                s[~reach, flag] = 0.0
+        move(s, ~reach, "b_n", None)
+        out_s.append(s)
+        out_r.append(ratios)
+    return np.concatenate(out_s), np.concatenate(out_r)
 
 
 def _imitate(imitation: _Imitation, cfg: StateBlendConfig) -> float:
@@ -580,15 +645,18 @@ def train_state_blending(
             done_eps += 1
             save()
             progress(done_eps, total, result)
+        imitated = geometry_augmented(
+            np.asarray(teacher_states), np.asarray(teacher_ratios), cfg, np.random.default_rng(seed)
+        )
         if phase == "teacher":
-            st = np.asarray(teacher_states)
+            st = imitated[0]
             agent.set_normalization(st.mean(axis=0), np.maximum(st.std(axis=0), 1e-2))
-            bc_tv = _imitate(_Imitation(agent, st, np.asarray(teacher_ratios), cfg.bc_lr, seed), cfg)
+            bc_tv = _imitate(_Imitation(agent, *imitated, cfg.bc_lr, seed), cfg)
             for _ in range(cfg.critic_warmup):
                 agent.update(update_actor=False)
             phase = "sac"
             save()
-        anchor = _Imitation(agent, np.asarray(teacher_states), np.asarray(teacher_ratios), cfg.bc_lr, seed + 1)
+        anchor = _Imitation(agent, *imitated, cfg.bc_lr, seed + 1)
         while done_eps < total:
             result, n, _, _ = _run_sac_episode(env, agent, agent_choice)
             for _ in range(n * cfg.updates_per_step):

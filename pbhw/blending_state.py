@@ -114,6 +114,12 @@ class BlendingState:
     def size() -> int:
         return sum(SIZES.values()) + len(ENTRIES)
 
+    @staticmethod
+    def vector_slice(name: str) -> tuple[slice, int]:
+        """Where entry ``name`` lies in :meth:`vector`: its values' slice and its flag's index."""
+        start = sum(SIZES[e] for e in ENTRIES[: ENTRIES.index(name)])
+        return slice(start, start + SIZES[name]), sum(SIZES.values()) + ENTRIES.index(name)
+
     def vector(self, mask: AblationMask | None = None) -> FloatArray:
         """The flat state (see the module docstring), masked entries and invalid ones zeroed."""
         mask = mask or AblationMask()

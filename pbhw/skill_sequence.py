@@ -155,6 +155,24 @@ def per_demonstration_rmse(skill: str | Skill, demos: Sequence[Demonstration], *
     return [reproduction_rmse(fit_skill(skill, [d], **kwargs), d)[1] for d in demos]
 
 
+def mean_path_time_s(recorded: Sequence[RecordedDemonstration], skill: str, fraction: float) -> float:
+    """Mean time [s] the ``skill`` segments of ``recorded`` take until their end-effector path
+    has covered ``fraction`` (0–1] of its length (1: the whole segment, its duration)."""
+    if not 0.0 < fraction <= 1.0:
+        raise ConfigError("path_fraction", f"must be in (0, 1], got {fraction}")
+    times = []
+    for demo in skill_demonstrations(recorded, skill):
+        steps = np.linalg.norm(np.diff(demo.y, axis=0), axis=1)
+        if fraction == 1.0 or steps.sum() <= 0.0:
+            times.append(len(demo.y) * demo.dt_s)
+            continue
+        covered = np.cumsum(steps) / steps.sum()
+        times.append((int(np.argmax(covered >= fraction)) + 1) * demo.dt_s)
+    if not times:
+        raise ConfigError("path_fraction", f"no {skill!r} segment in the demonstrations")
+    return float(np.mean(times))
+
+
 def mean_durations(recorded: Sequence[RecordedDemonstration]) -> dict[str, float]:
     """Mean demonstrated duration [s] of each skill."""
     out: dict[str, list[float]] = {}

@@ -190,29 +190,34 @@ def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
 
 def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
     from pbhw.blend_training import StateBlendConfig, TimeBlendConfig, time_strategy, train_state_blending
+    from pbhw.skill_sequence import mean_path_time_s
 
     wall0 = time.perf_counter()
     skills = ensure_skills(task, args)
     if task != SOURCE_TASK:
         return transfer_blend("blend-state", task, skills, args, wall0)
-    # The imitation teacher is the time strategy at its sequential prior (the demonstrated
-    # schedule of the skills), not the REPS-refined blend-time policy: the two learners stay
-    # independent (and can run side by side).
-    teacher = time_strategy([skills.durations_s[s] for s in skills.skills], TimeBlendConfig())
     defaults = StateBlendConfig()
     cfg = StateBlendConfig(
         episodes=defaults.episodes if args.episodes is None else args.episodes,
         mask=defaults.mask if args.mask is None else args.mask,
     )
+    # The imitation teacher is the time strategy at its sequential prior (the demonstrated
+    # schedule, reach handed over earlier: StateBlendConfig.teacher_reach_path_fraction), not
+    # the REPS-refined blend-time policy: the two learners stay independent (and can run side
+    # by side).
+    durations = dict(skills.durations_s)
+    durations["reach"] = mean_path_time_s(
+        _demonstrations(task, args, "blend-state"), "reach", cfg.teacher_reach_path_fraction
+    )
+    teacher = time_strategy([durations[s] for s in skills.skills], TimeBlendConfig())
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
             task, skills.fresh_dmps(), teacher, _runner(task, args), cfg, seed=args.seed,
             checkpoint=args.work / task / "blend-state.ckpt.pt", resume=args.resume, progress=progress,
         )  # fmt: skip
     metrics = _check(out.policy, task, args, out.episodes)
-    return _finish(
-        out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": "time strategy at its sequential prior"}
-    )
+    teacher_doc = {"kind": "time strategy at its sequential prior", "durations_s": durations}
+    return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": teacher_doc})
 
 
 def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace, wall0: float) -> dict[str, Any]:

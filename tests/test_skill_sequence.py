@@ -4,6 +4,7 @@ evaluation's protocol, checked against the simulator's press point and the rewar
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from pbhw.baselines import baseline1
 from pbhw.blending_state import BlendingState
 from pbhw.demonstrator import RecordedDemonstration, load_demonstrations, press_point, record_demonstrations
 from pbhw.dmp import DMP
+from pbhw.errors import ConfigError
 from pbhw.eval_protocol import TrialRunner, TrialSpec
 from pbhw.policy import PolicyAction
 from pbhw.rig import open_rig, resolve_config
@@ -21,6 +23,7 @@ from pbhw.skill_sequence import (
     fit_skill,
     fit_skills,
     mean_durations,
+    mean_path_time_s,
     per_demonstration_rmse,
     reproduction_rmse,
     skill_demonstrations,
@@ -113,3 +116,18 @@ def test_force_goal_is_taken_at_the_touch_tick(recorded: list[RecordedDemonstrat
     before it (~0.1–2 N): a few N, as the operator's touch threshold."""
     dmp = fit_skill("contact", skill_demonstrations(recorded, "contact"))
     assert np.linalg.norm(dmp.goals["f_c"]) >= 2.5
+
+
+def test_path_time_is_where_the_path_length_reaches_the_fraction(recorded: list[RecordedDemonstration]) -> None:
+    whole = mean_path_time_s(recorded, "reach", 1.0)
+    assert whole == pytest.approx(mean_durations(recorded)["reach"], abs=0.01)  # one policy period
+    times = [mean_path_time_s(recorded, "reach", q) for q in (0.25, 0.5, 0.7, 0.9)]
+    assert all(a < b for a, b in itertools.pairwise(times)) and times[-1] < whole
+    # at that time each segment's travelled length first reaches the fraction of its whole
+    for one in recorded:
+        (demo,) = skill_demonstrations([one], "reach")
+        k = round(mean_path_time_s([one], "reach", 0.7) / demo.dt_s)
+        travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(demo.y, axis=0), axis=1))])
+        assert travelled[k] >= 0.7 * travelled[-1] > travelled[k - 1]
+    with pytest.raises(ConfigError, match="path_fraction"):
+        mean_path_time_s(recorded, "reach", 0.0)

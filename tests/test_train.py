@@ -15,6 +15,7 @@ from pbhw.blend_policy import BlendPolicy, write_artifact
 from pbhw.blend_training import (
     StateBlendConfig,
     TimeBlendConfig,
+    geometry_augmented,
     ratios_to_action,
     sequential_theta,
     time_strategy,
@@ -274,3 +275,63 @@ def test_training_starts_are_disjoint_from_the_evaluation_starts() -> None:
     train_starts = {tuple(start_position(center, size, train.run_seed, i).round(9)) for i in range(100)}
     assert not eval_starts & train_starts
     assert tuple(start_position(center, size, check.run_seed, 3).round(9)) in eval_starts
+
+
+def test_vector_slice_locates_each_entry_and_its_flag() -> None:
+    from pbhw.blending_state import ENTRIES, SIZES
+
+    entries = {n: Entry(np.arange(SIZES[n], dtype=float) + 10.0 * i, 0.0, n != "p_c") for i, n in enumerate(ENTRIES)}
+    vec = BlendingState(0.0, entries).vector()
+    for i, name in enumerate(ENTRIES):
+        values, flag = BlendingState.vector_slice(name)
+        assert vec[flag] == (0.0 if name == "p_c" else 1.0)
+        expected = np.zeros(SIZES[name]) if name == "p_c" else np.arange(SIZES[name]) + 10.0 * i
+        np.testing.assert_array_equal(vec[values], expected)
+
+
+def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() -> None:
+    rng = np.random.default_rng(3)
+    n = 40
+    states = rng.uniform(1.0, 2.0, size=(n, BlendingState.size()))
+    states[:, -6:] = 1.0  # all entries valid ...
+    dn, dn_flag = BlendingState.vector_slice("d_n")
+    states[:5, dn], states[:5, dn_flag] = 0.0, 0.0  # ... but d^n in the first five reach states
+    df, df_flag = BlendingState.vector_slice("d_f")
+    bf, bf_flag = BlendingState.vector_slice("b_f")
+    bn, _ = BlendingState.vector_slice("b_n")
+    ratios = np.zeros((n, 4))
+    ratios[:20, 0] = 1.0  # reach, then adjust
+    ratios[20:, 1] = 1.0
+    cfg = StateBlendConfig(geometry_copies=12, geometry_offset_m=0.05, geometry_box_px=30.0)
+    aug_s, aug_r = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
+    assert aug_s.shape == (13 * n, states.shape[1]) and np.array_equal(aug_r, np.tile(ratios, (13, 1)))
+    np.testing.assert_array_equal(aug_s[:n], states)
+    lost = 0
+    for c in range(1, 13):
+        copy = aug_s[c * n : (c + 1) * n]
+        moved = copy - states
+        # reach: d^n moved by one offset (invalid rows untouched), the far plane exact
+        off = moved[5, dn]
+        assert np.all(np.abs(off) <= 0.05) and np.any(off != 0)
+        np.testing.assert_allclose(moved[5:20, dn], np.tile(off, (15, 1)))
+        np.testing.assert_array_equal(copy[:5, dn], 0.0)
+        np.testing.assert_array_equal(moved[:20, df], 0.0)
+        np.testing.assert_array_equal(moved[:20, bf], 0.0)
+        # after reach: d^n and b^n's centre exact, b^n's size scaled by one factor in [0.5, 1.5] ...
+        np.testing.assert_array_equal(moved[20:, dn], 0.0)
+        np.testing.assert_array_equal(moved[20:, bn.start : bn.start + 2], 0.0)
+        scale = copy[20:, bn.start + 2 : bn.stop] / states[20:, bn.start + 2 : bn.stop]
+        assert np.allclose(scale, scale[0, 0]) and 0.5 <= scale[0, 0] <= 1.5
+        # ... and the far plane either moved by one offset or lost (zeroed, flags off)
+        if copy[20, df_flag] == 0.0:
+            lost += 1
+            assert np.all(copy[20:, df] == 0.0) and np.all(copy[20:, bf] == 0.0) and np.all(copy[20:, bf_flag] == 0.0)
+        else:
+            np.testing.assert_allclose(moved[20:, df], np.tile(moved[20, df], (20, 1)))
+            assert np.any(moved[20, df] != 0)
+    assert 0 < lost < 12
+    assert geometry_augmented(states, ratios, StateBlendConfig(geometry_copies=0), rng)[0].shape == states.shape
+    with pytest.raises(ConfigError, match="geometry"):
+        StateBlendConfig(geometry_copies=-1)
+    with pytest.raises(ConfigError, match="teacher_reach_path_fraction"):
+        StateBlendConfig(teacher_reach_path_fraction=0.0)
