@@ -25,18 +25,23 @@ cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential pri
 its rollouts visit and the ratios it chose there, also put in the replay buffer as actions), the
 critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
 SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
+The imitation data are the teacher's states and copies of them with the object's geometry
+varied plane by plane (:func:`geometry_augmented`), so that what the network learns on the cap
+is the hand-overs, not the cap's shape, and transfers (paper Fig. 3).
 
 Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
 eval --method blend-state --method blend-time --trials 100``, run seed 0): blend-time, 4 × 8
 REPS episodes in 205 s (32/32 training successes), **100/100** (Wilson 95 % 0.96–1.00),
 5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²; blend-state, 16 teacher + 16 SAC episodes
-in 226 s (32/32), **97/100** (0.92–0.99; three timeouts where the network hesitates between
-skills in contact), 5.86 ± 1.12 s, 1.03/0.24/1.00 m/s². Baseline 1 on the first 25 of those
-starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach
-short from the start cube's low corner, three reflexes). Both blends started from baseline 2's
-schedule instead (prior and teacher) were as fast (3.3–3.9 s) but inherited its low-start
-collisions (21/25, 22/25), so they start from the demonstrated one. Transfer of the strategies
-to turn_dial fails: the state network, trained on the cap, never hands over from reach there.
+in 281 s (32/32), **99/100** (0.95–1.00; one safety stop at 35 N in contact), 5.33 ± 1.49 s,
+0.94/0.23/0.89 m/s². Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2
+22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's low
+corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
+teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
+they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
+of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`). Transferred to the breaker
+the state blend succeeds 7/25 before its final skill is refined in its chain; to the dial
+0/25.
 """
 
 from __future__ import annotations
@@ -431,7 +436,9 @@ class StateBlendConfig:
             other skills keep their demonstrated durations). At the demonstrated end the arm has
             been still for half a second: s_t no longer changes, and the network learnt the
             hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
-            never left reach (0/25 on dial and breaker); with 0.6 (1.17 s) it does.
+            never left reach (0/25 on dial and breaker). With 0.6 (1.17 s) and the geometry
+            copies below it does: breaker 7/25 on the evaluation's starts (each change alone
+            still left it in reach, 0/6); open_cap 99/100, 5.33 s (was 97/100, 5.86 s).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.

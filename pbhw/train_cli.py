@@ -249,7 +249,9 @@ REFINED_IN_CHAIN = ("blend-time",)
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry): the skill set's final skill was refined in
 baseline 1's chain, and the time blend hands over lower and sooner; on the breaker it then
 pressed into the rocker's stop (a contact reflex in 10 of 25 trials, 10/25 successes).
-blend-state is not: on dial and breaker it never leaves reach, so its final skill never runs."""
+blend-state is not: refined so (16 × 8 episodes, 1379 s) the mean return per update did not
+rise (−2.1 … 0.5, no trend), and the breaker fell from 7/25 to 4/25; its failures begin before
+the final skill (adjust stalls between reach and adjust, presses handed over off the rocker)."""
 
 
 def _refine_final_in_chain(
