@@ -438,7 +438,8 @@ class StateBlendConfig:
             hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
             never left reach (0/25 on dial and breaker). With 0.6 (1.17 s) and the geometry
             copies below it does: breaker 7/25 on the evaluation's starts (each change alone
-            still left it in reach, 0/6); open_cap 99/100, 5.33 s (was 97/100, 5.86 s).
+            still left it in reach: 0/6 and 0/8 on other starts); open_cap 99/100, 5.33 s
+            (was 97/100, 5.86 s).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
