@@ -40,7 +40,8 @@ corner, three reflexes). Both blends started from baseline 2's schedule instead 
 teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
 they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
 of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`). Transferred to the breaker
-the state blend succeeds 7/25 before its final skill is refined in its chain; to the dial
+the state blend succeeds 7/25 (its final skill as refined in baseline 1's chain; refined again
+in the state chain it fell to 4/25, see :data:`pbhw.train_cli.REFINED_IN_CHAIN`); to the dial
 0/25.
 """
 
