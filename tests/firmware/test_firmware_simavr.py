@@ -168,9 +168,9 @@ def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
     assert 0 <= off0 < 1000, off0
     # The reported time is the compare time; the pin toggles when the compare ISR runs, which
     # is late only when another ISR holds the CPU. So no edge is early, nearly all are within
-    # 2 µs, and none waits longer than the longest other ISR: ADC_vect, 298 bytes of code
-    # (about 300 cycles, 19 µs at 16 MHz, run straight through). Measured: 0-6.5 µs late in 3 local runs, 13.9 µs once in CI
-    # (a bound of 10 µs there failed).
+    # 2 µs, and none waits longer than the longest other ISR: ADC_vect, 149 instruction words
+    # (about 300 cycles run straight through, 19 µs at 16 MHz). Measured: 0-6.5 µs late in
+    # 3 local runs, 13.9 µs once in CI (where a bound of 10 µs failed).
     late = [o - off0 for o in offsets]
     assert min(late) >= -0.5, min(late)
     assert sum(d <= 2.0 for d in late) >= 0.9 * len(late), sorted(late)[-20:]
