@@ -272,8 +272,10 @@ class PressScript:
 
     Attributes:
         press_offset_m: Press point minus the task's contact site (3,) [m], base frame.
-        depth_m: Range of the press depth below the first contact [m].
+        depth_m: Range of the press travel from the first contact along ``press_dir`` [m].
         duration_s: Range of the press duration [s].
+        press_dir: Unit direction of the press (3,), base frame: straight down, or for the
+            dial down and towards its shaft, so that the finger stays on the turning fin.
         release_progress: Reward progress at which the press stops and the finger lifts
             (cap: past the snap-open point, so the lid flips open once the finger is clear).
         max_hold_s: Longest wait at full depth for release [s].
@@ -287,11 +289,16 @@ class PressScript:
     depth_m: tuple[float, float]
     duration_s: tuple[float, float]
     release_progress: float
+    press_dir: tuple[float, float, float] = (0.0, 0.0, -1.0)
     release_hold_s: float = 0.05
     max_hold_s: float = 1.5
     retract_m: tuple[float, float, float] = (0.0, 0.0, 0.04)
     retract_s: float = 0.6
     settle_s: float = 0.4
+
+    def __post_init__(self) -> None:
+        if abs(float(np.linalg.norm(self.press_dir)) - 1.0) > 1e-9:
+            raise ConfigError("press_script.press_dir", f"must be a unit vector, got {self.press_dir}")
 
 
 PRESS_SCRIPTS: dict[str, PressScript] = {
@@ -299,9 +306,22 @@ PRESS_SCRIPTS: dict[str, PressScript] = {
     "open_cap": PressScript(
         (0.0, 0.0, 0.0), (0.018, 0.022), (1.0, 1.4), math.radians(65.0), retract_m=(0.0, 0.0, 0.08), retract_s=0.5
     ),
-    # Dial fin: press 1 cm in from the fin end (y = -0.04 m from the axis), ~7 cm down.
+    # Dial fin: touched where open_cap's transferred reach / adjust / contact put the finger
+    # (measured with the shipped open_cap skills, baseline 1's chain, seed 7: 43.6 mm from the
+    # shaft, 7.6 mm off the fin's centre line towards the panel), as a person would demonstrate
+    # the new final skill on the bench: run the reused skills to the touch, then guide the arm.
+    # Fitted on presses from the fin's centre 40 mm out, the contact pixel it meets in the
+    # transferred chain lay outside its demonstrations and it stalled at 59 deg (0/8). The press
+    # goes down and towards the shaft (a straight-down one slides off the fin's end at ~55 deg)
+    # until the finger body meets the knob at 72-83 deg; the release angle is past that, so the
+    # operator holds there and the demonstration ends at the end of the hold.
     "turn_dial": PressScript(
-        (0.0, 0.01, 0.0), (0.065, 0.075), (1.4, 1.8), math.radians(66.0), retract_m=(0.0, -0.03, 0.03)
+        (0.0076, -0.0084, 0.0),
+        (0.05, 0.056),
+        (1.4, 1.8),
+        math.radians(85.0),
+        press_dir=(0.0, 0.6, -0.8),
+        retract_m=(0.0, -0.03, 0.03),
     ),
     # Breaker rocker front end: press down until it latches on.
     "turn_breaker": PressScript((0.0, 0.0, 0.0), (0.014, 0.018), (0.8, 1.1), 0.5),
@@ -442,7 +462,7 @@ class ScriptedOperator:
                 # Touch: the press starts from the reference where it is.
                 start = self._ref_p.copy()
                 self._press = Segment(
-                    start, start - np.array([0.0, 0.0, self.press_depth]), self.press_duration,
+                    start, start + self.press_depth * np.asarray(self.script.press_dir), self.press_duration,
                     np.zeros(3), self.script.max_hold_s,
                 )  # fmt: skip
                 self._enter(final, t)

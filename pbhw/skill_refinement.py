@@ -207,10 +207,11 @@ class RefineConfig:
 
 TRANSFER_REFINE: dict[str, RefineConfig] = {
     # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
-    # updates. Not the dial: there the transferred chain leaves the finger ~8 mm beside and
-    # ~18 mm along the fin from where the demonstrations touched it, and neither this search
-    # nor a wider one (rel_std 0.2, abs_std 12 mm: more reflexes) raised the mean return.
+    # updates.
     "turn_breaker": RefineConfig(iterations=16, samples=8),
+    # The fitted dial skill turns the dial just past its 60 deg in baseline 1's chain (8/8 on
+    # training starts at 60.1 deg); the search is for margin.
+    "turn_dial": RefineConfig(iterations=16, samples=8),
 }
 """The default refinement of a transferred task's final skill, per task (regression only where
 there is no entry)."""

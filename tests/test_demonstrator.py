@@ -14,6 +14,7 @@ from pbhw.blending_state import ENTRIES, SIZES
 from pbhw.demonstrator import (
     DemoResult,
     FreeDriveOperator,
+    PressScript,
     RecordedDemonstration,
     Segment,
     Variation,
@@ -121,3 +122,27 @@ def test_action_kinds_for_imitation(cap_demo: tuple[DemoResult, RecordedDemonstr
     assert np.abs(demo.robot["a_ext_m_s2"][i0:i1, 0]).max() > 0.5  # the tab does shove laterally
     with pytest.raises(ConfigError, match="unknown action 'bogus'"):
         demo.action("bogus")  # type: ignore[arg-type]
+
+
+def test_dial_is_turned_by_pressing_not_flicking(tmp_path: Path) -> None:
+    """The dial's scripted press turns it past its 60° with the finger on the fin the whole way.
+    The turn rate (over 50 ms) stays below a flick's: 100-132 °/s over the 10 recorded
+    demonstrations, where the old 32 mm-wide finger body wedged on the tilting fin at ~55° and
+    demonstrations got past it only by flicking the light dial (205-255 °/s). And the touch is
+    felt before the dial moves, so the contact skill does not turn it."""
+    (result,) = record_demonstrations("turn_dial", n=1, seed=2, out_dir=tmp_path)
+    demo = load_demonstration(result.path)
+    assert result.success, result
+    assert "stopped" not in result.safety_interventions and "contact_force" not in result.safety_interventions
+    angle = np.asarray(demo.progress)
+    assert angle[-1] > np.radians(65.0), np.degrees(angle[-1])
+    touch = result.segments["contact"][1] - 1
+    assert angle[touch] < np.radians(2.0), np.degrees(angle[touch])  # still at rest when touched
+    k = round(0.05 / demo.period_s)
+    rate = (angle[k:] - angle[:-k]) / (k * demo.period_s)
+    assert rate.max() < np.radians(170.0), np.degrees(rate.max())
+
+
+def test_press_direction_must_be_a_unit_vector() -> None:
+    with pytest.raises(ConfigError, match="press_dir"):
+        PressScript((0.0, 0.0, 0.0), (0.01, 0.02), (1.0, 1.2), 0.5, press_dir=(0.0, 0.0, -2.0))

@@ -91,7 +91,10 @@
                       <inertial mass="0.5" pos="0 0 0.04" diaginertia="6e-4 6e-4 3e-4"/>
                       <geom name="finger_mount" type="cylinder" pos="0 0 0.01" size="0.035 0.01"
                             rgba="0.25 0.25 0.25 1"/>
-                      <geom name="finger_body" type="box" pos="0 0 0.06" size="0.012 0.016 0.04"
+                      <!-- The body is no wider than the skin (19 mm across y). 32 mm wide, it
+                           overhung the skin by 6.5 mm a side, and a part tilting under the
+                           finger (the dial's fin past ~55 deg) wedged against that overhang. -->
+                      <geom name="finger_body" type="box" pos="0 0 0.06" size="0.012 0.0095 0.04"
                             rgba="0.25 0.25 0.25 1"/>
                       <!-- The transparent skin: a soft, high-friction pad over the camera, sized
                            to the camera's view at the skin plane (26.7 x 20 mm at fovy 90 deg,
