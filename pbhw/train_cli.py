@@ -13,7 +13,7 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
    and only the final skill is trained (transfer, Fig. 3): fitted to the task's
    demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
-   (turn_breaker), REPS-refined in baseline 1's chain.
+   (both), REPS-refined in baseline 1's chain.
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
    ``blend-state`` (imitation of the time strategy at its sequential prior, then SAC on
    s_t), ``no-blend`` (REPS on the monolithic DMP,
