@@ -218,9 +218,13 @@ def test_train_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str]) -> Non
     assert "train.episodes" in capsys.readouterr().err
 
 
-def test_train_cli_trains_then_transfers(tmp_path: Path) -> None:
+def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from pbhw import skill_refinement
     from pbhw.cli import main
 
+    # The transfer alone: the dial's default REPS refinement in the chain (16 x 8 trials on
+    # recorded demonstrations) is a training run, not a test.
+    monkeypatch.delitem(skill_refinement.TRANSFER_REFINE, "turn_dial")
     _skillset(TASK, tmp_path)
     _skillset("turn_dial", tmp_path)
     common = ["--out", str(tmp_path), "--work", str(tmp_path / "work"), "--check-trials", "0", "--quiet"]
