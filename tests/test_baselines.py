@@ -304,7 +304,7 @@ def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skil
     from pbhw.train_skills_cli import refine_config
 
     assert refine_config("open_cap", transferred=False) is None
-    assert refine_config("turn_dial", transferred=True) is None  # no entry: regression only
+    assert set(TRANSFER_REFINE) == {"turn_dial", "turn_breaker"}  # both transfers are refined
     for task in TRANSFER_REFINE:
         assert refine_config(task, transferred=True) == TRANSFER_REFINE[task]
         assert refine_config(task, transferred=True, iterations=0) is None
