@@ -42,8 +42,9 @@ they start from the demonstrated one (the state blend's teacher with reach hande
 of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`). Transferred to the breaker
 the state blend succeeds 7/25 (its final skill as refined in baseline 1's chain; refined again
 in the state chain it fell to 4/25, see :data:`pbhw.train_cli.REFINED_IN_CHAIN`); to the dial
-0/25 (18 timeouts, 7 reflexes), where the time blend succeeds 25/25 (5.32 s) and the breaker
-20/25.
+0/25 (18 timeouts, 7 reflexes: on the dial's states it hands from reach straight to contact
+~11 cm above the fin, whose slow descent runs out the time). The time blend transferred
+succeeds on the dial 100/100 (5.33 s) and on the breaker 90/100 (20 of the first 25).
 """
 
 from __future__ import annotations

@@ -27,10 +27,11 @@ skill set's final skill, refined in baseline 1's chain (16 × 8 episodes): basel
 10/25 with 10 reflexes: that chain hands over lower and sooner, and the press, a position
 target, then bears into the rocker's stop. The press is learnt for the chain it is refined
 in, so the blend-time transfer refines it once more in its own chain (``chain``,
-:data:`pbhw.train_cli.REFINED_IN_CHAIN`): 20/25, 2 reflexes. turn_dial, the same way (its
-final skill demonstrated from where the transferred chain touches the fin, see
-:data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
-blend-time 25/25 (5.32 s); the search's mean return rose 1.58 → 2.30 in 16 updates.
+:data:`pbhw.train_cli.REFINED_IN_CHAIN`): 20/25, 2 reflexes (90/100 over 100 trials). turn_dial,
+the same way (its final skill demonstrated from where the transferred chain touches the fin,
+see :data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
+blend-time 25/25 (5.32 s; 100/100 over 100 trials); the search's mean return rose 1.58 → 2.30
+in 16 updates.
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
