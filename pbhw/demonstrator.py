@@ -307,8 +307,9 @@ PRESS_SCRIPTS: dict[str, PressScript] = {
         (0.0, 0.0, 0.0), (0.018, 0.022), (1.0, 1.4), math.radians(65.0), retract_m=(0.0, 0.0, 0.08), retract_s=0.5
     ),
     # Dial fin: touched where open_cap's transferred reach / adjust / contact put the finger
-    # (measured with the shipped open_cap skills, baseline 1's chain, seed 7: 43.6 mm from the
-    # shaft, 7.6 mm off the fin's centre line towards the panel), as a person would demonstrate
+    # (measured with the shipped open_cap skills: in the time blend's chain 42.5-43.4 mm from
+    # the shaft and 7.1-8.2 mm off the fin's centre line towards the panel over six starts; in
+    # baseline 1's, seed 7, 43.6 mm and 5 mm), as a person would demonstrate
     # the new final skill on the bench: run the reused skills to the touch, then guide the arm.
     # Fitted on presses from the fin's centre 40 mm out, the contact pixel it meets in the
     # transferred chain lay outside its demonstrations and it stalled at 59 deg (0/8). The press

@@ -214,7 +214,7 @@ TRANSFER_REFINE: dict[str, RefineConfig] = {
     # updates.
     "turn_breaker": RefineConfig(iterations=16, samples=8),
     # The fitted dial skill turns the dial just past its 60 deg in baseline 1's chain (8/8 on
-    # training starts at 60.1 deg); the search is for margin.
+    # seed-7 starts, the one traced ending at 60.1 deg); the search is for margin.
     "turn_dial": RefineConfig(iterations=16, samples=8),
 }
 """The default refinement of a transferred task's final skill, per task (regression only where
