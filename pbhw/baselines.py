@@ -38,9 +38,8 @@ import numpy as np
 from pbhw.blend_policy import EndEffectorVelocity, read_policy_file, write_artifact
 from pbhw.blending_state import BlendingState
 from pbhw.dmp import DMP
-from pbhw.errors import ArmError, ConfigError
+from pbhw.errors import ConfigError
 from pbhw.policy import (
-    Policy,
     PolicyAction,
     PolicyArtifactError,
     PolicyContext,
@@ -281,8 +280,9 @@ def train_baseline2(
         if not batch:
             batch = reps.ask(cfg.samples).tolist()
             returns = []
-        for j in range(len(returns), cfg.samples):
-            result = run_training_episode(runner, policy_at(batch[j]), reps.iteration * cfg.samples + j)
+        todo = range(len(returns), cfg.samples)
+        first = reps.iteration * cfg.samples
+        for result, _ in runner.run_batch([(first + j, batch[j]) for j in todo], policy_at):
             returns.append(result.ret)
             curve.add(reps.iteration, result)
             save()
@@ -296,17 +296,6 @@ def train_baseline2(
         policy_at(reps.mean.tolist()), curve, len(curve.rows), wall_before + time.perf_counter() - wall0,
         {"kl_per_update": kls, "final_std_s": reps.std.tolist(), "switch_s": reps.mean.tolist()},
     )  # fmt: skip
-
-
-def run_training_episode(runner: EpisodeRunner, policy: Policy, index: int) -> EpisodeResult:
-    """``runner.run(policy, index)``, with an arm error that escapes the trial protocol's own
-    recovery (e.g. a reflex again on every recovery while the finger is jammed in the part)
-    scored as a failed episode (return −1, cause ``arm_error``) instead of ending training."""
-    try:
-        return runner.run(policy, index)
-    except ArmError as exc:
-        print(f"[pbhw train] episode {index}: unrecovered arm error, scored as a failure ({exc})", file=sys.stderr)
-        return EpisodeResult(index, False, 0.0, 0.0, (0.0, 0.0, 0.0), "arm_error", -1.0, 0.0)
 
 
 def provenance(**extra: Any) -> dict[str, Any]:

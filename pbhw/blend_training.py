@@ -210,14 +210,17 @@ def run_reps(
                 },
             )  # fmt: skip
 
+    def sample(theta: Sequence[float]) -> BlendPolicy:
+        apply(np.asarray(theta))
+        return policy
+
     progress(len(curve.rows), total, None)
     while reps.iteration < iterations:
         if not batch:
             batch = reps.ask(samples).tolist()
             returns = []
-        for j in range(len(returns), samples):
-            apply(np.asarray(batch[j]))
-            result = runner.run(policy, reps.iteration * samples + j)
+        first = reps.iteration * samples
+        for result, _ in runner.run_batch([(first + j, batch[j]) for j in range(len(returns), samples)], sample):
             returns.append(result.ret)
             curve.add(reps.iteration, result)
             save()

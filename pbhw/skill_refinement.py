@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from pbhw.baselines import SkillSequencePolicy, run_training_episode
+from pbhw.baselines import SkillSequencePolicy
 from pbhw.blending_state import BlendingState
 from pbhw.dmp import Demonstration
 from pbhw.errors import ConfigError
@@ -306,17 +306,20 @@ def refine_skill(
                 },
             )  # fmt: skip
 
+    def sample(w: Sequence[float]) -> _Probed:
+        dmp.set_params(np.asarray(w))
+        probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
+        inner = SkillSequencePolicy("baseline1", skills, switch) if chain is None else chain(skills)
+        return _Probed(inner, probe)
+
     total = cfg.iterations * cfg.samples
     while reps.iteration < cfg.iterations:
         if not batch:
             batch = reps.ask(cfg.samples).tolist()
             returns = []
-        for j in range(len(returns), cfg.samples):
-            dmp.set_params(np.asarray(batch[j]))
-            probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
-            inner = SkillSequencePolicy("baseline1", skills, switch) if chain is None else chain(skills)
-            policy = _Probed(inner, probe)
-            result = run_training_episode(run, policy, reps.iteration * cfg.samples + j)
+        first = reps.iteration * cfg.samples
+        for result, ran in run.run_batch([(first + j, batch[j]) for j in range(len(returns), cfg.samples)], sample):
+            probe = ran.probe  # type: ignore[attr-defined]
             r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
             if result.cause in FAILURE_CAUSES:
                 r -= cfg.failure_cost
@@ -345,10 +348,12 @@ def refine_skills(
     checkpoint_dir: str | Path | None = None,
     resume: bool = True,
     progress: Callable[[str], Callable[[int, int, EpisodeResult | None], None]] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Refine each of ``names`` in order (each after the previous ones are refined); returns
-    per skill the mean return per iteration, KL per update and wall time (for provenance)."""
-    runner = EpisodeRunner(skills.task, seed=seed)
+    """Refine each of ``names`` in order (each after the previous ones are refined), a batch's
+    episodes in ``workers`` processes; returns per skill the mean return per iteration, KL per
+    update and wall time (for provenance)."""
+    runner = EpisodeRunner(skills.task, seed=seed, workers=workers)
     metrics: dict[str, Any] = {}
     for i, name in enumerate(names):
         ck = None if checkpoint_dir is None else Path(checkpoint_dir) / f"refine_{skills.task}_{name}.json"

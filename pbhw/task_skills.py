@@ -217,6 +217,7 @@ def train_skills(
     checkpoint_dir: str | Path | None = None,
     progress: bool = True,
     command: str | None = None,
+    workers: int = 1,
 ) -> SkillSet:
     """Train the skill set of ``task`` (see the module docstring).
 
@@ -234,6 +235,7 @@ def train_skills(
         checkpoint_dir: REPS checkpoints (resume from them when present).
         progress: Progress bars on stderr.
         command: Recorded in the provenance (default the process's command line).
+        workers: Processes the REPS episodes of a batch run in (the result does not depend on it).
     """
     import tempfile
 
@@ -291,7 +293,7 @@ def train_skills(
         if bad:
             raise ConfigError("train_skills.refine", f"{bad} are not trained here; trained: {trained}")
         metrics["reps"] = refine_skills(
-            skills, names, demos=demos_by_skill, cfg=refine_config, seed=seed,
+            skills, names, demos=demos_by_skill, cfg=refine_config, seed=seed, workers=workers,
             checkpoint_dir=checkpoint_dir, progress=(lambda name: episode_progress(f"[refine {task}/{name}]"))
             if progress else None,
         )  # fmt: skip

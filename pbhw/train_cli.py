@@ -100,14 +100,14 @@ def ensure_skills(task: str, args: argparse.Namespace) -> Any:
     """The task's skill set from ``<out>/skills``, trained first if missing (open_cap's first
     for the other tasks, whose reach / adjust / contact it provides)."""
     from pbhw.task_skills import load_skills
-    from pbhw.train_skills_cli import train_skill_set
+    from pbhw.train_skills_cli import train_skill_set, worker_count
 
     path = skills_path(args.out, task)
     if not path.is_file():
         if task != SOURCE_TASK:
             ensure_skills(SOURCE_TASK, args)
         _say(args, f"skills: training the {task} skill set into {path.parent}")
-        train_skill_set(task, seed=args.seed, demos_dir=DEMOS_DIR, skills_dir=path.parent)
+        train_skill_set(task, seed=args.seed, demos_dir=DEMOS_DIR, skills_dir=path.parent, workers=worker_count(args))
     return load_skills(path, task)
 
 
@@ -122,9 +122,12 @@ def _say(args: argparse.Namespace, text: str) -> None:
 
 def _runner(task: str, args: argparse.Namespace) -> Any:
     from pbhw.eval_protocol import ProtocolConfig
+    from pbhw.train_skills_cli import worker_count
     from pbhw.training_episode import EpisodeRunner
 
-    return EpisodeRunner(task, seed=args.seed, protocol=ProtocolConfig(time_limit_s=args.time_limit))
+    return EpisodeRunner(
+        task, seed=args.seed, protocol=ProtocolConfig(time_limit_s=args.time_limit), workers=worker_count(args)
+    )
 
 
 def _check(policy: Any, task: str, args: argparse.Namespace, first_index: int) -> dict[str, Any]:
@@ -134,9 +137,10 @@ def _check(policy: Any, task: str, args: argparse.Namespace, first_index: int) -
     results = []
     with _progress_bar(f"{policy.name} {task} check", args.quiet) as progress:
         progress(0, args.check_trials, None)
-        for i in range(args.check_trials):
-            results.append(runner.run(policy, first_index + i))
-            progress(i + 1, args.check_trials, results[-1])
+        jobs = [(first_index + i, policy) for i in range(args.check_trials)]
+        for result, _ in runner.run_batch(jobs, lambda same: same):
+            results.append(result)
+            progress(len(results), args.check_trials, result)
     if not results:
         return {"check_trials": 0}
     ok = [r for r in results if r.success]
@@ -360,7 +364,13 @@ def train_baseline(method: str) -> Callable[[str, argparse.Namespace], dict[str,
         else:
             iterations, samples = _budget(args, 6)
             path = train_skills_cli.train_baseline2_artifact(
-                task, iterations=iterations, samples=samples, resume=args.resume, train_dir=args.work, **common
+                task,
+                iterations=iterations,
+                samples=samples,
+                resume=args.resume,
+                train_dir=args.work,
+                workers=train_skills_cli.worker_count(args),
+                **common,
             )
         prov: dict[str, Any] = json.loads(Path(path).with_suffix(".json").read_text())
         return prov
@@ -445,6 +455,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     train.add_argument("--work", default="out/train", metavar="DIR",
                        help="checkpoints and demonstrations (default out/train)")  # fmt: skip
     train.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
+    train.add_argument("--workers", type=int, default=None, metavar="N",
+                       help="processes the episodes of a REPS batch (and the check) run in (default: one per "
+                       "CPU; the trained artifacts do not depend on it)")  # fmt: skip
     train.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)
@@ -471,7 +484,7 @@ def _add_step_parsers(steps: Any) -> None:
     check.add_argument("--method", required=True, choices=TRAIN_METHODS)
     check.add_argument("--trials", type=int, default=25, help="trials 0..N-1 (default 25)")
     check.add_argument("--seed", type=int, default=0, help="the evaluation's run seed (default 0)")
-    check.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    check.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU)")
     check.add_argument("--policies", default=None, metavar="DIR", help="artifacts (default: the shipped ones)")
     check.add_argument("--json", type=Path, default=None, help="also write the figures and per-trial rows here")
     check.set_defaults(func=_cmd_check)
@@ -492,6 +505,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     from pbhw.metrics import TrialOutcome, summarize
     from pbhw.policy import load_policy
+    from pbhw.train_skills_cli import worker_count
 
     if args.trials < 1:
         raise ConfigError("train.check.trials", f"must be >= 1, got {args.trials}")
@@ -500,7 +514,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     # spawn, not fork: a child forked from a process that has run torch can deadlock in its
     # first forward pass (the state network's check hung that way).
-    with multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
+    with multiprocessing.get_context("spawn").Pool(worker_count(args)) as pool:
         rows = pool.map(_check_trial, jobs, chunksize=1)
     s = summarize([TrialOutcome(r["success"], r["duration_s"], np.asarray(r["max_accel_m_s2"]), r["cause"])
                    for r in rows])  # fmt: skip

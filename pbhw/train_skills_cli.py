@@ -80,10 +80,12 @@ def train_skill_set(
     reps_abs_std: float | None = None,
     refine: tuple[str, ...] | None = None,
     train_dir: str | Path = DEFAULT_TRAIN_DIR,
+    workers: int = 1,
 ) -> Path:
     """Fit and write the skill set of ``task``; returns its .pt path. ``from_task="auto"``
     transfers from open_cap for the other tasks; None fits every skill. The REPS refinement
-    (:func:`refine_config`) is the task's default unless given."""
+    (:func:`refine_config`) is the task's default unless given; its episodes run ``workers``
+    at a time."""
     from pbhw.task_skills import load_shipped_skills, shipped_skills_dir, train_skills
 
     out = Path(skills_dir or shipped_skills_dir())
@@ -92,7 +94,7 @@ def train_skill_set(
     cfg = refine_config(task, base is not None, reps_iterations, reps_samples, reps_rel_std, reps_abs_std)
     skills = train_skills(
         task, seed=seed, out_dir=out, n_demos=n_demos, demos_dir=demos_dir, base=base,
-        refine_config=cfg, refine=refine, checkpoint_dir=Path(train_dir) / "skills" / task,
+        refine_config=cfg, refine=refine, checkpoint_dir=Path(train_dir) / "skills" / task, workers=workers,
     )  # fmt: skip
     m = skills.provenance["metrics"]["reproduction_rel_rmse"]
     print(f"[pbhw train skills] {task}: wrote {out / (task + '.pt')}; reproduction RMSE/amplitude {m}", file=sys.stderr)
@@ -154,8 +156,10 @@ def train_baseline2_artifact(
     skills_dir: str | Path | None = None,
     policies_dir: str | Path | None = None,
     train_dir: str | Path = DEFAULT_TRAIN_DIR,
+    workers: int = 1,
 ) -> Path:
-    """Baseline 2: REPS on the trigger times; writes the artifact, curve and checkpoint."""
+    """Baseline 2: REPS on the trigger times (a batch's episodes ``workers`` at a time);
+    writes the artifact, curve and checkpoint."""
     from pbhw.baselines import Baseline2Config, provenance, save_baseline, train_baseline2
     from pbhw.task_skills import load_shipped_skills
     from pbhw.training_episode import EpisodeRunner
@@ -163,7 +167,7 @@ def train_baseline2_artifact(
     skills = load_shipped_skills(task, skills_dir)
     work = Path(train_dir) / "baseline2" / task
     cfg = Baseline2Config(iterations=iterations, samples=samples)
-    runner = EpisodeRunner(task, seed=seed)
+    runner = EpisodeRunner(task, seed=seed, workers=workers)
     trained = train_baseline2(
         skills, runner, cfg, seed=seed, checkpoint=work / "checkpoint.json", resume=resume,
         progress=episode_progress(f"[pbhw train baseline2] {task}"),
@@ -200,6 +204,19 @@ def _tasks(value: str) -> list[str]:
     return [value]
 
 
+def worker_count(args: argparse.Namespace) -> int:
+    """``--workers``, else one per CPU this process may run on."""
+    from pbhw.errors import ConfigError
+    from pbhw.evaluation import default_workers
+
+    given = getattr(args, "workers", None)
+    if given is None:
+        return default_workers()
+    if given < 1:
+        raise ConfigError("train.workers", f"must be >= 1, got {given}")
+    return int(given)
+
+
 def _policies(args: argparse.Namespace) -> Path | None:
     """The step's artifact dir: its ``--policies``, else ``pbhw train --out``, else None (shipped)."""
     chosen = args.policies if args.policies is not None else getattr(args, "out", None)
@@ -217,7 +234,7 @@ def _run_skills(args: argparse.Namespace) -> int:
             task, seed=args.seed, demos_dir=args.demos, n_demos=args.demos_n, from_task=args.from_task,
             reps_iterations=args.reps_iterations, reps_samples=args.reps_samples, reps_rel_std=args.reps_rel_std,
             reps_abs_std=args.reps_abs_std, refine=tuple(args.refine.split(",")) if args.refine else None,
-            skills_dir=_skills_dir(args),
+            skills_dir=_skills_dir(args), workers=worker_count(args),
         )  # fmt: skip
     return 0
 
@@ -232,7 +249,7 @@ def _run_baseline2(args: argparse.Namespace) -> int:
     for task in args.task:
         train_baseline2_artifact(
             task, seed=args.seed, iterations=args.iterations, samples=args.samples, resume=args.resume,
-            skills_dir=_skills_dir(args), policies_dir=_policies(args),
+            skills_dir=_skills_dir(args), policies_dir=_policies(args), workers=worker_count(args),
         )  # fmt: skip
     return 0
 
@@ -242,6 +259,9 @@ def add_parsers(subparsers: Any) -> None:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--task", type=_tasks, default=["open_cap"], help="open_cap, turn_dial, turn_breaker or all")
     common.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    common.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="processes a REPS batch's episodes run in (default: one per CPU; "
+                        "the results do not depend on it)")  # fmt: skip
     sk = subparsers.add_parser("skills", parents=[common], help="fit the task's skill DMPs from demonstrations")
     sk.add_argument("--demos", type=Path, default=DEFAULT_DEMOS_DIR, help="demonstrations dir (recorded if empty)")
     sk.add_argument("--demos-n", type=int, default=10, help="demonstrations to record when none exist (default 10)")

@@ -20,16 +20,24 @@ smooth motions (Table II: blending shorter and smoother). :class:`StepReward` sp
 return over policy steps (progress increments and time cost as they happen, success and
 acceleration terms at the end) for SAC; the per-step rewards of an episode sum to R except
 that the decisions taken while a success is being held (``success_hold_s``) are charged time too.
+
+REPS evaluates a batch of episodes per update: :meth:`EpisodeRunner.run_batch` runs them side by
+side in ``workers`` processes (``spawn``, kept for the whole training). Each episode runs on a
+fresh rig seeded for its index and its policy is copied when it is handed in, so the returns,
+and so everything trained from them, are the same bit for bit for any number of workers.
 """
 
 from __future__ import annotations
 
+import copy
 import math
+import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -46,7 +54,11 @@ from pbhw.eval_protocol import (
 from pbhw.policy import Policy
 from pbhw.samples import RewardSample
 
-__all__ = ["TRAIN_SEED_OFFSET", "EpisodeResult", "EpisodeRunner", "RewardConfig", "StepReward"]
+__all__ = [
+    "TRAIN_SEED_OFFSET", "EpisodeResult", "EpisodeRunner", "RewardConfig", "StepReward", "run_training_episode",
+]  # fmt: skip
+
+_Sample = TypeVar("_Sample")
 
 TRAIN_SEED_OFFSET = 10_000
 """Training episodes use run seed ``TRAIN_SEED_OFFSET + seed`` (evaluation: the run's seed)."""
@@ -150,6 +162,8 @@ class EpisodeRunner:
         log_dir: Where the episodes' trial logs go (default: a temporary folder, deleted).
         eval_starts: Use the evaluation's starts (run seed ``seed``, as ``pbhw eval --seed``)
             instead of the training ones: for measuring a trained policy, never for training.
+        workers: Processes :meth:`run_batch` runs a batch's episodes in (1: one after the other
+            in this process). The results do not depend on it.
     """
 
     task: str
@@ -159,6 +173,11 @@ class EpisodeRunner:
     rig: str = "sim"
     log_dir: str | None = None
     eval_starts: bool = False
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ConfigError("train.workers", f"must be >= 1, got {self.workers}")
 
     def spec(self, index: int, method: str, log_path: str) -> TrialSpec:
         """The trial spec of episode ``index``."""
@@ -196,6 +215,23 @@ class EpisodeRunner:
             max_accel_m_s2=(peak[0], peak[1], peak[2]), cause=out.cause, ret=ret, wall_s=record.wall_s,
         )  # fmt: skip
 
+    def run_batch(
+        self, jobs: Sequence[tuple[int, _Sample]], policy_for: Callable[[_Sample], Policy]
+    ) -> Iterator[tuple[EpisodeResult, Policy]]:
+        """For each (index, sample) of ``jobs``, episode ``index`` with ``policy_for(sample)``,
+        run in :attr:`workers` processes; yields (result, the policy as the episode left it)
+        in the order of ``jobs``, each as soon as it and those before it are done (so a
+        caller can checkpoint after every episode). Each policy is copied as soon as it is
+        built, so ``policy_for`` may set the sample's parameters on one shared object and
+        return it. An arm error that escapes the trial protocol is a failed episode
+        (:func:`run_training_episode`)."""
+        runs = [(int(index), copy.deepcopy(policy_for(sample))) for index, sample in jobs]
+        if self.workers == 1 or len(runs) < 2:
+            return ((run_training_episode(self, policy, index), policy) for index, policy in runs)
+        pool = _episode_pool(self.workers)
+        futures = [pool.submit(_pool_episode, self, policy, index) for index, policy in runs]
+        return _in_order(futures, self.workers)
+
     def _crashed(self, index: int, runner: _ObservedTrialRunner, exc: Exception) -> EpisodeResult:
         """An episode whose trial ended in an arm error the protocol could not recover from
         (e.g. a reflex again and again while still pressed into the part): a failure that
@@ -204,6 +240,61 @@ class EpisodeRunner:
         duration = self.protocol.time_limit_s
         ret = self.reward.episode_return(False, progress, duration, (0.0, 0.0, 0.0))
         return EpisodeResult(index, False, progress, duration, (0.0, 0.0, 0.0), "crash", ret, 0.0)
+
+
+def run_training_episode(runner: EpisodeRunner, policy: Policy, index: int) -> EpisodeResult:
+    """``runner.run(policy, index)``, with an arm error that escapes the trial protocol's own
+    recovery (e.g. a reflex again on every recovery while the finger is jammed in the part)
+    scored as a failed episode (return −1, cause ``arm_error``) instead of ending training."""
+    try:
+        return runner.run(policy, index)
+    except ArmError as exc:
+        print(f"[pbhw train] episode {index}: unrecovered arm error, scored as a failure ({exc})", file=sys.stderr)
+        return EpisodeResult(index, False, 0.0, 0.0, (0.0, 0.0, 0.0), "arm_error", -1.0, 0.0)
+
+
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+"""The worker pools of this process by size, started on first use and kept (a worker's start,
+its imports, costs seconds; a REPS update's batch takes tens)."""
+
+
+def _pool_init(parent_pid: int) -> None:
+    from pbhw.evaluation import _worker_init
+
+    _worker_init(None, parent_pid)  # dies with the trainer; Ctrl-C is the trainer's to handle
+
+
+def _episode_pool(workers: int) -> ProcessPoolExecutor:
+    import multiprocessing
+    import os
+
+    pool = _POOLS.get(workers)
+    if pool is None:
+        ctx = multiprocessing.get_context("spawn")
+        pool = _POOLS[workers] = ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_pool_init, initargs=(os.getpid(),)
+        )
+    return pool
+
+
+def _pool_episode(runner: EpisodeRunner, policy: Policy, index: int) -> tuple[EpisodeResult, Policy]:
+    """A worker's episode: the result and the policy as the episode left it (e.g. its probe)."""
+    return run_training_episode(runner, policy, index), policy
+
+
+def _in_order(
+    futures: list[Future[tuple[EpisodeResult, Policy]]], workers: int
+) -> Iterator[tuple[EpisodeResult, Policy]]:
+    try:
+        for future in futures:
+            yield future.result()
+    except BaseException:
+        for future in futures:
+            future.cancel()
+        pool = _POOLS.pop(workers, None)  # a broken or interrupted pool is not reused
+        if pool is not None:
+            pool.shutdown(wait=False, cancel_futures=True)
+        raise
 
 
 class StepReward:

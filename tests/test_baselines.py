@@ -30,7 +30,7 @@ from pbhw.skill_refinement import (
     refine_skill,
 )
 from pbhw.task_skills import SkillSet, SkillSetError, load_skills
-from pbhw.training_episode import EpisodeResult
+from pbhw.training_episode import EpisodeResult, EpisodeRunner
 
 
 def _skillset(task: str = "open_cap", seed: int = 0) -> SkillSet:
@@ -145,16 +145,17 @@ def test_skill_set_round_trip_transfer_and_errors(tmp_path: Path) -> None:
         SkillSet("open_cap", {k: v for k, v in skills.dmps.items() if k != "open_cap"}, skills.durations_s)
 
 
-class _ToyRunner:
+class _ToyRunner(EpisodeRunner):
     """Stands in for the trial protocol: the return peaks at known trigger durations and is
     noisy (seeded per episode), like a success-and-time return would be."""
 
     OPTIMUM = np.array([1.3, 0.9, 0.45])
 
     def __init__(self) -> None:
+        super().__init__("open_cap")
         self.indices: list[int] = []
 
-    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:
+    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:  # type: ignore[override]
         self.indices.append(index)
         d = np.array([policy.switch_s[n] for n in ("reach", "adjust", "contact")])
         noise = np.random.default_rng(index).normal(0.0, 0.01)
@@ -179,14 +180,13 @@ def test_baseline2_reps_learns_the_trigger_times_on_a_toy_return(tmp_path: Path)
 
 
 @dataclass
-class _PointMassRunner:
+class _PointMassRunner(EpisodeRunner):
     """A double integrator in place of the arm: the policy's acceleration moves the end
     effector, s_t carries d^f = target − p (always valid) and a zero contact force."""
 
-    target_m: np.ndarray
-    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
+    target_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
-    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:
+    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:  # type: ignore[override]
         rng = np.random.default_rng(index)
         p, v = np.array([0.4, 0.0, 0.45]) + rng.uniform(-0.05, 0.05, 3), np.zeros(3)
         policy.reset(PolicyContext("open_cap", index, index))
@@ -215,7 +215,7 @@ def test_reach_refinement_with_reps_moves_the_end_to_the_demonstrated_offset(tmp
     skills = _skillset()
     skills.durations_s["reach"] = 1.0  # a 1 s reach episode (the trial is cut after the skill)
     skills.dmps["reach"].weights[:] = 0.0
-    runner = _PointMassRunner(target)
+    runner = _PointMassRunner("open_cap", target_m=target)
     cfg = RefineConfig(iterations=6, samples=8, rel_std=0.0, abs_std=0.02)
     before = skills.dmps["reach"].get_params()
     res = refine_skill(skills, "reach", runner, cfg, demos=[demo], seed=2, checkpoint=tmp_path / "r.json")  # type: ignore[arg-type]
@@ -231,6 +231,29 @@ def test_reach_refinement_with_reps_moves_the_end_to_the_demonstrated_offset(tmp
         runner.run(policy, 999)
         probe_err.append(-probe.reward())
     assert probe_err[1] < 0.85 * probe_err[0], probe_err
+
+
+def test_refinement_episodes_in_two_worker_processes_train_the_same_skill(tmp_path: Path) -> None:
+    """A REPS batch's episodes run side by side (``EpisodeRunner.workers``): each policy is a
+    copy taken when its sample is set and the probe's record comes back from the worker, so the
+    returns, the search and the refined weights are those of one process, bit for bit."""
+    target = np.array([0.6, 0.05, 0.1])
+    t = np.arange(0.0, 1.0, 0.01)
+    demo = Demonstration(0.01, np.tile(target, (len(t), 1)), {"d_f": np.zeros((len(t), 3))})
+    cfg = RefineConfig(iterations=2, samples=4, rel_std=0.0, abs_std=0.02)
+    runs = []
+    for workers in (1, 2):
+        skills = _skillset()
+        skills.durations_s["reach"] = 0.5
+        res = refine_skill(
+            skills, "reach", _PointMassRunner("open_cap", target_m=target, workers=workers), cfg, demos=[demo], seed=3,
+            checkpoint=tmp_path / f"w{workers}.json",
+        )  # fmt: skip
+        runs.append((res.mean_returns, skills.dmps["reach"].get_params(), res.curve.rows))
+    (ret1, w1, rows1), (ret2, w2, rows2) = runs
+    assert len(rows1) == 8 and len({r["return"] for r in rows1}) == 8  # the probe scored each sample differently
+    assert rows2 == rows1 and ret2 == ret1
+    np.testing.assert_array_equal(w2, w1)
 
 
 def test_final_skill_press_term_counts_only_the_press_after_the_touch_along_the_demonstrated_press() -> None:
@@ -297,7 +320,7 @@ def test_a_final_skill_refined_in_another_chain_is_scored_on_what_that_chain_run
     assert seen == [False, True]  # observed only while the final skill dominates
     skills = _skillset("turn_breaker")
     with pytest.raises(ConfigError, match="only the final skill"):
-        refine_skill(skills, "adjust", _PointMassRunner(np.zeros(3)), RefineConfig(), chain=lambda s: _Fixed({}))  # type: ignore[arg-type]
+        refine_skill(skills, "adjust", _PointMassRunner("open_cap"), RefineConfig(), chain=lambda s: _Fixed({}))  # type: ignore[arg-type]
 
 
 def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skills_are_not() -> None:

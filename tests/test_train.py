@@ -175,6 +175,22 @@ def test_time_blending_trains_through_the_trial_protocol_and_resumes(tmp_path: P
     assert [p.suffix for p in paths] == [".csv", ".json", ".png"] and all(p.stat().st_size > 0 for p in paths)
 
 
+def test_time_blending_in_two_worker_processes_is_the_same_training(tmp_path: Path) -> None:
+    """The batch's episodes on the sim rig, in two spawned workers: the same returns, curve
+    and search mean as one process (every episode runs on a fresh rig seeded for its index)."""
+    durations = dict(zip(task_skills(TASK), [1.0, 0.8, 0.6, 1.2], strict=True))
+    cfg = TimeBlendConfig(n_bases=4, iterations=1, samples=3)
+    outs = [
+        train_time_blending(TASK, _dmps(), durations, EpisodeRunner(TASK, seed=0, protocol=SHORT, workers=w), cfg,
+                            seed=1)  # fmt: skip
+        for w in (1, 2)
+    ]
+    assert outs[1].curve.rows == outs[0].curve.rows and len({r["return"] for r in outs[0].curve.rows}) == 3
+    np.testing.assert_array_equal(outs[1].policy.strategy.theta, outs[0].policy.strategy.theta)  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match="train.workers"):
+        EpisodeRunner(TASK, workers=0)
+
+
 def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Path) -> None:
     runner = EpisodeRunner(TASK, seed=0, protocol=SHORT)
     teacher = TimeBlendingStrategy(4, 4, 1.0, theta=np.tile([3.0, 0.0, 0.0, 0.0], 4))
