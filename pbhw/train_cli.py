@@ -27,6 +27,11 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    ``<out>/<method>/<task>.pt`` + ``.json`` with provenance (command, seed, git commit, final
    metrics, wall time) and the training curve ``<out>/<method>/<task>.curve.{csv,json,png}``.
 
+The episodes of a REPS batch (and of the check) run side by side in ``--workers`` processes
+(default one per CPU, :meth:`pbhw.training_episode.EpisodeRunner.run_batch`); an episode's
+result does not depend on where it ran, so neither does the artifact. SAC (blend-state) runs
+its episodes one after the other: each depends on the updates before it.
+
 Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
 every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
 method in episodes (split into REPS iterations of ``--batch`` episodes; for blend-state, the

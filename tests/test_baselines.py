@@ -18,7 +18,6 @@ from pbhw.baselines import Baseline2Config, SkillSequencePolicy, baseline1, save
 from pbhw.blending_state import SIZES, BlendingState, Entry
 from pbhw.dmp import DMP, SKILLS, Demonstration
 from pbhw.errors import ConfigError
-from pbhw.eval_protocol import ProtocolConfig
 from pbhw.policy import PolicyAction, PolicyArtifactError, PolicyContext, load_policy
 from pbhw.samples import RobotState
 from pbhw.skill_refinement import (
