@@ -30,7 +30,11 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
 The episodes of a REPS batch (and of the check) run side by side in ``--workers`` processes
 (default one per CPU, :meth:`pbhw.training_episode.EpisodeRunner.run_batch`); an episode's
 result does not depend on where it ran, so neither does the artifact. SAC (blend-state) runs
-its episodes one after the other: each depends on the updates before it.
+its episodes one after the other: each depends on the updates before it. Measured on the
+2-core machine, the turn_dial pipeline as shipped (``skills``; ``blend-time``, ``blend-state``,
+``baseline1``; ``baseline2 --iterations 3 --samples 4``; ``no-blend --episodes 8 --batch 4``)
+took 1117 s with 2 workers (skills 576 s, blend-time 451 s) against about 2350 s in one process
+(1103 s and 1098 s), and wrote the six shipped artifacts bit for bit.
 
 Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
 every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
