@@ -202,7 +202,9 @@ def load_blend_policy(path: Path, meta: Mapping[str, object]) -> BlendPolicy:
         actor = BlendActor(
             int(ckpt["state_dim"]), int(ckpt["n_primitives"]), int(ckpt["hidden"]), float(ckpt["logit_scale"])
         )
-        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])))
+        # Artifacts from before the target hold have no key: their networks saw the losses.
+        hold = bool(ckpt.get("hold_targets", False))
+        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])), hold_targets=hold)
         strategy.load_state_dict(ckpt, source=str(path))
     else:
         raise PolicyArtifactError(f"{path}: method {method!r} is not a blending method {list(BLEND_METHODS)}")

@@ -63,7 +63,7 @@ import torch
 
 from pbhw.blend_policy import BlendPolicy
 from pbhw.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy
-from pbhw.blending_state import AblationMask, BlendingState
+from pbhw.blending_state import AblationMask, BlendingState, TargetHold
 from pbhw.dmp import DMP
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.eval_protocol import TrialInterruptedError
@@ -324,10 +324,12 @@ class TrialBlendEnv:
         decision_every: int = 10,
         mask: AblationMask | None = None,
         first_index: int = 0,
+        hold_targets: bool = False,
     ) -> None:
         self.task = task
         self.runner = runner
         self.mask = mask or AblationMask()
+        self.hold = TargetHold() if hold_targets else None
         self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange)
         self.policy = BlendPolicy("blend-state", task, dmps, self.strategy)
         self.next_index = first_index
@@ -344,7 +346,8 @@ class TrialBlendEnv:
     def _exchange(self, t_s: float, state: BlendingState) -> FloatArray:
         r = self._reward.step(t_s - self._last_decision_t)
         self._last_decision_t = t_s
-        self._to_agent.put(("obs", (state.vector(self.mask), t_s), r))
+        seen = state if self.hold is None else self.hold(state)
+        self._to_agent.put(("obs", (seen.vector(self.mask), t_s), r))
         answer = self._to_trial.get()
         if answer is _STOP:
             raise TrialInterruptedError("training environment closed")
@@ -377,6 +380,8 @@ class TrialBlendEnv:
         self._reward = StepReward(self.task, self.runner.reward)
         self._last_decision_t = 0.0
         self.last_result = None
+        if self.hold is not None:
+            self.hold.reset()
         index = self.next_index
         self.next_index += 1
         self._thread = threading.Thread(target=self._run, args=(index,), name=f"trial-{index}", daemon=True)
@@ -450,6 +455,8 @@ class StateBlendConfig:
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
         geometry_box_px: Largest shift [px] of a plane's box centre in a copy.
+        hold_targets: The network sees a lost d^f / d^n held where it was last seen, as the
+            skills do (:class:`pbhw.blending_state.TargetHold`).
     """
 
     teacher_episodes: int = 16
@@ -466,6 +473,7 @@ class StateBlendConfig:
     geometry_copies: int = 8
     geometry_offset_m: float = 0.06
     geometry_box_px: float = 40.0
+    hold_targets: bool = True
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -519,7 +527,10 @@ def geometry_augmented(
       ``geometry_box_px`` and its size by a factor in [0.5, 1.5];
     * everywhere else the *far*-plane entries move the same way (d^f, b^f), or, in half the
       copies, are lost (invalid, as when the far part leaves the finger camera's view), and
-      b^n's size is scaled (b^n's centre and d^n, which end adjust, stay exact).
+      b^n's size is scaled (b^n's centre and d^n, which end adjust, stay exact);
+    * with ``cfg.hold_targets`` (d^f held once seen, :class:`pbhw.blending_state.TargetHold`),
+      in half the copies b^f is also lost where the teacher ran reach: the far part may leave
+      the view during reach (the dial's knob does), and only its held d^f then goes on.
 
     The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
     contact) so stay exact, but the network cannot key on what one object has and another has
@@ -539,16 +550,21 @@ def geometry_augmented(
         s[on_b, bs.start : bs.start + 2] += rng.uniform(-cfg.geometry_box_px, cfg.geometry_box_px, 2)
         s[rows & (s[:, dflag] > 0), ds] += rng.uniform(-cfg.geometry_offset_m, cfg.geometry_offset_m, 3)
 
+    def lose(s: FloatArray, rows: Any, names: tuple[str, ...]) -> None:
+        for name in names:
+            values, flag = BlendingState.vector_slice(name)
+            s[rows, values] = 0.0
+            s[rows, flag] = 0.0
+
     for _ in range(cfg.geometry_copies):
         s = states.copy()
         move(s, reach, "b_n", "d_n")
+        if cfg.hold_targets and rng.random() < 0.5:
+            lose(s, reach, ("b_f",))
         if rng.random() < 0.5:
             move(s, ~reach, "b_f", "d_f")
         else:
-            for name in ("b_f", "d_f"):
-                values, flag = BlendingState.vector_slice(name)
-                s[~reach, values] = 0.0
-                s[~reach, flag] = 0.0
+            lose(s, ~reach, ("b_f", "d_f"))
         move(s, ~reach, "b_n", None)
         out_s.append(s)
         out_r.append(ratios)
@@ -622,7 +638,9 @@ def train_state_blending(
         phase, done_eps, wall_before, bc_tv = ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"]
     wall0 = time.perf_counter()
     total = cfg.teacher_episodes + cfg.episodes
-    env = TrialBlendEnv(task, dmps, runner, cfg.decision_every, mask=mask, first_index=done_eps)
+    env = TrialBlendEnv(
+        task, dmps, runner, cfg.decision_every, mask=mask, first_index=done_eps, hold_targets=cfg.hold_targets
+    )
 
     def save() -> None:
         if checkpoint is None:
@@ -684,7 +702,9 @@ def train_state_blending(
     finally:
         env.close()
     strategy = agent.strategy()
-    policy = BlendPolicy("blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask))
+    policy = BlendPolicy(
+        "blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask, hold_targets=cfg.hold_targets)
+    )
     return TrainedBlend(
         policy, curve, done_eps, wall_before + time.perf_counter() - wall0,
         {"imitation_tv": bc_tv, "sac_updates": agent.updates, "alpha": agent.alpha},

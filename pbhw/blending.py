@@ -60,7 +60,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pbhw.blending_state import AblationMask, BlendingState
+from pbhw.blending_state import AblationMask, BlendingState, TargetHold
 from pbhw.errors import PbhwError
 from pbhw.samples import FloatArray
 
@@ -439,11 +439,18 @@ class StateBlendingStrategy(BlendingStrategy):
     Args:
         actor: The network (shared with :class:`pbhw.sac.SAC` while training).
         mask: Which entries of the :class:`BlendingState` the strategy sees (ablations).
+        hold_targets: The network sees a lost d^f / d^n held where it was last seen
+            (:class:`pbhw.blending_state.TargetHold`), as the skills do; what it was trained on.
     """
 
-    def __init__(self, actor: BlendActor, mask: AblationMask | None = None) -> None:
+    def __init__(self, actor: BlendActor, mask: AblationMask | None = None, hold_targets: bool = False) -> None:
         self.actor = actor
         self.mask = mask or AblationMask()
+        self.hold = TargetHold() if hold_targets else None
+
+    def reset(self) -> None:
+        if self.hold is not None:
+            self.hold.reset()
 
     @classmethod
     def create(
@@ -454,12 +461,13 @@ class StateBlendingStrategy(BlendingStrategy):
         hidden: int = 256,
         logit_scale: float = DEFAULT_LOGIT_SCALE,
         seed: int = 0,
+        hold_targets: bool = False,
     ) -> StateBlendingStrategy:
         """A strategy with freshly initialised weights (seeded, global RNG untouched)."""
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             actor = BlendActor(state_dim, n_primitives, hidden, logit_scale)
-        return cls(actor, mask)
+        return cls(actor, mask, hold_targets)
 
     @property
     def n_primitives(self) -> int:
@@ -474,7 +482,10 @@ class StateBlendingStrategy(BlendingStrategy):
         """s_t (D,): a BlendingState is flattened under this strategy's mask."""
         if state is None:
             raise ValueError("the state-dependent strategy needs the blending state s_t")
-        vec = state.vector(self.mask) if isinstance(state, BlendingState) else np.asarray(state, dtype=np.float64)
+        if isinstance(state, BlendingState):
+            vec = (state if self.hold is None else self.hold(state)).vector(self.mask)
+        else:
+            vec = np.asarray(state, dtype=np.float64)
         if vec.shape != (self.state_dim,):
             raise ValueError(f"state has shape {vec.shape}, the strategy takes ({self.state_dim},)")
         return vec
@@ -499,6 +510,7 @@ class StateBlendingStrategy(BlendingStrategy):
             "hidden": self.actor.hidden,
             "logit_scale": self.actor.logit_scale,
             "mask": str(self.mask),
+            "hold_targets": self.hold is not None,
             "actor": self.actor.state_dict(),
         }
 
@@ -550,7 +562,7 @@ class StateBlendingStrategy(BlendingStrategy):
         actor = BlendActor(
             int(ckpt["state_dim"]), int(ckpt["n_primitives"]), int(ckpt["hidden"]), float(ckpt["logit_scale"])
         )
-        strategy = cls(actor, ckpt_mask)
+        strategy = cls(actor, ckpt_mask, hold_targets=bool(ckpt.get("hold_targets", False)))
         strategy.load_state_dict(ckpt, source=str(path))
         return strategy
 

@@ -16,7 +16,7 @@ Layout of :meth:`BlendingState.vector` (all in SI units / pixels):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -130,3 +130,39 @@ class BlendingState:
             parts.append(entry.value if on else np.zeros(SIZES[name]))
             flags.append(1.0 if on else 0.0)
         return np.concatenate([*parts, np.array(flags)])
+
+
+TARGETS = ("d_f", "d_n")
+"""The distance entries d = g − y to a sensed target."""
+
+
+class TargetHold:
+    """s_t with each lost target held where it was last seen, as the skills see it.
+
+    A DMP holds a lost d^f / d^n as the sensed target's position in the base frame
+    (:class:`pbhw.dmp.FeatureHold`: the objects are static, the arm's position is known), so
+    its reach keeps driving to a knob whose centre has left the finger camera's view. A state
+    strategy that saw the loss itself would learn *when* each object's far part leaves the
+    view (on the cap, only after reach; on the dial, during reach), not the hand-over. Through
+    this hold it sees d = g_last − y, valid, with the age of the sighting; boxes, forces and
+    contact pixels pass as they are. :meth:`reset` at every episode start."""
+
+    def __init__(self) -> None:
+        self._seen: dict[str, tuple[FloatArray, float]] = {}  # entry -> (g [m], when it was sensed [s])
+
+    def reset(self) -> None:
+        self._seen.clear()
+
+    def __call__(self, state: BlendingState) -> BlendingState:
+        p = state.p_ee_m
+        if p is None:
+            return state
+        entries = dict(state.entries)
+        for name in TARGETS:
+            entry = entries[name]
+            if entry.valid:
+                self._seen[name] = (p + entry.value, state.time_s - entry.age_s)
+            elif name in self._seen:
+                g, sensed_s = self._seen[name]
+                entries[name] = Entry(g - p, state.time_s - sensed_s, True)
+        return replace(state, entries=entries)

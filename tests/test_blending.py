@@ -22,7 +22,7 @@ from pbhw.blending import (
     softmax,
     update_primitives,
 )
-from pbhw.blending_state import AblationMask, BlendingState, Entry
+from pbhw.blending_state import AblationMask, BlendingState, Entry, TargetHold
 from pbhw.samples import FloatArray
 
 torch.set_num_threads(1)
@@ -238,6 +238,43 @@ def test_state_strategy_reads_blending_state_under_mask() -> None:
     np.testing.assert_allclose(strategy.ratios(0.0, state), strategy.ratios(0.0, state.vector(mask)))
 
 
+def test_target_hold_keeps_a_lost_target_where_it_was_seen_as_the_arm_moves() -> None:
+    """A static target g seen from p1 and then lost: from p2 the held d is g − p2 (valid, aged
+    since the sighting); the box lost with it stays lost, a seen target passes as it is, and
+    reset() forgets the sighting. The state strategy with hold_targets reads the held state."""
+    g = np.array([0.6, 0.1, 0.05])
+    p1, p2 = np.array([0.4, 0.0, 0.3]), np.array([0.5, 0.05, 0.2])
+
+    def state(t: float, p: FloatArray, seen: bool) -> BlendingState:
+        entries = dict(BlendingState(t).entries)
+        entries["d_n"] = Entry(np.array([0.0, 0.0, -0.1]), 0.02, True)
+        if seen:
+            entries["d_f"] = Entry(g - p, 0.03, True)
+            entries["b_f"] = Entry(np.array([320.0, 240.0, 50.0, 40.0]), 0.03, True)
+        return BlendingState(t, entries, p_ee_m=p)
+
+    hold = TargetHold()
+    first = hold(state(1.0, p1, True))
+    np.testing.assert_array_equal(first["d_f"].value, g - p1)
+    later = hold(state(1.5, p2, False))
+    assert later["d_f"].valid and later["d_f"].age_s == pytest.approx(0.53)
+    np.testing.assert_allclose(later["d_f"].value, g - p2, atol=1e-12)
+    assert not later["b_f"].valid
+    np.testing.assert_array_equal(later["d_n"].value, [0.0, 0.0, -0.1])
+    hold.reset()
+    assert not hold(state(2.0, p2, False))["d_f"].valid
+    strategy = StateBlendingStrategy.create(seed=0, hold_targets=True)
+    plain = StateBlendingStrategy(strategy.actor)
+    strategy.ratios(1.0, state(1.0, p1, True))
+    lost = state(1.5, p2, False)
+    held = TargetHold()
+    held(state(1.0, p1, True))
+    np.testing.assert_array_equal(strategy.ratios(1.5, lost), plain.ratios(1.5, held(lost)))
+    assert not np.array_equal(strategy.ratios(1.5, lost), plain.ratios(1.5, lost))
+    strategy.reset()
+    np.testing.assert_array_equal(strategy.ratios(1.5, lost), plain.ratios(1.5, lost))
+
+
 def test_softmax_helpers() -> None:
     r = softmax(np.array([1000.0, 0.0, -1000.0]))
     np.testing.assert_allclose(r, [1.0, 0.0, 0.0])
@@ -254,7 +291,9 @@ def test_state_checkpoint_round_trip(tmp_path: Path) -> None:
     path = tmp_path / "blend_state.pt"
     strategy.save(path)
     loaded = StateBlendingStrategy.load(path, state_dim=strategy.state_dim, n_primitives=3, mask=mask)
-    assert str(loaded.mask) == str(mask)
+    assert str(loaded.mask) == str(mask) and loaded.hold is None
+    StateBlendingStrategy.create(mask=mask, seed=7, hold_targets=True).save(tmp_path / "held.pt")
+    assert StateBlendingStrategy.load(tmp_path / "held.pt").hold is not None
     states = np.random.default_rng(0).normal(0.0, 5.0, (20, strategy.state_dim))
     for s in states:
         np.testing.assert_array_equal(loaded.ratios(0.0, s), strategy.ratios(0.0, s))

@@ -5,6 +5,7 @@ change the parameters, checkpoint and resume), and the ``pbhw train`` command li
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -180,14 +181,11 @@ def test_time_blending_in_two_worker_processes_is_the_same_training(tmp_path: Pa
     and search mean as one process (every episode runs on a fresh rig seeded for its index)."""
     durations = dict(zip(task_skills(TASK), [1.0, 0.8, 0.6, 1.2], strict=True))
     cfg = TimeBlendConfig(n_bases=4, iterations=1, samples=3)
-    outs = [
-        train_time_blending(TASK, _dmps(), durations, EpisodeRunner(TASK, seed=0, protocol=SHORT, workers=w), cfg,
-                            seed=1)  # fmt: skip
-        for w in (1, 2)
-    ]
+    runners = [EpisodeRunner(TASK, seed=0, protocol=SHORT, workers=w) for w in (1, 2)]
+    outs = [train_time_blending(TASK, _dmps(), durations, runner, cfg, seed=1) for runner in runners]
     assert outs[1].curve.rows == outs[0].curve.rows and len({r["return"] for r in outs[0].curve.rows}) == 3
     np.testing.assert_array_equal(outs[1].policy.strategy.theta, outs[0].policy.strategy.theta)  # type: ignore[attr-defined]
-    with pytest.raises(ConfigError, match="train.workers"):
+    with pytest.raises(ConfigError, match=r"train\.workers"):
         EpisodeRunner(TASK, workers=0)
 
 
@@ -326,17 +324,22 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
     aug_s, aug_r = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
     assert aug_s.shape == (13 * n, states.shape[1]) and np.array_equal(aug_r, np.tile(ratios, (13, 1)))
     np.testing.assert_array_equal(aug_s[:n], states)
-    lost = 0
+    lost = box_lost = 0
     for c in range(1, 13):
         copy = aug_s[c * n : (c + 1) * n]
         moved = copy - states
-        # reach: d^n moved by one offset (invalid rows untouched), the far plane exact
+        # reach: d^n moved by one offset (invalid rows untouched), d^f exact, b^f exact or lost
+        # (the far part out of view, its target held: cfg.hold_targets)
         off = moved[5, dn]
         assert np.all(np.abs(off) <= 0.05) and np.any(off != 0)
         np.testing.assert_allclose(moved[5:20, dn], np.tile(off, (15, 1)))
         np.testing.assert_array_equal(copy[:5, dn], 0.0)
         np.testing.assert_array_equal(moved[:20, df], 0.0)
-        np.testing.assert_array_equal(moved[:20, bf], 0.0)
+        if copy[0, bf_flag] == 0.0:
+            box_lost += 1
+            assert np.all(copy[:20, bf] == 0.0) and np.all(copy[:20, bf_flag] == 0.0)
+        else:
+            np.testing.assert_array_equal(moved[:20, bf], 0.0)
         # after reach: d^n and b^n's centre exact, b^n's size scaled by one factor in [0.5, 1.5] ...
         np.testing.assert_array_equal(moved[20:, dn], 0.0)
         np.testing.assert_array_equal(moved[20:, bn.start : bn.start + 2], 0.0)
@@ -349,7 +352,9 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
         else:
             np.testing.assert_allclose(moved[20:, df], np.tile(moved[20, df], (20, 1)))
             assert np.any(moved[20, df] != 0)
-    assert 0 < lost < 12
+    assert 0 < lost < 12 and 0 < box_lost < 12
+    unheld = geometry_augmented(states, ratios, replace(cfg, hold_targets=False), np.random.default_rng(0))[0]
+    assert np.all(unheld[:, bf_flag].reshape(13, n)[:, :20] == 1.0)  # without the hold, reach keeps b^f
     assert geometry_augmented(states, ratios, StateBlendConfig(geometry_copies=0), rng)[0].shape == states.shape
     with pytest.raises(ConfigError, match="geometry"):
         StateBlendConfig(geometry_copies=-1)
