@@ -32,18 +32,22 @@ is the hand-overs, not the cap's shape, and transfers (paper Fig. 3).
 Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
 eval --method blend-state --method blend-time --trials 100``, run seed 0): blend-time, 4 × 8
 REPS episodes in 205 s (32/32 training successes), **100/100** (Wilson 95 % 0.96–1.00),
-5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²; blend-state, 16 teacher + 16 SAC episodes
-in 281 s (32/32), **99/100** (0.95–1.00; one safety stop at 35 N in contact), 5.33 ± 1.49 s,
-0.94/0.23/0.89 m/s². Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2
+5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²; blend-state (targets held,
+:attr:`StateBlendConfig.hold_targets`), 16 teacher + 16 SAC episodes in 327 s (32/32),
+**98/100** (0.93–0.99; two timeouts), 5.53 s over its successes, peak |ÿ| 0.95/0.21/0.85 m/s²
+(``pbhw train check --method blend-state --trials 100``; without the hold: 99/100, 5.33 s).
+Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2
 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's low
 corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
 teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
 they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
 of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`). Transferred to the breaker
-the state blend succeeds 7/25 (its final skill as refined in baseline 1's chain; refined again
-in the state chain it fell to 4/25, see :data:`pbhw.train_cli.REFINED_IN_CHAIN`); to the dial
-0/25 (18 timeouts, 7 reflexes: on the dial's states it hands from reach straight to contact
-~11 cm above the fin, whose slow descent runs out the time). The time blend transferred
+the state blend succeeds 17/25 (3 reflexes, 5 timeouts; 7/25 without the target hold, whose
+network had learnt "far plane lost ⇒ past reach" from the cap; its final skill as refined in
+baseline 1's chain, see :data:`pbhw.train_cli.REFINED_IN_CHAIN`). On the dial it fails,
+0/25 (20 reflexes, 5 timeouts; without the hold 0/25, 18 timeouts, 7 reflexes): the knob's d^f
+is triangulated only from about 3 s on, and the network then flips between adjust and contact
+above the fin (d^n 5–23 cm away, out of what the cap showed it), the flips jolting the arm. The time blend transferred
 succeeds on the dial 100/100 (5.33 s) and on the breaker 90/100 (20 of the first 25).
 """
 
@@ -456,7 +460,10 @@ class StateBlendConfig:
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
         geometry_box_px: Largest shift [px] of a plane's box centre in a copy.
         hold_targets: The network sees a lost d^f / d^n held where it was last seen, as the
-            skills do (:class:`pbhw.blending_state.TargetHold`).
+            skills do (:class:`pbhw.blending_state.TargetHold`), and in half the imitation
+            copies b^f is lost during reach. Without it the network learnt from the cap that
+            "far plane lost" means "past reach" and the breaker transfer succeeded 7/25 (2/8 on
+            seed-7 starts); with it 17/25 (5/8), open_cap 98/100. The dial stays 0/25.
     """
 
     teacher_episodes: int = 16
