@@ -34,7 +34,11 @@ its episodes one after the other: each depends on the updates before it. Measure
 2-core machine, the turn_dial pipeline as shipped (``skills``; ``blend-time``, ``blend-state``,
 ``baseline1``; ``baseline2 --iterations 3 --samples 4``; ``no-blend --episodes 8 --batch 4``)
 took 1117 s with 2 workers (skills 576 s, blend-time 451 s) against about 2350 s in one process
-(1103 s and 1098 s), and wrote the six shipped artifacts bit for bit.
+(1103 s and 1098 s), and wrote the six shipped artifacts bit for bit. open_cap's, from nothing
+(10 demonstrations recorded, then the shipped flags: ``no-blend --episodes 16``, the rest
+default), took 686 s; its skills, baseline 1 and blend-state came out bit for bit, while
+blend-time, baseline 2 and no-blend, trained before the finger body was narrowed (d7c5715),
+differ from episode 0 on in their peak accelerations (return 1.71162 against 1.71167).
 
 Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
 every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
