@@ -151,7 +151,7 @@ def _check(policy: Any, task: str, args: argparse.Namespace, first_index: int) -
     with _progress_bar(f"{policy.name} {task} check", args.quiet) as progress:
         progress(0, args.check_trials, None)
         jobs = [(first_index + i, policy) for i in range(args.check_trials)]
-        for result, _ in runner.run_batch(jobs, lambda same: same):
+        for result, _ in runner.run_batch(jobs, _same):
             results.append(result)
             progress(len(results), args.check_trials, result)
     if not results:
@@ -503,32 +503,26 @@ def _add_step_parsers(steps: Any) -> None:
     check.set_defaults(func=_cmd_check)
 
 
-def _check_trial(job: tuple[str, str, int, int, str | None]) -> dict[str, Any]:
-    from pbhw.policy import load_policy
-    from pbhw.training_episode import EpisodeRunner
-
-    method, task, seed, index, policies = job
-    policy = load_policy(method, task, policies)
-    return EpisodeRunner(task, seed=seed, eval_starts=True).run(policy, index).to_json()
+def _same(policy: Any) -> Any:
+    return policy
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
     import json
-    import multiprocessing
 
     from pbhw.metrics import TrialOutcome, summarize
     from pbhw.policy import load_policy
     from pbhw.train_skills_cli import worker_count
+    from pbhw.training_episode import EpisodeRunner
 
     if args.trials < 1:
         raise ConfigError("train.check.trials", f"must be >= 1, got {args.trials}")
-    load_policy(args.method, args.task, args.policies)  # fail early on a missing or wrong artifact
-    jobs = [(args.method, args.task, args.seed, i, args.policies) for i in range(args.trials)]
+    policy = load_policy(args.method, args.task, args.policies)  # fails early on a missing or wrong artifact
+    runner = EpisodeRunner(args.task, seed=args.seed, eval_starts=True, workers=worker_count(args))
     t0 = time.perf_counter()
-    # spawn, not fork: a child forked from a process that has run torch can deadlock in its
-    # first forward pass (the state network's check hung that way).
-    with multiprocessing.get_context("spawn").Pool(worker_count(args)) as pool:
-        rows = pool.map(_check_trial, jobs, chunksize=1)
+    # The training episodes' own worker pool (spawned: a child forked from a process that has
+    # run torch can deadlock in its first forward pass; the state network's check hung so).
+    rows = [result.to_json() for result, _ in runner.run_batch([(i, policy) for i in range(args.trials)], _same)]
     s = summarize([TrialOutcome(r["success"], r["duration_s"], np.asarray(r["max_accel_m_s2"]), r["cause"])
                    for r in rows])  # fmt: skip
     ok = [r for r in rows if r["success"]]

@@ -232,6 +232,24 @@ def test_train_cli_help_and_bad_input(capsys: pytest.CaptureFixture[str]) -> Non
     assert "train.episodes" in capsys.readouterr().err
 
 
+def test_train_check_scores_the_shipped_artifact_on_the_evaluations_starts(tmp_path: Path) -> None:
+    """``pbhw train check`` runs the evaluation's start i (run seed --seed) with the artifact:
+    the row it writes is that episode, run here directly; a bad count names its field."""
+    from pbhw.cli import main
+
+    out = tmp_path / "check.json"
+    assert main(["train", "check", "--task", TASK, "--method", "baseline1", "--trials", "1", "--workers", "1",
+                 "--seed", "3", "--json", str(out)]) == 0  # fmt: skip
+    doc = json.loads(out.read_text())
+    direct = json.loads(
+        json.dumps(EpisodeRunner(TASK, seed=3, eval_starts=True).run(load_policy("baseline1", TASK), 0).to_json())
+    )
+    assert doc["trials"] == 1 and doc["successes"] == int(direct["success"])
+    row = doc["rows"][0]
+    assert {k: row[k] for k in row if k != "wall_s"} == {k: direct[k] for k in direct if k != "wall_s"}
+    assert main(["train", "check", "--task", TASK, "--method", "baseline1", "--workers", "0"]) == 2
+
+
 def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from pbhw import skill_refinement
     from pbhw.cli import main
