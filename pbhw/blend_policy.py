@@ -203,8 +203,9 @@ def load_blend_policy(path: Path, meta: Mapping[str, object]) -> BlendPolicy:
             int(ckpt["state_dim"]), int(ckpt["n_primitives"]), int(ckpt["hidden"]), float(ckpt["logit_scale"])
         )
         # Artifacts from before the target hold have no key: their networks saw the losses.
-        hold = bool(ckpt.get("hold_targets", False))
-        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])), hold_targets=hold)
+        # Nor those from before the phases: their networks saw the sensors alone.
+        hold, phases = bool(ckpt.get("hold_targets", False)), bool(ckpt.get("phases", False))
+        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])), hold, phases)
         strategy.load_state_dict(ckpt, source=str(path))
     else:
         raise PolicyArtifactError(f"{path}: method {method!r} is not a blending method {list(BLEND_METHODS)}")

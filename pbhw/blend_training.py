@@ -67,7 +67,7 @@ import torch
 
 from pbhw.blend_policy import BlendPolicy
 from pbhw.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy
-from pbhw.blending_state import AblationMask, BlendingState, TargetHold
+from pbhw.blending_state import AblationMask, BlendingState, BlendObservation
 from pbhw.dmp import DMP
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.eval_protocol import TrialInterruptedError
@@ -329,11 +329,12 @@ class TrialBlendEnv:
         mask: AblationMask | None = None,
         first_index: int = 0,
         hold_targets: bool = False,
+        phases: bool = False,
     ) -> None:
         self.task = task
         self.runner = runner
-        self.mask = mask or AblationMask()
-        self.hold = TargetHold() if hold_targets else None
+        self.observe = BlendObservation(mask, hold_targets, len(dmps) if phases else 0)
+        self.mask = self.observe.mask
         self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange)
         self.policy = BlendPolicy("blend-state", task, dmps, self.strategy)
         self.next_index = first_index
@@ -343,15 +344,14 @@ class TrialBlendEnv:
         self._to_trial: queue.Queue[Any] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._reward = StepReward(task, runner.reward)
-        self._last_obs: FloatArray = np.zeros(BlendingState.size())
+        self._last_obs: FloatArray = np.zeros(self.observe.size())
         self._last_decision_t = 0.0
 
     # trial side (worker thread) ---------------------------------------------------------
     def _exchange(self, t_s: float, state: BlendingState) -> FloatArray:
         r = self._reward.step(t_s - self._last_decision_t)
         self._last_decision_t = t_s
-        seen = state if self.hold is None else self.hold(state)
-        self._to_agent.put(("obs", (seen.vector(self.mask), t_s), r))
+        self._to_agent.put(("obs", (self.observe(state), t_s), r))
         answer = self._to_trial.get()
         if answer is _STOP:
             raise TrialInterruptedError("training environment closed")
@@ -384,8 +384,7 @@ class TrialBlendEnv:
         self._reward = StepReward(self.task, self.runner.reward)
         self._last_decision_t = 0.0
         self.last_result = None
-        if self.hold is not None:
-            self.hold.reset()
+        self.observe.reset()
         index = self.next_index
         self.next_index += 1
         self._thread = threading.Thread(target=self._run, args=(index,), name=f"trial-{index}", daemon=True)
@@ -464,6 +463,21 @@ class StateBlendConfig:
             copies b^f is lost during reach. Without it the network learnt from the cap that
             "far plane lost" means "past reach" and the breaker transfer succeeded 7/25 (2/8 on
             seed-7 starts); with it 17/25 (5/8), open_cap 98/100. The dial stays 0/25.
+        farther_offset_m: In each imitation copy, where the teacher ran adjust, d^n is also moved
+            by up to this much [m] per axis, row by row, with the sign that takes it farther from
+            where adjust handed over to contact (the mean d^n there): farther off, the label
+            (adjust) still right. 0: off. The cap shows d^n only along its own approach; on the
+            dial the network handed over to contact with the fin 8–13 cm away (then a reflex).
+        phases: The network also sees the primitives' canonical states x_m
+            (:class:`pbhw.blending_state.BlendObservation`): how far each skill has run, the
+            blended system's own state, which s_t alone does not carry. Off by default. Measured
+            with ``farther_offset_m=0.12`` and the transferred final skills refined again in the
+            state blend's chain (``REFINED_IN_CHAIN``, 16 × 8 episodes each), on the evaluation's
+            starts: dial **15/25** (10 reflexes, 4.06 s; 0/25 as shipped), breaker **8/25**
+            (17 timeouts, its final press never flips the rocker; 17/25 as shipped), open_cap
+            25/25 in 3.85 s (5.33 s as shipped; baseline 2 3.33 s). Not the default: the breaker loses what the dial
+            gains, and neither reaches 85 %. Without the refinement, on seed-7 starts: dial 4/8,
+            breaker 0/8; phases without the farther copies: dial 0/8 (8 reflexes), breaker 1/8.
     """
 
     teacher_episodes: int = 16
@@ -481,6 +495,8 @@ class StateBlendConfig:
     geometry_offset_m: float = 0.06
     geometry_box_px: float = 40.0
     hold_targets: bool = True
+    farther_offset_m: float = 0.0
+    phases: bool = False
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -537,15 +553,36 @@ def geometry_augmented(
       b^n's size is scaled (b^n's centre and d^n, which end adjust, stay exact);
     * with ``cfg.hold_targets`` (d^f held once seen, :class:`pbhw.blending_state.TargetHold`),
       in half the copies b^f is also lost where the teacher ran reach: the far part may leave
-      the view during reach (the dial's knob does), and only its held d^f then goes on.
+      the view during reach (the dial's knob does), and only its held d^f then goes on;
+    * with ``cfg.farther_offset_m``, where the teacher ran adjust, d^n moves farther from where
+      adjust handed over (see :class:`StateBlendConfig`).
 
-    The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
+    Columns past the validity flags (the primitives' phases, :attr:`StateBlendConfig.phases`)
+    stay exact. The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
     contact) so stay exact, but the network cannot key on what one object has and another has
     not: the fixed offset between its far and near parts, the size of its near part, the moment
     its far part leaves the view (the causes of a transferred state blend that never left
     reach, or never left adjust). Invalid (zeroed) entries stay zero."""
     out_s, out_r = [states], [ratios]
-    reach = np.argmax(ratios, axis=1) == 0
+    running = np.argmax(ratios, axis=1)
+    reach = running == 0
+
+    # d^n where the teacher handed over from adjust (1) to contact (2)
+    dns, dn_flag = BlendingState.vector_slice("d_n")
+    adjust = running == 1
+    handed = np.flatnonzero(adjust[:-1] & (running[1:] == 2)) + 1
+    handed = handed[states[handed, dn_flag] > 0]
+    handover_n = states[handed, dns].mean(axis=0) if len(handed) else None
+
+    def farther(s: FloatArray) -> None:
+        # In adjust, d^n pushed away from its hand-over point: farther off, still adjust.
+        if handover_n is None or cfg.farther_offset_m <= 0:
+            return
+        on = adjust & (s[:, dn_flag] > 0)
+        o = rng.uniform(-cfg.farther_offset_m, cfg.farther_offset_m, (int(on.sum()), 3))
+        a = s[on, dns] - handover_n
+        sign = np.where(((a + o) ** 2).sum(1) >= ((a - o) ** 2).sum(1), 1.0, -1.0)
+        s[on, dns] += sign[:, None] * o
 
     def move(s: FloatArray, rows: Any, box: str, dist: str | None) -> None:
         bs, bflag = BlendingState.vector_slice(box)
@@ -573,6 +610,7 @@ def geometry_augmented(
         else:
             lose(s, ~reach, ("b_f", "d_f"))
         move(s, ~reach, "b_n", None)
+        farther(s)
         out_s.append(s)
         out_r.append(ratios)
     return np.concatenate(out_s), np.concatenate(out_r)
@@ -628,7 +666,10 @@ def train_state_blending(
     cfg = cfg or StateBlendConfig()
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": seed})
     mask = AblationMask.parse(cfg.mask)
-    agent = SAC(BlendingState.size(), len(dmps), sac_cfg, mask)
+    env = TrialBlendEnv(
+        task, dmps, runner, cfg.decision_every, mask=mask, hold_targets=cfg.hold_targets, phases=cfg.phases
+    )
+    agent = SAC(env.observe.size(), len(dmps), sac_cfg, mask)
     curve = TrainingCurve("blend-state", task)
     teacher_states: list[FloatArray] = []
     teacher_ratios: list[FloatArray] = []
@@ -645,9 +686,7 @@ def train_state_blending(
         phase, done_eps, wall_before, bc_tv = ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"]
     wall0 = time.perf_counter()
     total = cfg.teacher_episodes + cfg.episodes
-    env = TrialBlendEnv(
-        task, dmps, runner, cfg.decision_every, mask=mask, first_index=done_eps, hold_targets=cfg.hold_targets
-    )
+    env.next_index = done_eps
 
     def save() -> None:
         if checkpoint is None:
@@ -658,7 +697,7 @@ def train_state_blending(
             {
                 "kind": "blend-state", "task": task, "phase": phase, "episodes_done": done_eps,
                 "sac": agent.state_dict(), "buffer": agent.buffer.state_dict(), "curve": curve.to_json(),
-                "teacher_states": torch.as_tensor(np.asarray(teacher_states).reshape(-1, BlendingState.size())),
+                "teacher_states": torch.as_tensor(np.asarray(teacher_states).reshape(-1, env.observe.size())),
                 "teacher_ratios": torch.as_tensor(np.asarray(teacher_ratios).reshape(-1, len(dmps))),
                 "wall_s": wall_before + time.perf_counter() - wall0, "bc_tv": bc_tv,
             },
@@ -710,7 +749,7 @@ def train_state_blending(
         env.close()
     strategy = agent.strategy()
     policy = BlendPolicy(
-        "blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask, hold_targets=cfg.hold_targets)
+        "blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask, cfg.hold_targets, cfg.phases)
     )
     return TrainedBlend(
         policy, curve, done_eps, wall_before + time.perf_counter() - wall0,

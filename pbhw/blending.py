@@ -52,7 +52,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -60,7 +60,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pbhw.blending_state import AblationMask, BlendingState, TargetHold
+from pbhw.blending_state import AblationMask, BlendingState, BlendObservation, TargetHold
 from pbhw.errors import PbhwError
 from pbhw.samples import FloatArray
 
@@ -441,33 +441,48 @@ class StateBlendingStrategy(BlendingStrategy):
         mask: Which entries of the :class:`BlendingState` the strategy sees (ablations).
         hold_targets: The network sees a lost d^f / d^n held where it was last seen
             (:class:`pbhw.blending_state.TargetHold`), as the skills do; what it was trained on.
+        phases: The network also sees the primitives' canonical states
+            (:class:`pbhw.blending_state.BlendObservation`); what it was trained on.
     """
 
-    def __init__(self, actor: BlendActor, mask: AblationMask | None = None, hold_targets: bool = False) -> None:
+    def __init__(
+        self, actor: BlendActor, mask: AblationMask | None = None, hold_targets: bool = False, phases: bool = False
+    ) -> None:
         self.actor = actor
-        self.mask = mask or AblationMask()
-        self.hold = TargetHold() if hold_targets else None
+        self.observe = BlendObservation(mask, hold_targets, actor.n_primitives if phases else 0)
+        self.mask = self.observe.mask
+
+    @property
+    def hold(self) -> TargetHold | None:
+        return self.observe.hold
+
+    @property
+    def phases(self) -> bool:
+        return self.observe.n_phases > 0
 
     def reset(self) -> None:
-        if self.hold is not None:
-            self.hold.reset()
+        self.observe.reset()
 
     @classmethod
     def create(
         cls,
-        state_dim: int = BlendingState.size(),
+        state_dim: int | None = None,
         n_primitives: int = 3,
         mask: AblationMask | None = None,
         hidden: int = 256,
         logit_scale: float = DEFAULT_LOGIT_SCALE,
         seed: int = 0,
         hold_targets: bool = False,
+        phases: bool = False,
     ) -> StateBlendingStrategy:
-        """A strategy with freshly initialised weights (seeded, global RNG untouched)."""
+        """A strategy with freshly initialised weights (seeded, global RNG untouched); D is
+        the observation's unless given."""
+        if state_dim is None:
+            state_dim = BlendingState.size() + (n_primitives if phases else 0)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             actor = BlendActor(state_dim, n_primitives, hidden, logit_scale)
-        return cls(actor, mask, hold_targets)
+        return cls(actor, mask, hold_targets, phases)
 
     @property
     def n_primitives(self) -> int:
@@ -482,10 +497,7 @@ class StateBlendingStrategy(BlendingStrategy):
         """s_t (D,): a BlendingState is flattened under this strategy's mask."""
         if state is None:
             raise ValueError("the state-dependent strategy needs the blending state s_t")
-        if isinstance(state, BlendingState):
-            vec = (state if self.hold is None else self.hold(state)).vector(self.mask)
-        else:
-            vec = np.asarray(state, dtype=np.float64)
+        vec = self.observe(state) if isinstance(state, BlendingState) else np.asarray(state, dtype=np.float64)
         if vec.shape != (self.state_dim,):
             raise ValueError(f"state has shape {vec.shape}, the strategy takes ({self.state_dim},)")
         return vec
@@ -511,6 +523,7 @@ class StateBlendingStrategy(BlendingStrategy):
             "logit_scale": self.actor.logit_scale,
             "mask": str(self.mask),
             "hold_targets": self.hold is not None,
+            "phases": self.phases,
             "actor": self.actor.state_dict(),
         }
 
@@ -562,7 +575,9 @@ class StateBlendingStrategy(BlendingStrategy):
         actor = BlendActor(
             int(ckpt["state_dim"]), int(ckpt["n_primitives"]), int(ckpt["hidden"]), float(ckpt["logit_scale"])
         )
-        strategy = cls(actor, ckpt_mask, hold_targets=bool(ckpt.get("hold_targets", False)))
+        strategy = cls(
+            actor, ckpt_mask, bool(ckpt.get("hold_targets", False)), bool(ckpt.get("phases", False))
+        )
         strategy.load_state_dict(ckpt, source=str(path))
         return strategy
 
@@ -632,6 +647,8 @@ class BlendedPolicy:
         strategy (as s_t) and to every primitive (for its features)."""
         y = np.asarray(y, dtype=np.float64)
         yd = np.asarray(yd, dtype=np.float64)
+        if isinstance(state, BlendingState):  # the strategy may see how far each skill has run
+            state = replace(state, phases=np.array([float(p.x) for p in self.primitives]))
         ratios = self.strategy.ratios(t_s, state)
         accs = np.stack([np.asarray(p.acceleration(y, yd, state), dtype=np.float64) for p in self.primitives])
         acc = ratios @ accs

@@ -99,6 +99,9 @@ class BlendingState:
         g_obj_f_m, g_obj_n_m: Tracked object position from the far / near detections, base
             frame (3,), or None when no track.
         p_ee_m: End-effector position used for d^f, d^n (3,).
+        phases: The canonical states x_m (M,) of the blended primitives at this step (eq. 6),
+            which a :class:`pbhw.blending.BlendedPolicy` adds before asking its strategy; None
+            where no blended policy assembled it.
     """
 
     time_s: float
@@ -106,6 +109,7 @@ class BlendingState:
     g_obj_f_m: FloatArray | None = None
     g_obj_n_m: FloatArray | None = None
     p_ee_m: FloatArray | None = None
+    phases: FloatArray | None = None
 
     def __getitem__(self, name: str) -> Entry:
         return self.entries[name]
@@ -166,3 +170,40 @@ class TargetHold:
                 g, sensed_s = self._seen[name]
                 entries[name] = Entry(g - p, state.time_s - sensed_s, True)
         return replace(state, entries=entries)
+
+
+class BlendObservation:
+    """What the state-dependent strategy's network takes: s_t under an ablation mask
+    (:meth:`BlendingState.vector`), each lost target held (:class:`TargetHold`) where asked, and
+    with ``n_phases`` > 0 the blended primitives' canonical states x_m appended
+    (:attr:`BlendingState.phases`).
+
+    The phases are the blended system's own state: eq. 6 advances a primitive's x only while
+    the blend holds it, so x says how far each skill has run. Without them the network sees
+    only the sensors and must tell from the object alone which skill is due, which ties it to
+    the object it was trained on. One instance per strategy or environment; :meth:`reset` at
+    every episode start."""
+
+    def __init__(self, mask: AblationMask | None = None, hold_targets: bool = False, n_phases: int = 0) -> None:
+        if n_phases < 0:
+            raise ConfigError("blend-state.phases", f"n_phases must be >= 0, got {n_phases}")
+        self.mask = mask or AblationMask()
+        self.hold = TargetHold() if hold_targets else None
+        self.n_phases = int(n_phases)
+
+    def size(self) -> int:
+        """D, the length of the observation."""
+        return BlendingState.size() + self.n_phases
+
+    def reset(self) -> None:
+        if self.hold is not None:
+            self.hold.reset()
+
+    def __call__(self, state: BlendingState) -> FloatArray:
+        vec = (state if self.hold is None else self.hold(state)).vector(self.mask)
+        if not self.n_phases:
+            return vec
+        if state.phases is None or len(state.phases) != self.n_phases:
+            got = None if state.phases is None else len(state.phases)
+            raise ValueError(f"the observation takes {self.n_phases} primitive phases, the state has {got}")
+        return np.concatenate([vec, np.asarray(state.phases, dtype=np.float64)])

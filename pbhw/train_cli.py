@@ -268,7 +268,10 @@ baseline 1's chain, and the time blend hands over lower and sooner; on the break
 pressed into the rocker's stop (a contact reflex in 10 of 25 trials, 10/25 successes).
 blend-state is not: refined so (16 × 8 episodes, 1379 s) the mean return per update did not
 rise (−2.1 … 0.5, no trend), and the breaker fell from 7/25 to 4/25; its failures begin before
-the final skill (adjust stalls between reach and adjust, presses handed over off the rocker)."""
+the final skill (adjust stalls between reach and adjust, presses handed over off the rocker).
+With the target hold it gave 18/25 against 17/25 (677 s more); for a state blend that sees the
+primitives' phases (:attr:`pbhw.blend_training.StateBlendConfig.phases`) it is needed (seed-7
+starts: dial 4/8 → 5/8, breaker 0/8 → 3/8), and that variant is not the default either."""
 
 
 def _refine_final_in_chain(

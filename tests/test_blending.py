@@ -22,7 +22,7 @@ from pbhw.blending import (
     softmax,
     update_primitives,
 )
-from pbhw.blending_state import AblationMask, BlendingState, Entry, TargetHold
+from pbhw.blending_state import AblationMask, BlendingState, BlendObservation, Entry, TargetHold
 from pbhw.samples import FloatArray
 
 torch.set_num_threads(1)
@@ -275,6 +275,50 @@ def test_target_hold_keeps_a_lost_target_where_it_was_seen_as_the_arm_moves() ->
     np.testing.assert_array_equal(strategy.ratios(1.5, lost), plain.ratios(1.5, lost))
 
 
+class RecordingStrategy(SwitchStrategy):
+    """The switch strategy, keeping every state it was asked with."""
+
+    def __init__(self, t_switch_s: float) -> None:
+        super().__init__(t_switch_s)
+        self.seen: list[Any] = []
+
+    def ratios(self, t_s: float, state: BlendingState | FloatArray | None = None) -> FloatArray:
+        self.seen.append(state)
+        return super().ratios(t_s, state)
+
+
+def test_blended_policy_shows_its_strategy_each_primitives_phase_and_the_observation_takes_it() -> None:
+    """The strategy is asked with s_t carrying the primitives' canonical states as they are
+    before the step's eq. 6 update (1 at the start; only the blended-in primitive's decays);
+    BlendObservation appends them to the masked vector, and refuses a state without them."""
+    prims = [SpringPrimitive(np.array([0.1, 0.0, 0.0])), SpringPrimitive(np.array([0.0, 0.1, 0.0]))]
+    strategy = RecordingStrategy(t_switch_s=0.05)
+    policy = BlendedPolicy(prims, strategy)
+    policy.reset(np.zeros(3))
+    y, yd, dt = np.zeros(3), np.zeros(3), 0.01
+    expected = []
+    for k in range(10):
+        expected.append([p.x for p in prims])
+        policy.step(k * dt, y, yd, BlendingState(k * dt), dt)
+    phases = np.array([s.phases for s in strategy.seen])
+    np.testing.assert_array_equal(phases, expected)
+    np.testing.assert_array_equal(phases[0], [1.0, 1.0])
+    assert phases[5, 0] < 1.0 and phases[5, 1] == 1.0 and phases[9, 1] < 1.0  # reach, then primitive 1
+    np.testing.assert_allclose(phases[5, 0], np.exp(-prims[0].tau * 5 * dt))
+    mask = AblationMask.parse("-p_c")
+    observe = BlendObservation(mask, n_phases=2)
+    state = strategy.seen[7]
+    obs = observe(state)
+    assert obs.shape == (observe.size(),) == (BlendingState.size() + 2,)
+    np.testing.assert_array_equal(obs, np.concatenate([state.vector(mask), state.phases]))
+    np.testing.assert_array_equal(BlendObservation(mask)(state), state.vector(mask))
+    with pytest.raises(ValueError, match="2 primitive phases"):
+        observe(BlendingState(0.0))
+    with_phases = StateBlendingStrategy.create(n_primitives=2, seed=1, phases=True)
+    assert with_phases.state_dim == BlendingState.size() + 2
+    np.testing.assert_array_equal(with_phases.ratios(0.0, state), with_phases.ratios(0.0, obs))
+
+
 def test_softmax_helpers() -> None:
     r = softmax(np.array([1000.0, 0.0, -1000.0]))
     np.testing.assert_allclose(r, [1.0, 0.0, 0.0])
@@ -294,6 +338,9 @@ def test_state_checkpoint_round_trip(tmp_path: Path) -> None:
     assert str(loaded.mask) == str(mask) and loaded.hold is None
     StateBlendingStrategy.create(mask=mask, seed=7, hold_targets=True).save(tmp_path / "held.pt")
     assert StateBlendingStrategy.load(tmp_path / "held.pt").hold is not None
+    assert not loaded.phases
+    StateBlendingStrategy.create(seed=7, phases=True).save(tmp_path / "phases.pt")
+    assert StateBlendingStrategy.load(tmp_path / "phases.pt").phases
     states = np.random.default_rng(0).normal(0.0, 5.0, (20, strategy.state_dim))
     for s in states:
         np.testing.assert_array_equal(loaded.ratios(0.0, s), strategy.ratios(0.0, s))

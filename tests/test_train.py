@@ -325,6 +325,32 @@ def test_vector_slice_locates_each_entry_and_its_flag() -> None:
         np.testing.assert_array_equal(vec[values], expected)
 
 
+def test_geometry_augmentation_pushes_adjusts_near_target_farther_from_its_hand_over() -> None:
+    """With ``farther_offset_m``, where the teacher ran adjust each copy's d^n lies farther from
+    where adjust handed over to contact than the teacher's did (at most the offset per axis
+    away, the label kept); in contact d^n stays exact, and without the offset adjust's does."""
+    rng = np.random.default_rng(5)
+    n = 40
+    states = rng.uniform(-0.2, 0.2, size=(n, BlendingState.size()))
+    states[:, -6:] = 1.0
+    dn, _ = BlendingState.vector_slice("d_n")
+    ratios = np.zeros((n, 4))
+    ratios[:10, 0] = ratios[10:30, 1] = ratios[30:, 2] = 1.0  # reach, adjust, contact
+    handover = states[30, dn]
+    cfg = StateBlendConfig(geometry_copies=6, farther_offset_m=0.1)
+    aug_s, aug_r = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
+    np.testing.assert_array_equal(aug_r, np.tile(ratios, (7, 1)))
+    before = np.linalg.norm(states[10:30, dn] - handover, axis=1)
+    for c in range(1, 7):
+        copy = aug_s[c * n : (c + 1) * n]
+        moved = copy[10:30, dn] - states[10:30, dn]
+        assert np.all(np.abs(moved) <= 0.1) and np.all(np.any(moved != 0, axis=1))
+        assert np.all(np.linalg.norm(copy[10:30, dn] - handover, axis=1) >= before)
+        np.testing.assert_array_equal(copy[30:, dn], states[30:, dn])
+    plain = geometry_augmented(states, ratios, replace(cfg, farther_offset_m=0.0), np.random.default_rng(0))[0]
+    np.testing.assert_array_equal(plain.reshape(7, n, -1)[:, 10:, dn], np.tile(states[10:, dn], (7, 1, 1)))
+
+
 def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() -> None:
     rng = np.random.default_rng(3)
     n = 40
