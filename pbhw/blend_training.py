@@ -478,6 +478,10 @@ class StateBlendConfig:
             25/25 in 3.85 s (5.33 s as shipped; baseline 2 3.33 s). Not the default: the breaker loses what the dial
             gains, and neither reaches 85 %. Without the refinement, on seed-7 starts: dial 4/8,
             breaker 0/8; phases without the farther copies: dial 0/8 (8 reflexes), breaker 1/8.
+            Imitation alone (``episodes=0``) already keeps the teacher's schedule (open_cap
+            3.81 s, hand-overs at x = 0.73 / 0.63 / 0.78 where the teacher's end at 0.75 / 0.61 /
+            0.70), so contact is cut to 0.45 s of the teacher's 0.71 s: on the breaker the final
+            press then never flips the rocker (timeouts, f_c 0 throughout).
     """
 
     teacher_episodes: int = 16
