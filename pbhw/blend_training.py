@@ -283,8 +283,15 @@ class _AgentRatios(BlendingStrategy):
     """The ratios come from outside (the agent, through :class:`TrialBlendEnv`); every
     ``decision_every`` calls it hands the state to ``exchange`` and holds its answer."""
 
-    def __init__(self, n_primitives: int, decision_every: int, exchange: Callable[[float, BlendingState], FloatArray]):
+    def __init__(
+        self,
+        n_primitives: int,
+        decision_every: int,
+        exchange: Callable[[float, BlendingState], FloatArray],
+        uses_phases: bool = False,
+    ):
         self._m = n_primitives
+        self.uses_phases = uses_phases
         self.decision_every = decision_every
         self.exchange = exchange
         self._calls = 0
@@ -335,7 +342,7 @@ class TrialBlendEnv:
         self.runner = runner
         self.observe = BlendObservation(mask, hold_targets, len(dmps) if phases else 0)
         self.mask = self.observe.mask
-        self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange)
+        self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange, self.observe.n_phases > 0)
         self.policy = BlendPolicy("blend-state", task, dmps, self.strategy)
         self.next_index = first_index
         self.last_result: EpisodeResult | None = None
@@ -475,8 +482,8 @@ class StateBlendConfig:
             state blend's chain (``REFINED_IN_CHAIN``, 16 × 8 episodes each), on the evaluation's
             starts: dial **15/25** (10 reflexes, 4.06 s; 0/25 as shipped), breaker **8/25**
             (17 timeouts, its final press never flips the rocker; 17/25 as shipped), open_cap
-            25/25 in 3.85 s (5.33 s as shipped; baseline 2 3.33 s). Not the default: the breaker loses what the dial
-            gains, and neither reaches 85 %. Without the refinement, on seed-7 starts: dial 4/8,
+            25/25 in 3.85 s (5.33 s as shipped; baseline 2 3.33 s). Not the default: the breaker
+            loses what the dial gains, and neither reaches 85 %. Without the refinement, on seed-7 starts: dial 4/8,
             breaker 0/8; phases without the farther copies: dial 0/8 (8 reflexes), breaker 1/8.
             Imitation alone (``episodes=0``) already keeps the teacher's schedule (open_cap
             3.81 s, hand-overs at x = 0.73 / 0.63 / 0.78 where the teacher's end at 0.75 / 0.61 /

@@ -226,6 +226,10 @@ class BlendingStrategy(ABC):
     def reset(self) -> None:  # noqa: B027 - optional hook, no-op by default
         """Called at the start of every episode."""
 
+    uses_phases: bool = False
+    """Whether it reads :attr:`BlendingState.phases`: only then does :class:`BlendedPolicy` add
+    them to s_t (once per policy step)."""
+
 
 class TimeBlendingStrategy(BlendingStrategy):
     """Eq. 4: β(t) = softmax_m(Σ_l ψ_l(t) θ_{l,m}).
@@ -460,6 +464,10 @@ class StateBlendingStrategy(BlendingStrategy):
     def phases(self) -> bool:
         return self.observe.n_phases > 0
 
+    @property
+    def uses_phases(self) -> bool:  # type: ignore[override]
+        return self.phases
+
     def reset(self) -> None:
         self.observe.reset()
 
@@ -647,7 +655,7 @@ class BlendedPolicy:
         strategy (as s_t) and to every primitive (for its features)."""
         y = np.asarray(y, dtype=np.float64)
         yd = np.asarray(yd, dtype=np.float64)
-        if isinstance(state, BlendingState):  # the strategy may see how far each skill has run
+        if self.strategy.uses_phases and isinstance(state, BlendingState):  # how far each skill has run
             state = replace(state, phases=np.array([float(p.x) for p in self.primitives]))
         ratios = self.strategy.ratios(t_s, state)
         accs = np.stack([np.asarray(p.acceleration(y, yd, state), dtype=np.float64) for p in self.primitives])

@@ -276,7 +276,9 @@ def test_target_hold_keeps_a_lost_target_where_it_was_seen_as_the_arm_moves() ->
 
 
 class RecordingStrategy(SwitchStrategy):
-    """The switch strategy, keeping every state it was asked with."""
+    """The switch strategy, keeping every state it was asked with (phases wanted)."""
+
+    uses_phases = True
 
     def __init__(self, t_switch_s: float) -> None:
         super().__init__(t_switch_s)
@@ -314,6 +316,13 @@ def test_blended_policy_shows_its_strategy_each_primitives_phase_and_the_observa
     np.testing.assert_array_equal(BlendObservation(mask)(state), state.vector(mask))
     with pytest.raises(ValueError, match="2 primitive phases"):
         observe(BlendingState(0.0))
+    plain = SwitchStrategy(t_switch_s=0.05)  # a strategy that does not read them is not given them
+    quiet = BlendedPolicy(prims, plain)
+    seen: list[Any] = []
+    plain.ratios = lambda t_s, state=None: seen.append(state) or SwitchStrategy.ratios(plain, t_s, state)  # type: ignore[method-assign]
+    quiet.reset(np.zeros(3))
+    quiet.step(0.0, y, yd, BlendingState(0.0), dt)
+    assert seen[0].phases is None
     with_phases = StateBlendingStrategy.create(n_primitives=2, seed=1, phases=True)
     assert with_phases.state_dim == BlendingState.size() + 2
     np.testing.assert_array_equal(with_phases.ratios(0.0, state), with_phases.ratios(0.0, obs))
