@@ -461,6 +461,13 @@ class StateBlendConfig:
             copies below it does: breaker 7/25 on the evaluation's starts (each change alone
             still left it in reach: 0/6 and 0/8 on other starts); open_cap 99/100, 5.33 s
             (was 97/100, 5.86 s).
+        teacher_contact_scale: The teacher holds contact this multiple of its demonstrated
+            duration (1: as demonstrated). The network that sees the phases hands over from
+            contact early (above), so its teacher holds contact longer. Seed-7 starts, 8 trials,
+            with phases and ``farther_offset_m=0.12``, final skills not refined in this chain:
+            1 → dial 4/8, breaker 0/8; 1.5 → 6/8, 3/8; 2 → 8/8, 3/8 (5 reflexes: the final
+            press starting from a blend of skills; refined in this chain, see
+            :data:`pbhw.train_cli.REFINED_IN_CHAIN`).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
@@ -477,18 +484,14 @@ class StateBlendConfig:
             dial the network handed over to contact with the fin 8–13 cm away (then a reflex).
         phases: The network also sees the primitives' canonical states x_m
             (:class:`pbhw.blending_state.BlendObservation`): how far each skill has run, the
-            blended system's own state, which s_t alone does not carry. Off by default. Measured
-            with ``farther_offset_m=0.12`` and the transferred final skills refined again in the
-            state blend's chain (``REFINED_IN_CHAIN``, 16 × 8 episodes each), on the evaluation's
-            starts: dial **15/25** (10 reflexes, 4.06 s; 0/25 as shipped), breaker **8/25**
-            (17 timeouts, its final press never flips the rocker; 17/25 as shipped), open_cap
-            25/25 in 3.85 s (5.33 s as shipped; baseline 2 3.33 s). Not the default: the breaker
-            loses what the dial gains, and neither reaches 85 %. Without the refinement, on seed-7 starts: dial 4/8,
-            breaker 0/8; phases without the farther copies: dial 0/8 (8 reflexes), breaker 1/8.
-            Imitation alone (``episodes=0``) already keeps the teacher's schedule (open_cap
-            3.81 s, hand-overs at x = 0.73 / 0.63 / 0.78 where the teacher's end at 0.75 / 0.61 /
-            0.70), so contact is cut to 0.45 s of the teacher's 0.71 s: on the breaker the final
-            press then never flips the rocker (timeouts, f_c 0 throughout).
+            blended system's own state, which s_t alone does not carry. Without them the
+            network must tell from the object alone which skill is due; transferred to the dial
+            it then flipped between adjust and contact above the fin (0/25 as shipped before).
+            With them it keeps its teacher's schedule: imitation alone (``episodes=0``) hands
+            over at x = 0.73 / 0.63 / 0.78 where the teacher's skills end at 0.75 / 0.61 / 0.70,
+            so contact ran 0.45 s of the teacher's 0.71 s and on the breaker the final press
+            never flipped the rocker (timeouts, f_c 0 throughout); hence
+            ``teacher_contact_scale``.
     """
 
     teacher_episodes: int = 16
@@ -502,12 +505,13 @@ class StateBlendConfig:
     updates_per_step: int = 1
     anchor_steps: int = 1
     teacher_reach_path_fraction: float = 0.6
+    teacher_contact_scale: float = 2.0
     geometry_copies: int = 8
     geometry_offset_m: float = 0.06
     geometry_box_px: float = 40.0
     hold_targets: bool = True
-    farther_offset_m: float = 0.0
-    phases: bool = False
+    farther_offset_m: float = 0.12
+    phases: bool = True
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -522,6 +526,10 @@ class StateBlendConfig:
         fraction = self.teacher_reach_path_fraction
         if not 0.0 < fraction <= 1.0:
             raise ConfigError("train.blend-state.teacher_reach_path_fraction", f"must be in (0, 1], got {fraction}")
+        if not 0.0 < self.teacher_contact_scale <= 4.0:
+            raise ConfigError(
+                "train.blend-state.teacher_contact_scale", f"must be in (0, 4], got {self.teacher_contact_scale}"
+            )
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 

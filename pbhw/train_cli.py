@@ -226,6 +226,7 @@ def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
     durations["reach"] = mean_path_time_s(
         _demonstrations(task, args, "blend-state"), "reach", cfg.teacher_reach_path_fraction
     )
+    durations["contact"] *= cfg.teacher_contact_scale
     teacher = time_strategy([durations[s] for s in skills.skills], TimeBlendConfig())
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
@@ -261,17 +262,16 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN = ("blend-time",)
+REFINED_IN_CHAIN = ("blend-time", "blend-state")
 """Transfers whose final skill is REPS-refined again in their own chain (with the task's
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry): the skill set's final skill was refined in
-baseline 1's chain, and the time blend hands over lower and sooner; on the breaker it then
-pressed into the rocker's stop (a contact reflex in 10 of 25 trials, 10/25 successes).
-blend-state is not: refined so (16 × 8 episodes, 1379 s) the mean return per update did not
-rise (−2.1 … 0.5, no trend), and the breaker fell from 7/25 to 4/25; its failures begin before
-the final skill (adjust stalls between reach and adjust, presses handed over off the rocker).
-With the target hold it gave 18/25 against 17/25 (677 s more); for a state blend that sees the
-primitives' phases (:attr:`pbhw.blend_training.StateBlendConfig.phases`) it is needed (seed-7
-starts: dial 4/8 → 5/8, breaker 0/8 → 3/8), and that variant is not the default either."""
+baseline 1's chain, and each blend hands over at its own height and time. The time blend hands
+over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
+contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
+phases, :attr:`pbhw.blend_training.StateBlendConfig.phases`) hands the breaker's press a blend of
+skills: unrefined 3/8 on seed-7 starts (5 reflexes); refined, every training batch from the 6th
+on succeeded 8/8. (The state blend without phases was not helped: 7/25 → 4/25 on the breaker,
+its failures beginning before the final skill.)"""
 
 
 def _refine_final_in_chain(

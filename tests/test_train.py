@@ -199,7 +199,7 @@ def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Pat
     assert out.extra["sac_updates"] > 0
     strategy = out.policy.strategy
     assert isinstance(strategy, StateBlendingStrategy)
-    fresh = StateBlendingStrategy.create(n_primitives=4, seed=0)
+    fresh = StateBlendingStrategy.create(n_primitives=4, seed=0, phases=strategy.phases)
     w_new = torch.cat([p.detach().flatten() for p in strategy.actor.parameters()])
     w_old = torch.cat([p.detach().flatten() for p in fresh.actor.parameters()])
     assert float((w_new - w_old).abs().max()) > 1e-3  # imitation + SAC changed the network
@@ -404,3 +404,6 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
         StateBlendConfig(geometry_copies=-1)
     with pytest.raises(ConfigError, match="teacher_reach_path_fraction"):
         StateBlendConfig(teacher_reach_path_fraction=0.0)
+    for scale in (0.0, 4.5, float("nan")):
+        with pytest.raises(ConfigError, match=r"teacher_contact_scale.*\(0, 4\]"):
+            StateBlendConfig(teacher_contact_scale=scale)
