@@ -476,7 +476,8 @@ class StateBlendConfig:
             skills do (:class:`pbhw.blending_state.TargetHold`), and in half the imitation
             copies b^f is lost during reach. Without it the network learnt from the cap that
             "far plane lost" means "past reach" and the breaker transfer succeeded 7/25 (2/8 on
-            seed-7 starts); with it 17/25 (5/8), open_cap 98/100. The dial stays 0/25.
+            seed-7 starts); with it 17/25 (5/8), open_cap 98/100. The dial stayed 0/25 (without
+            ``phases``).
         farther_offset_m: In each imitation copy, where the teacher ran adjust, d^n is also moved
             by up to this much [m] per axis, row by row, with the sign that takes it farther from
             where adjust handed over to contact (the mean d^n there): farther off, the label
