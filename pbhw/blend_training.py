@@ -30,24 +30,25 @@ varied plane by plane (:func:`geometry_augmented`), so that what the network lea
 is the hand-overs, not the cap's shape, and transfers (paper Fig. 3).
 
 Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
-eval --method blend-state --method blend-time --trials 100``, run seed 0): blend-time, 4 × 8
-REPS episodes in 205 s (32/32 training successes), **100/100** (Wilson 95 % 0.96–1.00),
-5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²; blend-state (targets held,
-:attr:`StateBlendConfig.hold_targets`), 16 teacher + 16 SAC episodes in 327 s (32/32),
-**98/100** (0.93–0.99; two timeouts), 5.53 s over its successes, peak |ÿ| 0.95/0.21/0.85 m/s²
-(``pbhw train check --method blend-state --trials 100``; without the hold: 99/100, 5.33 s).
-Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2
-22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's low
-corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
+eval --method blend-state --method blend-time --trials 100`` / ``pbhw train check --trials
+100``, run seed 0): blend-time, 4 × 8 REPS episodes in 205 s (32/32 training successes),
+**100/100** (Wilson 95 % 0.96–1.00), 5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²;
+blend-state (:class:`StateBlendConfig`'s defaults: targets held, the primitives' phases, farther
+d^n copies, a teacher that holds contact twice its demonstrated length), 16 teacher + 16 SAC
+episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
+(without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
+baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
+low corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
 teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
 they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
-of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`). Transferred to the breaker
-the state blend succeeds 17/25 (3 reflexes, 5 timeouts; 7/25 without the target hold, whose
-network had learnt "far plane lost ⇒ past reach" from the cap; its final skill as refined in
-baseline 1's chain, see :data:`pbhw.train_cli.REFINED_IN_CHAIN`). On the dial it fails,
-0/25 (20 reflexes, 5 timeouts; without the hold 0/25, 18 timeouts, 7 reflexes): the knob's d^f
-is triangulated only from about 3 s on, and the network then flips between adjust and contact
-above the fin (d^n 5–23 cm away, out of what the cap showed it), the flips jolting the arm. The time blend transferred
+of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
+
+Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
+REPS-refined in the state blend's own chain, :data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the
+evaluation's starts: the breaker **23/25** (one reflex, one safety stop), 4.35 s; the dial
+**25/25**, 5.1 s. Without the phases the state blend transferred 17/25 and 0/25: on the dial the knob's
+d^f is triangulated only from about 3 s on, and that network flipped between adjust and contact
+above the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred
 succeeds on the dial 100/100 (5.33 s) and on the breaker 90/100 (20 of the first 25).
 """
 
