@@ -45,11 +45,14 @@ of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
 
 Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
 REPS-refined in the state blend's own chain, :data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the
-evaluation's starts: the breaker **23/25** (one reflex, one safety stop), 4.35 s; the dial
-**25/25**, 5.1 s. Without the phases the state blend transferred 17/25 and 0/25: on the dial the knob's
-d^f is triangulated only from about 3 s on, and that network flipped between adjust and contact
-above the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred
-succeeds on the dial 100/100 (5.33 s) and on the breaker 90/100 (20 of the first 25).
+evaluation's starts, 100 trials (``pbhw eval --task turn_dial|turn_breaker --method
+blend-state --trials 100``): the dial **100/100** (0.96–1.00), 5.13 ± 0.17 s; the breaker
+**95/100** (0.89–0.98), 4.42 ± 0.31 s; its failures are 3 contact-force safety stops (35–37 N)
+and 2 collision reflexes (61 N; joint 2), all 4.0–4.3 s in, while the final skill presses.
+Without the phases the state blend transferred 0/25 and 17/25: on the dial the knob's d^f is
+triangulated only from about 3 s on, and that network flipped between adjust and contact above
+the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred succeeds
+on the dial 100/100 (5.33 s) and on the breaker 90/100 (20 of the first 25).
 """
 
 from __future__ import annotations
