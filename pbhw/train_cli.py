@@ -269,9 +269,10 @@ baseline 1's chain, and each blend hands over at its own height and time. The ti
 over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
 contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
 phases, :attr:`pbhw.blend_training.StateBlendConfig.phases`) hands the breaker's press a blend of
-skills: unrefined 3/8 on seed-7 starts (5 reflexes); refined, every training batch from the 6th
-on succeeded 8/8. (The state blend without phases was not helped: 7/25 → 4/25 on the breaker,
-its failures beginning before the final skill.)"""
+skills: unrefined 3/8 on seed-7 starts (5 reflexes); refined (batches of 8: 3, 3, 2, 2, 6, then
+8 or 7 successes), 8/8 there and 95/100 on the evaluation's starts. (The state blend without
+phases was not helped: 7/25 → 4/25 on the breaker, its failures beginning before the final
+skill.)"""
 
 
 def _refine_final_in_chain(
