@@ -2,7 +2,7 @@
 #   make            firmware ELF + HEX (avr-gcc), sizes
 #   make firmware-v2  the same firmware speaking protocol version 2 (host mismatch test)
 #   make host-test  build and run the C protocol unit test (gcc)
-#   make host       host tools (build/host/pbframe)
+#   make host       host tools (build/host/pbframe, build/host/breaker_rule)
 #   make host-lib   the protocol code as a shared library (build/host/libpbproto.so, ctypes)
 #   make simavr     simavr harness (build/simavr/pbsim; needs libsimavr-dev)
 #   make all-host   host + host-test + simavr
@@ -25,12 +25,12 @@ FW_ELF = $(BUILD)/avr/sensor_board.elf
 .PHONY: firmware firmware-v2 host-lib host host-test simavr all-host clean size
 firmware: $(FW_ELF) $(BUILD)/avr/sensor_board.hex size
 
-$(FW_ELF): $(FW_SRC) src/config.h protocol/pbproto.h | $(BUILD)/avr
+$(FW_ELF): $(FW_SRC) src/config.h src/breaker.h protocol/pbproto.h | $(BUILD)/avr
 	$(AVR_CC) $(AVR_CFLAGS) $(FW_SRC) $(AVR_LDFLAGS) -o $@
 
 # The same firmware speaking protocol version 2: only for the host's version-mismatch test.
 firmware-v2: $(BUILD)/avr/sensor_board_v2.elf
-$(BUILD)/avr/sensor_board_v2.elf: $(FW_SRC) src/config.h protocol/pbproto.h | $(BUILD)/avr
+$(BUILD)/avr/sensor_board_v2.elf: $(FW_SRC) src/config.h src/breaker.h protocol/pbproto.h | $(BUILD)/avr
 	$(AVR_CC) $(AVR_CFLAGS) -DPB_PROTOCOL_VERSION=2u $(FW_SRC) $(AVR_LDFLAGS) -o $@
 
 $(BUILD)/avr/sensor_board.hex: $(FW_ELF)
@@ -39,13 +39,17 @@ $(BUILD)/avr/sensor_board.hex: $(FW_ELF)
 size: $(FW_ELF)
 	$(AVR_SIZE) --format=avr --mcu=$(MCU) $< 2>/dev/null || $(AVR_SIZE) $<
 
-host: $(BUILD)/host/pbframe
+host: $(BUILD)/host/pbframe $(BUILD)/host/breaker_rule
 # The protocol code as a shared library, for the sim rig's wire-level board mock (ctypes).
 host-lib: $(BUILD)/host/libpbproto.so
 $(BUILD)/host/libpbproto.so: protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
 	$(CC) $(HOST_CFLAGS) -fPIC -shared -Iprotocol protocol/pbproto.c -o $@
 $(BUILD)/host/pbframe: host/pbframe.c protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
 	$(CC) $(HOST_CFLAGS) -Iprotocol host/pbframe.c protocol/pbproto.c -o $@
+
+# The firmware's breaker rule compiled for the host (tests/firmware/test_breaker_rule.py).
+$(BUILD)/host/breaker_rule: host/breaker_rule.c src/breaker.h src/config.h | $(BUILD)/host
+	$(CC) $(HOST_CFLAGS) -Isrc host/breaker_rule.c -o $@
 
 $(BUILD)/host/test_protocol: host/test_protocol.c protocol/pbproto.c protocol/pbproto.h | $(BUILD)/host
 	$(CC) $(HOST_CFLAGS) -fsanitize=address,undefined -Iprotocol host/test_protocol.c protocol/pbproto.c -o $@

@@ -15,9 +15,19 @@
 #define ADC_CH_BREAKER 2
 #define ADC_OVERSAMPLE 16 /* 16 x 10 bit -> 12 bit */
 
-/* Breaker: raw 12-bit thresholds (Vref 5 V) and debounce in samples. */
-#define BREAKER_ON_RAW 2458  /* 3.0 V */
-#define BREAKER_OFF_RAW 1638 /* 2.0 V */
+/* ADC scale: 16 x 10 bit summed and shifted right by 2, so ADC_COUNTS_FULL_SCALE counts at
+ * ADC_VREF_MV (the host's BoardCalibration uses the same two numbers to convert counts to
+ * volts). */
+#define ADC_VREF_MV 5000UL
+#define ADC_COUNTS_FULL_SCALE 4092UL
+
+/* Breaker: Schmitt-trigger thresholds [mV] and debounce in samples. The firmware compares
+ * counts * ADC_VREF_MV with threshold * ADC_COUNTS_FULL_SCALE in integers, so a reading is
+ * beyond a threshold exactly when the host's counts * vref / full scale [V] is: the host's
+ * BreakerState and this firmware's flag follow the same rule on the same counts
+ * (tests/firmware/test_breaker_rule.py checks every count). */
+#define BREAKER_ON_MV 3000UL
+#define BREAKER_OFF_MV 2000UL
 #define BREAKER_DEBOUNCE 3
 
 #define DEFAULT_RATE_HZ 100

@@ -10,6 +10,7 @@
 #include <string.h>
 
 #include "avr_mcu_section.h"
+#include "breaker.h"
 #include "config.h"
 #include "pbproto.h"
 
@@ -299,7 +300,7 @@ static void sampling_stop(void) {
 static uint8_t reset_cause;
 static uint16_t rate_hz;
 static uint32_t sample_counter;
-static uint8_t breaker_on, breaker_candidate, breaker_count;
+static breaker_t breaker;
 static pb_rx_t rx;
 
 static uint8_t flags(void) { return (uint8_t)((streaming ? 1 : 0) | (led_mode ? 2 : 0)); }
@@ -356,7 +357,7 @@ static void handle(const pb_frame_t *f, uint32_t rx_us) {
         }
         rate_hz = r;
         sample_counter = 0;
-        breaker_count = 0;
+        breaker_restart(&breaker);
         sampling_start(r);
         send_ack(f, PB_OK);
         break;
@@ -400,23 +401,7 @@ static void publish_sample(void) {
     t = ready_stamp;
     ready = 0;
     sei();
-    /* breaker: hysteresis, then debounce */
-    uint8_t level = breaker_on;
-    if (v[2] > BREAKER_ON_RAW) level = 1;
-    else if (v[2] < BREAKER_OFF_RAW) level = 0;
-    if (level != breaker_on) {
-        if (level != breaker_candidate) {
-            breaker_candidate = level;
-            breaker_count = 0;
-        }
-        if (++breaker_count >= BREAKER_DEBOUNCE) {
-            breaker_on = level;
-            breaker_count = 0;
-        }
-    } else {
-        breaker_count = 0;
-        breaker_candidate = breaker_on;
-    }
+    uint8_t breaker_on = breaker_update(&breaker, v[2]);
     uint8_t p[15];
     pb_put_u32(p, sample_counter++);
     pb_put_u32(p + 4, t);

@@ -65,6 +65,11 @@ class Harness:
             t.join(timeout=5)
         return "".join(self.stderr)
 
+    def stop_lag_s(self) -> float:
+        """Terminate a real-time harness; returns how far [s] simulated time fell behind the
+        wall clock at most (the machine was busy): timing bounds must allow for it."""
+        return float(self.stop().split("max lag of simulated behind wall time")[1].split()[0]) * 1e-3
+
     def counter(self, name: str) -> int:
         """A number from the summary line, e.g. counter('corrupted')."""
         text = "".join(self.stderr)

@@ -55,7 +55,7 @@ def test_handshake_readings_and_clock(firmware_build: FirmwareBuild, tmp_path: P
         samples = board.drain_rewards()
         raw = board.drain_raw()
         edges = board.led_edges()
-    lag_s = float(h.stop().split("max lag of simulated behind wall time")[1].split()[0]) * 1e-3
+    lag_s = h.stop_lag_s()
     assert health.ok, health
     c = health.counters
     assert (c["crc_errors"], c["framing_errors"], c["lost_frames"], c["samples_lost"]) == (0, 0, 0, 0), c
