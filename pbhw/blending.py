@@ -583,9 +583,7 @@ class StateBlendingStrategy(BlendingStrategy):
         actor = BlendActor(
             int(ckpt["state_dim"]), int(ckpt["n_primitives"]), int(ckpt["hidden"]), float(ckpt["logit_scale"])
         )
-        strategy = cls(
-            actor, ckpt_mask, bool(ckpt.get("hold_targets", False)), bool(ckpt.get("phases", False))
-        )
+        strategy = cls(actor, ckpt_mask, bool(ckpt.get("hold_targets", False)), bool(ckpt.get("phases", False)))
         strategy.load_state_dict(ckpt, source=str(path))
         return strategy
 

@@ -113,5 +113,3 @@ def start_harness(
         t.start()
         h._threads.append(t)
     return h
-
-
