@@ -26,7 +26,6 @@ imports this module for them.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -46,9 +45,10 @@ from pbhw.policy import (
     check_artifact_metadata,
     register_loader,
 )
+from pbhw.provenance import git_commit, invocation
 from pbhw.reps import REPS
 from pbhw.samples import RobotState
-from pbhw.task_skills import SkillSet, git_commit
+from pbhw.task_skills import SkillSet
 from pbhw.training_curve import TrainingCurve, read_checkpoint, write_checkpoint
 from pbhw.training_episode import EpisodeResult, EpisodeRunner
 
@@ -300,4 +300,4 @@ def train_baseline2(
 
 def provenance(**extra: Any) -> dict[str, Any]:
     """The standard provenance (command line, commit) plus ``extra``."""
-    return {"command": " ".join(sys.argv), "commit": git_commit(), **extra}
+    return {"command": invocation(), "commit": git_commit(), **extra}

@@ -22,7 +22,6 @@ import dataclasses
 import hashlib
 import json
 import re
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from typing import Any
 from pbhw.durable_file import write_text_durably
 from pbhw.errors import PbhwError
 from pbhw.eval_protocol import ProtocolConfig, TrialSpec, trial_key
+from pbhw.provenance import git_commit
 from pbhw.rig_config import FaultConfig
 from pbhw.trial_log import PARTIAL_SUFFIX, TrialLogError, read_trial
 
@@ -144,22 +144,6 @@ def ablation_slug(ablation: str) -> str:
 
 def trial_relpath(task: str, method: str, ablation: str, index: int) -> Path:
     return Path("trials") / task / method / ablation_slug(ablation) / f"trial_{index:03d}.h5"
-
-
-def git_commit() -> str:
-    """The source tree's commit (``+dirty`` when it has changes), or ``unknown``."""
-    here = Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=here, capture_output=True, text=True, check=True, timeout=10,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return commit + ("+dirty" if dirty else "")
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

@@ -27,7 +27,6 @@ trigger times). The ``.pt`` file is a plain dict of numbers, strings and float64
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -44,6 +43,7 @@ from pbhw.blending_state import AblationMask
 from pbhw.demonstrator import FINAL_SKILL, SKILL_CHAIN, task_skills
 from pbhw.dmp import DMP
 from pbhw.errors import ConfigError
+from pbhw.provenance import git_commit, invocation
 
 if TYPE_CHECKING:
     from pbhw.skill_refinement import RefineConfig
@@ -185,22 +185,6 @@ def load_shipped_skills(task: str, directory: str | Path | None = None) -> Skill
     return load_skills(Path(directory or shipped_skills_dir()) / f"{task}.pt", task)
 
 
-def git_commit() -> str:
-    """The checkout's commit (with ``+dirty`` when it has changes), or ``unknown``."""
-    root = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True,
-            timeout=10,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return sha + ("+dirty" if dirty else "")
-
-
 Progress = Callable[[str], None]
 
 
@@ -298,7 +282,7 @@ def train_skills(
             if progress else None,
         )  # fmt: skip
     skills.provenance = {
-        "command": command or " ".join(sys.argv),
+        "command": command or invocation(),
         "seed": seed,
         "commit": git_commit(),
         "demonstrations": n_used,

@@ -124,10 +124,6 @@ def ensure_skills(task: str, args: argparse.Namespace) -> Any:
     return load_skills(path, task)
 
 
-def _command() -> str:
-    return "pbhw " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("pbhw") else " ".join(sys.argv)
-
-
 def _say(args: argparse.Namespace, text: str) -> None:
     if not args.quiet:
         print(f"[pbhw train] {text}", file=sys.stderr)
@@ -169,9 +165,9 @@ def _check(policy: Any, task: str, args: argparse.Namespace, first_index: int) -
 
 
 def _provenance(args: argparse.Namespace, wall0: float, **extra: Any) -> dict[str, Any]:
-    from pbhw.task_skills import git_commit
+    from pbhw.provenance import git_commit, invocation
 
-    return {"command": _command(), "seed": args.seed, "commit": git_commit(),
+    return {"command": invocation(), "seed": args.seed, "commit": git_commit(),
             "wall_s": round(time.perf_counter() - wall0, 1), **extra}  # fmt: skip
 
 
