@@ -26,8 +26,9 @@ skill set's final skill, refined in baseline 1's chain (16 × 8 episodes): basel
 19/25, baseline 2 13/25 (11 contact reflexes). Run as it is in the blend-time transfer it gave
 10/25 with 10 reflexes: that chain hands over lower and sooner, and the press, a position
 target, then bears into the rocker's stop. The press is learnt for the chain it is refined
-in, so the blend-time transfer refines it once more in its own chain (``chain``,
-:data:`pbhw.train_cli.REFINED_IN_CHAIN`): 20/25, 2 reflexes (90/100 over 100 trials). turn_dial,
+in, so each blend's transfer refines it once more in that blend's own chain (``chain``,
+:data:`pbhw.train_cli.REFINED_IN_CHAIN`): blend-time 20/25, 2 reflexes (90/100 over 100
+trials); blend-state 95/100 (3 contact-force stops, 2 reflexes, all in the press). turn_dial,
 the same way (its final skill demonstrated from where the transferred chain touches the fin,
 see :data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
 blend-time 25/25 (5.32 s; 100/100 over 100 trials); the search's mean return rose 1.58 → 2.30

@@ -19,8 +19,8 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
-   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. The
-   blend-time transfer refines its final skill once more in its own chain
+   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. Each
+   blend's transfer refines its final skill once more in that blend's own chain
    (:data:`REFINED_IN_CHAIN`).
 3. A short check of the final policy (``--check-trials``, on training starts after the
    training episodes, never the evaluation's), then the artifact
@@ -31,14 +31,19 @@ The episodes of a REPS batch (and of the check) run side by side in ``--workers`
 (default one per CPU, :meth:`pbhw.training_episode.EpisodeRunner.run_batch`); an episode's
 result does not depend on where it ran, so neither does the artifact. SAC (blend-state) runs
 its episodes one after the other: each depends on the updates before it. Measured on the
-2-core machine, the turn_dial pipeline as shipped (``skills``; ``blend-time``, ``blend-state``,
-``baseline1``; ``baseline2 --iterations 3 --samples 4``; ``no-blend --episodes 8 --batch 4``)
-took 1117 s with 2 workers (skills 576 s, blend-time 451 s) against about 2350 s in one process
-(1103 s and 1098 s), and wrote the six shipped artifacts bit for bit. open_cap's, from nothing
-(10 demonstrations recorded, then the shipped flags: ``no-blend --episodes 16``, the rest
-default), took 686 s; its skills, baseline 1 and blend-state came out bit for bit, while
-blend-time, baseline 2 and no-blend, trained before the finger body was narrowed (d7c5715),
-differ from episode 0 on in their peak accelerations (return 1.71162 against 1.71167).
+2-core machine with 2 workers, in a fresh clone of 4bf7a42: the turn_dial pipeline as shipped
+(``skills``; ``blend-time``, ``blend-state``, ``baseline1``; ``baseline2 --iterations 3 --samples
+4``; ``no-blend --episodes 8 --batch 4``) took 1917 s, over the 30 min target (skills 602 s;
+blend-time 477 s and blend-state 731 s, each refining the final skill in its own chain, 16 × 8
+episodes; baseline 1 3 s, baseline 2 55 s, no-blend 48 s), and wrote the six shipped artifacts
+bit for bit. (Before the state blend's refinement it took 1117 s; in one process, about 2350
+s.) open_cap's, from nothing (10 demonstrations recorded, then the shipped flags: ``no-blend
+--episodes 16``, the rest default), took 799 s (skills 90 s, blend-time 138 s, blend-state 311
+s, baseline 1 4 s, baseline 2 138 s, no-blend 117 s); its skills, baseline 1 and blend-state
+came out bit for bit, while blend-time, baseline 2 and no-blend, trained before the finger body
+was narrowed (d7c5715), differ from episode 0 on in their peak accelerations (return 1.71162
+against 1.71167): baseline 2's switch times by 4 µs, the time blend's θ by up to 0.21 (of
+logits up to 8.6).
 
 Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
 every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
