@@ -32,9 +32,7 @@ def run(sim_s: float, corrupt_ppm: int = 0) -> dict[str, float | int | str]:
         if corrupt_ppm:
             args += ["-c", str(corrupt_ppm)]
         proc = subprocess.Popen(
-            [*args, str(FIRMWARE / "build/avr/sensor_board.elf")],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
+            [*args, str(FIRMWARE / "build/avr/sensor_board.elf")], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
             text=True,
         )
         assert proc.stdout is not None

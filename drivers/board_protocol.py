@@ -384,14 +384,8 @@ def pack(msg_type: int, *fields: object) -> bytes:
 
 def pack_info(info: Info) -> bytes:
     return pack(
-        MsgType.INFO,
-        info.protocol_version,
-        *info.firmware,
-        info.board_id.encode("ascii")[:8],
-        info.reset_cause,
-        info.board_us & 0xFFFFFFFF,
-        info.sample_rate_hz,
-        info.flags,
+        MsgType.INFO, info.protocol_version, *info.firmware, info.board_id.encode("ascii")[:8],
+        info.reset_cause, info.board_us & 0xFFFFFFFF, info.sample_rate_hz, info.flags,
     )
 
 

@@ -49,15 +49,8 @@ FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 FIELDS: dict[int, list[tuple[str, int]]] = {
     bp.MsgType.HELLO: [("host_version", 1)],
     bp.MsgType.INFO: [
-        ("protocol_version", 1),
-        ("fw_major", 1),
-        ("fw_minor", 1),
-        ("fw_patch", 1),
-        ("board_id", 8),
-        ("reset_cause", 1),
-        ("board_us", 4),
-        ("sample_rate_hz", 2),
-        ("flags", 1),
+        ("protocol_version", 1), ("fw_major", 1), ("fw_minor", 1), ("fw_patch", 1), ("board_id", 8),
+        ("reset_cause", 1), ("board_us", 4), ("sample_rate_hz", 2), ("flags", 1),
     ],
     bp.MsgType.START: [("rate_hz", 2)],
     bp.MsgType.STOP: [],
@@ -68,30 +61,13 @@ FIELDS: dict[int, list[tuple[str, int]]] = {
     bp.MsgType.SAMPLE: [("counter", 4), ("board_us", 4), ("flex", 2), ("pot", 2), ("breaker", 2), ("flags", 1)],
     bp.MsgType.LED_EDGE: [("counter", 4), ("board_us", 4), ("on", 1)],
     bp.MsgType.STATUS: [
-        ("board_us", 4),
-        ("rx_ok", 2),
-        ("rx_crc_errors", 2),
-        ("rx_framing_errors", 2),
-        ("tx_dropped", 2),
-        ("adc_overruns", 2),
-        ("uart_errors", 2),
-        ("flags", 1),
+        ("board_us", 4), ("rx_ok", 2), ("rx_crc_errors", 2), ("rx_framing_errors", 2), ("tx_dropped", 2),
+        ("adc_overruns", 2), ("uart_errors", 2), ("flags", 1),
     ],
     bp.MsgType.LOG: [("level", 1), ("length", 1)] + [(f"text{i}", 8) for i in range(7)] + [("text7", 4)],
 }
-UNITS = {
-    "board_us": "us",
-    "rx_us": "us",
-    "tx_us": "us",
-    "on_us": "us",
-    "off_us": "us",
-    "ext_us": "us",
-    "rate_hz": "Hz",
-    "sample_rate_hz": "Hz",
-    "flex": "counts",
-    "pot": "counts",
-    "breaker": "counts",
-}
+UNITS = {"board_us": "us", "rx_us": "us", "tx_us": "us", "on_us": "us", "off_us": "us", "ext_us": "us",
+         "rate_hz": "Hz", "sample_rate_hz": "Hz", "flex": "counts", "pot": "counts", "breaker": "counts"}
 
 
 def fd_length(n: int) -> int:
@@ -119,13 +95,8 @@ def build_database(node_offset: int = 0) -> Database:
             s.receivers = [receiver]
         messages.append(
             Message(
-                frame_id=can_id(t, node_offset),
-                name=bp.MsgType(t).name,
-                length=fd_length(bit // 8),
-                signals=signals,
-                senders=[sender],
-                is_fd=True,
-                comment=f"protocol type 0x{t:02x}",
+                frame_id=can_id(t, node_offset), name=bp.MsgType(t).name, length=fd_length(bit // 8),
+                signals=signals, senders=[sender], is_fd=True, comment=f"protocol type 0x{t:02x}",
             )
         )
     # A DBC marks CAN FD by the bus attribute BusType = "CAN FD" (then each message gets
@@ -156,11 +127,8 @@ def frame_to_can(msg_type: int, seq: int, payload: bytes, node_offset: int = 0) 
     data = seq.to_bytes(2, "little") + payload
     n = 64 if msg_type == bp.MsgType.LOG else fd_length(len(data))  # the DBC's fixed length
     return can.Message(
-        arbitration_id=can_id(msg_type, node_offset),
-        data=data.ljust(n, b"\0"),
-        is_extended_id=False,
-        is_fd=True,
-        bitrate_switch=True,
+        arbitration_id=can_id(msg_type, node_offset), data=data.ljust(n, b"\0"), is_extended_id=False,
+        is_fd=True, bitrate_switch=True,
     )
 
 
@@ -306,13 +274,8 @@ class CanSensorBoard(LinkedSensorBoard):
             calibration = load_reward_calibration(calibration, device=name)
         self.transport = CanTransport(channel, interface, bus=bus, node_offset=node_offset)
         super().__init__(
-            self.transport,
-            calibration,
-            name=name,
-            sample_rate_Hz=sample_rate_Hz,
-            led_pattern=led_pattern,
-            clock=clock,
-            missed_heartbeats=missed_heartbeats,
+            self.transport, calibration, name=name, sample_rate_Hz=sample_rate_Hz, led_pattern=led_pattern,
+            clock=clock, missed_heartbeats=missed_heartbeats,
         )
 
 

@@ -56,3 +56,5 @@ def _to_dict(obj: Any) -> Any:
     if isinstance(obj, tuple):
         return [_to_dict(v) for v in obj]
     return obj
+
+

@@ -89,10 +89,7 @@ def test_message_round_trip() -> None:
 def test_unwrapper() -> None:
     u = bp.Unwrapper()
     assert [u(x) for x in [0xFFFFFF00, 0xFFFFFFF0, 0x10, 0x8]] == [
-        0xFFFFFF00,
-        0xFFFFFFF0,
-        (1 << 32) + 0x10,
-        (1 << 32) + 0x8,
+        0xFFFFFF00, 0xFFFFFFF0, (1 << 32) + 0x10, (1 << 32) + 0x8,
     ]
 
 

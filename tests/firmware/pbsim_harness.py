@@ -113,3 +113,5 @@ def start_harness(
         t.start()
         h._threads.append(t)
     return h
+
+

@@ -63,9 +63,7 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
     ledlog = tmp_path / "led.log"
     proc = subprocess.Popen(
         [pbsim, "-r", "-s", tmp_path / "script.txt", "-l", ledlog, elf],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
         line = ""
