@@ -16,8 +16,8 @@
 #define ADC_OVERSAMPLE 16 /* 16 x 10 bit -> 12 bit */
 
 /* ADC scale: 16 x 10 bit summed and shifted right by 2, so ADC_COUNTS_FULL_SCALE counts at
- * ADC_VREF_MV (the host's BoardCalibration uses the same two numbers to convert counts to
- * volts). */
+ * ADC_VREF_MV. The host's RewardCalibration (drivers/board_calibration.py) converts counts to
+ * volts with the same two numbers. */
 #define ADC_VREF_MV 5000UL
 #define ADC_COUNTS_FULL_SCALE 4092UL
 
