@@ -75,6 +75,7 @@ from pbhw.blending_state import AblationMask, BlendingState, BlendObservation
 from pbhw.dmp import DMP
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.eval_protocol import TrialInterruptedError
+from pbhw.handover_rule import HandoverRuleConfig
 from pbhw.reps import REPS
 from pbhw.sac import SAC, SACConfig
 from pbhw.samples import FloatArray
@@ -285,19 +286,22 @@ def ratios_to_action(ratios: FloatArray, logit_scale: float, limit: float = 0.99
 
 class _AgentRatios(BlendingStrategy):
     """The ratios come from outside (the agent, through :class:`TrialBlendEnv`); every
-    ``decision_every`` calls it hands the state to ``exchange`` and holds its answer."""
+    ``decision_every`` calls it hands the state to ``exchange`` and holds its answer. With a
+    ``teacher`` the teacher's ratios drive the trial at every step instead (the agent side
+    still sees each decision, with what the teacher chose there)."""
 
     def __init__(
         self,
         n_primitives: int,
         decision_every: int,
-        exchange: Callable[[float, BlendingState], FloatArray],
-        uses_phases: bool = False,
+        exchange: Callable[[float, BlendingState, FloatArray | None], FloatArray],
+        observes_phases: bool = False,
     ):
         self._m = n_primitives
-        self.uses_phases = uses_phases
+        self.observes_phases = observes_phases
         self.decision_every = decision_every
         self.exchange = exchange
+        self.teacher: BlendingStrategy | None = None
         self._calls = 0
         self._held: FloatArray = np.full(n_primitives, 1.0 / n_primitives)
 
@@ -305,16 +309,23 @@ class _AgentRatios(BlendingStrategy):
     def n_primitives(self) -> int:
         return self._m
 
+    @property
+    def uses_phases(self) -> bool:  # type: ignore[override]
+        return self.observes_phases or (self.teacher is not None and self.teacher.uses_phases)
+
     def reset(self) -> None:
         self._calls = 0
+        if self.teacher is not None:
+            self.teacher.reset()
 
     def ratios(self, t_s: float, state: BlendingState | FloatArray | None = None) -> FloatArray:
+        if not isinstance(state, BlendingState):
+            raise PbhwError("the agent's blending strategy needs the BlendingState s_t")
+        taught = None if self.teacher is None else self.teacher.ratios(t_s, state)
         if self._calls % self.decision_every == 0:
-            if not isinstance(state, BlendingState):
-                raise PbhwError("the agent's blending strategy needs the BlendingState s_t")
-            self._held = self.exchange(t_s, state)
+            self._held = self.exchange(t_s, state, taught)
         self._calls += 1
-        return self._held
+        return self._held if taught is None else taught
 
 
 _STOP = object()
@@ -328,7 +339,9 @@ class TrialBlendEnv:
     and returns the next decision's state, the reward since the last decision and whether the
     trial ended. After an episode, :attr:`last_result` is its
     :class:`~pbhw.training_episode.EpisodeResult` and :attr:`last_t_s` the time [s] into the
-    policy phase of the last decision (what a time-based teacher needs).
+    policy phase of the last decision. While :attr:`teacher` is set, it drives the trial at
+    every policy step and :attr:`last_taught` holds the ratios it chose at the last decision
+    (what :meth:`step` is then handed is not applied).
     """
 
     def __init__(
@@ -357,12 +370,24 @@ class TrialBlendEnv:
         self._reward = StepReward(task, runner.reward)
         self._last_obs: FloatArray = np.zeros(self.observe.size())
         self._last_decision_t = 0.0
+        self.last_taught: FloatArray | None = None
+
+    @property
+    def teacher(self) -> BlendingStrategy | None:
+        return self.strategy.teacher
+
+    @teacher.setter
+    def teacher(self, strategy: BlendingStrategy | None) -> None:
+        if strategy is not None and strategy.n_primitives != self.strategy.n_primitives:
+            have = self.strategy.n_primitives
+            raise ConfigError("train.blend-state.teacher", f"blends {strategy.n_primitives} skills, not {have}")
+        self.strategy.teacher = strategy
 
     # trial side (worker thread) ---------------------------------------------------------
-    def _exchange(self, t_s: float, state: BlendingState) -> FloatArray:
+    def _exchange(self, t_s: float, state: BlendingState, taught: FloatArray | None) -> FloatArray:
         r = self._reward.step(t_s - self._last_decision_t)
         self._last_decision_t = t_s
-        self._to_agent.put(("obs", (self.observe(state), t_s), r))
+        self._to_agent.put(("obs", (self.observe(state), t_s, taught), r))
         answer = self._to_trial.get()
         if answer is _STOP:
             raise TrialInterruptedError("training environment closed")
@@ -379,8 +404,8 @@ class TrialBlendEnv:
     def _receive(self) -> tuple[FloatArray, float, bool]:
         kind, payload, r = self._to_agent.get()
         if kind == "obs":
-            obs, t_s = payload
-            self._last_obs, self.last_t_s = obs, float(t_s)
+            obs, t_s, taught = payload
+            self._last_obs, self.last_t_s, self.last_taught = obs, float(t_s), taught
             return obs, r, False
         self._join()
         if kind == "error":
@@ -509,8 +534,7 @@ class StateBlendConfig:
     critic_warmup: int = 1000
     updates_per_step: int = 1
     anchor_steps: int = 1
-    teacher_reach_path_fraction: float = 0.6
-    teacher_contact_scale: float = 2.0
+    teacher: HandoverRuleConfig = field(default_factory=HandoverRuleConfig)
     geometry_copies: int = 8
     geometry_offset_m: float = 0.06
     geometry_box_px: float = 40.0
@@ -528,13 +552,6 @@ class StateBlendConfig:
             raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
         if self.geometry_copies < 0 or not (self.geometry_offset_m >= 0 and self.geometry_box_px >= 0):
             raise ConfigError("train.blend-state.geometry", "copies, offset and box range must be >= 0")
-        fraction = self.teacher_reach_path_fraction
-        if not 0.0 < fraction <= 1.0:
-            raise ConfigError("train.blend-state.teacher_reach_path_fraction", f"must be in (0, 1], got {fraction}")
-        if not 0.0 < self.teacher_contact_scale <= 4.0:
-            raise ConfigError(
-                "train.blend-state.teacher_contact_scale", f"must be in (0, 4], got {self.teacher_contact_scale}"
-            )
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 
@@ -675,7 +692,7 @@ def _run_sac_episode(
 def train_state_blending(
     task: str,
     dmps: Mapping[str, DMP],
-    teacher: TimeBlendingStrategy,
+    teacher: BlendingStrategy,
     runner: EpisodeRunner,
     cfg: StateBlendConfig | None = None,
     *,
@@ -730,7 +747,8 @@ def train_state_blending(
         tmp.replace(checkpoint)
 
     def teacher_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
-        r = teacher.ratios(env.last_t_s)
+        assert env.last_taught is not None
+        r = np.asarray(env.last_taught, dtype=float)
         return ratios_to_action(r, agent.actor.logit_scale), r
 
     def agent_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -739,6 +757,7 @@ def train_state_blending(
 
     progress(done_eps, total, None)
     try:
+        env.teacher = teacher
         while done_eps < cfg.teacher_episodes:
             result, _, states, ratios = _run_sac_episode(env, agent, teacher_choice)
             teacher_states += states
@@ -758,6 +777,7 @@ def train_state_blending(
                 agent.update(update_actor=False)
             phase = "sac"
             save()
+        env.teacher = None
         anchor = _Imitation(agent, *imitated, cfg.bc_lr, seed + 1)
         while done_eps < total:
             result, n, _, _ = _run_sac_episode(env, agent, agent_choice)

@@ -207,8 +207,8 @@ def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.blend_training import StateBlendConfig, TimeBlendConfig, time_strategy, train_state_blending
-    from pbhw.skill_sequence import mean_path_time_s
+    from pbhw.blend_training import StateBlendConfig, train_state_blending
+    from pbhw.handover_rule import CHAIN, HandoverRule
 
     wall0 = time.perf_counter()
     skills = ensure_skills(task, args)
@@ -219,23 +219,18 @@ def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
         episodes=defaults.episodes if args.episodes is None else args.episodes,
         mask=defaults.mask if args.mask is None else args.mask,
     )
-    # The imitation teacher is the time strategy at its sequential prior (the demonstrated
-    # schedule, reach handed over earlier: StateBlendConfig.teacher_reach_path_fraction), not
-    # the REPS-refined blend-time policy: the two learners stay independent (and can run side
-    # by side).
-    durations = dict(skills.durations_s)
-    durations["reach"] = mean_path_time_s(
-        _demonstrations(task, args, "blend-state"), "reach", cfg.teacher_reach_path_fraction
-    )
-    durations["contact"] *= cfg.teacher_contact_scale
-    teacher = time_strategy([durations[s] for s in skills.skills], TimeBlendConfig())
+    # The imitation teacher is the hand-set hand-over rule (StateBlendConfig.teacher), not the
+    # REPS-refined blend-time policy: the two learners stay independent (and can run side by side).
+    teacher = HandoverRule(cfg.teacher)
+    if tuple(skills.skills[:3]) != CHAIN[:3] or len(skills.skills) != len(CHAIN):
+        raise ConfigError("train.blend-state.teacher", f"the hand-over rule runs {CHAIN}, not {skills.skills}")
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
             task, skills.fresh_dmps(), teacher, _runner(task, args), cfg, seed=args.seed,
             checkpoint=args.work / task / "blend-state.ckpt.pt", resume=args.resume, progress=progress,
         )  # fmt: skip
     metrics = _check(out.policy, task, args, out.episodes)
-    teacher_doc = {"kind": "time strategy at its sequential prior", "durations_s": durations}
+    teacher_doc = {"kind": "hand-over rule", **_asdict(cfg.teacher)}
     return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": teacher_doc})
 
 

@@ -402,11 +402,6 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
     assert geometry_augmented(states, ratios, StateBlendConfig(geometry_copies=0), rng)[0].shape == states.shape
     with pytest.raises(ConfigError, match="geometry"):
         StateBlendConfig(geometry_copies=-1)
-    with pytest.raises(ConfigError, match="teacher_reach_path_fraction"):
-        StateBlendConfig(teacher_reach_path_fraction=0.0)
-    for bad_scale in (0.0, 4.5, float("nan")):
-        with pytest.raises(ConfigError, match=r"teacher_contact_scale.*\(0, 4\]"):
-            StateBlendConfig(teacher_contact_scale=bad_scale)
 
 
 def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> None:

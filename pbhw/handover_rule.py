@@ -1,0 +1,126 @@
+"""A hand-set state-dependent blending rule over the chain reach → adjust → contact → final:
+the state blend's imitation teacher (:func:`pbhw.blend_training.train_state_blending`).
+
+Each skill hands over to the next on what s_t shows, not on the clock:
+
+* reach → adjust once the near plane's distance |d^n| is below ``reach_dn_m``: the skill that
+  servos on d^n takes over as soon as the near part is seen close by;
+* adjust → contact once |d^n| is below ``adjust_dn_m`` and closes slower than ``settle_m_s``
+  (over ``window_s``), at least ``min_adjust_s`` into adjust: adjust has converged, where a
+  fixed schedule would wait out the rest of its demonstrated duration;
+* contact → final once contact's canonical state x has run down to ``contact_phase``: contact
+  brings the finger onto the object and the final skill presses on (contact's own DMP does not
+  press: handed over on |f_c| ≥ 2 N instead, 4 of the first 6 open_cap starts timed out with
+  the finger resting on the cap).
+
+The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over
+is a short blend, not a jump in the commanded acceleration. The state is read raw (a lost d^n hands
+nothing over).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pbhw.blending import BlendingStrategy
+from pbhw.blending_state import BlendingState
+from pbhw.errors import ConfigError, PbhwError
+from pbhw.samples import FloatArray
+
+__all__ = ["HandoverRule", "HandoverRuleConfig"]
+
+CHAIN = ("reach", "adjust", "contact", "final")
+
+
+@dataclass(frozen=True)
+class HandoverRuleConfig:
+    """Thresholds of :class:`HandoverRule` (module docstring); SI units.
+
+    Measured on open_cap's 25 evaluation starts over the shipped blend-time skills, the rule as
+    the blending strategy (run seed 0): 16 cm / 4 cm / 3 cm/s / 0.3 s with contact handed over
+    at contact's x = 0.9 ran 24/25 in 3.22 s, peak |ÿ| 0.99 / 0.24 / 1.10 m/s²
+    (baseline 2: 22/25, 3.33 s, 0.99 / 0.38 / 1.15); hand-overs at 13.5 cm / 4 cm / 1.5 cm/s
+    10/10 at 3.58 s; on distance alone (12.8 cm / 2.4 cm) 10/10 at 4.31 s, adjust's tail then
+    differing per start.
+    """
+
+    reach_dn_m: float = 0.16
+    adjust_dn_m: float = 0.04
+    settle_m_s: float = 0.03
+    window_s: float = 0.1
+    min_adjust_s: float = 0.3
+    contact_phase: float = 0.9
+    ramp_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, hi in (("reach_dn_m", 1.0), ("adjust_dn_m", 1.0), ("settle_m_s", 1.0), ("window_s", 2.0),
+                         ("contact_phase", 1.0), ("ramp_s", 2.0)):  # fmt: skip
+            v = getattr(self, name)
+            if not 0.0 < v <= hi:
+                raise ConfigError(f"train.blend-state.teacher.{name}", f"must be in (0, {hi}], got {v}")
+        if not 0.0 <= self.min_adjust_s <= 10.0:
+            raise ConfigError("train.blend-state.teacher.min_adjust_s", f"must be in [0, 10], got {self.min_adjust_s}")
+        if self.adjust_dn_m >= self.reach_dn_m:
+            raise ConfigError(
+                "train.blend-state.teacher.adjust_dn_m",
+                f"must be below reach_dn_m ({self.reach_dn_m}), got {self.adjust_dn_m}",
+            )
+
+
+class HandoverRule(BlendingStrategy):
+    """The rule (module docstring) over the four skills of :data:`CHAIN`, in that order."""
+
+    def __init__(self, cfg: HandoverRuleConfig | None = None) -> None:
+        self.cfg = cfg or HandoverRuleConfig()
+        self.reset()
+
+    uses_phases = True
+
+    @property
+    def n_primitives(self) -> int:
+        return len(CHAIN)
+
+    def reset(self) -> None:
+        self.skill = 0
+        self.switch_times_s: list[float] = []
+        self._ratios: FloatArray = np.eye(len(CHAIN))[0]
+        self._t_prev: float | None = None
+        self._since_s = 0.0
+        self._dn_history: list[tuple[float, float]] = []
+
+    def _closing_m_s(self, t_s: float, dn_m: float) -> float:
+        """How fast |d^n| shrank over the last ``window_s`` (inf until the window has filled)."""
+        self._dn_history.append((t_s, dn_m))
+        self._dn_history = [(t, d) for t, d in self._dn_history if t_s - t <= self.cfg.window_s + 1e-9]
+        t0, d0 = self._dn_history[0]
+        return (d0 - dn_m) / (t_s - t0) if t_s - t0 >= 0.5 * self.cfg.window_s else float("inf")
+
+    def _due(self, t_s: float, state: BlendingState) -> int:
+        cfg, dn = self.cfg, state["d_n"]
+        dn_m = float(np.linalg.norm(dn.value)) if dn.valid else None
+        closing = self._closing_m_s(t_s, dn_m) if dn_m is not None else float("inf")
+        if self.skill == 0 and dn_m is not None and dn_m < cfg.reach_dn_m:
+            return 1
+        if (self.skill == 1 and dn_m is not None and dn_m < cfg.adjust_dn_m and closing < cfg.settle_m_s
+                and t_s - self._since_s >= cfg.min_adjust_s):  # fmt: skip
+            return 2
+        if self.skill == 2 and state.phases is not None and float(state.phases[2]) < cfg.contact_phase:
+            return 3
+        return self.skill
+
+    def ratios(self, t_s: float, state: BlendingState | FloatArray | None = None) -> FloatArray:
+        if not isinstance(state, BlendingState):
+            raise PbhwError("the hand-over rule needs the BlendingState s_t")
+        due = self._due(t_s, state)
+        if due != self.skill:
+            self.skill, self._since_s = due, t_s
+            self.switch_times_s.append(t_s)
+            self._dn_history = []
+        dt = 0.0 if self._t_prev is None else max(0.0, t_s - self._t_prev)
+        self._t_prev = t_s
+        a = min(1.0, dt / self.cfg.ramp_s)
+        self._ratios = (1.0 - a) * self._ratios + a * np.eye(len(CHAIN))[self.skill]
+        out: FloatArray = self._ratios / self._ratios.sum()
+        return out
