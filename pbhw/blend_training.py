@@ -462,10 +462,10 @@ class StateBlendConfig:
     """SAC over the state-blending network.
 
     Attributes:
-        teacher_episodes: Rollouts of the teacher (time strategy) for imitation and replay. 16:
-            with 6 the network had seen no start from the cube's low corner and ran the final
-            skill from the first step there (open_cap, 19/25 on the evaluation's starts, 4 of
-            the 6 failures so); with 16 teacher + 16 SAC episodes 24/25.
+        teacher_episodes: Rollouts of the teacher for imitation and replay. 16: with 6 (and
+            the time-schedule teacher) the network had seen no start from the cube's low corner
+            and ran the final skill from the first step there (open_cap, 19/25 on the
+            evaluation's starts, 4 of the 6 failures so); with 16 teacher + 16 SAC episodes 24/25.
         episodes: SAC's own episodes after that.
         mask: The entries of s_t the network sees (:meth:`AblationMask.parse`).
         decision_every: Policy steps per agent decision (action repeat).
@@ -480,23 +480,14 @@ class StateBlendConfig:
         anchor_steps: Imitation steps on the teacher's data after every SAC update (0: none), a
             behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor (18
             episodes, 1900 updates) ended at 0/10 check successes where the teacher had 6/6.
-        teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
-            hands over from reach when the demonstrations' reach had covered this fraction of its
-            path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the
-            other skills keep their demonstrated durations). At the demonstrated end the arm has
-            been still for half a second: s_t no longer changes, and the network learnt the
-            hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
-            never left reach (0/25 on dial and breaker). With 0.6 (1.17 s) and the geometry
-            copies below it does: breaker 7/25 on the evaluation's starts (each change alone
-            still left it in reach: 0/6 and 0/8 on other starts); open_cap 99/100, 5.33 s
-            (was 97/100, 5.86 s).
-        teacher_contact_scale: The teacher holds contact this multiple of its demonstrated
-            duration (1: as demonstrated). The network that sees the phases hands over from
-            contact early (above), so its teacher holds contact longer. Seed-7 starts, 8 trials,
-            with phases and ``farther_offset_m=0.12``, final skills not refined in this chain:
-            1 → dial 4/8, breaker 0/8; 1.5 → 6/8, 3/8; 2 → 8/8, 3/8 (5 reflexes: the final
-            press starting from a blend of skills; refined in this chain, see
-            :data:`pbhw.train_cli.REFINED_IN_CHAIN`).
+        teacher: The hand-over rule the network imitates (:class:`pbhw.handover_rule.HandoverRule`:
+            reach → adjust and adjust → contact on d^n, contact → final on contact's phase), run
+            at every policy step of the teacher's episodes. Until d4ab7bc the teacher was the
+            time strategy at the demonstrated schedule (reach handed over at 60 % of its path,
+            contact held twice its demonstrated 0.71 s): open_cap 100/100 in 4.54 s, against
+            baseline 2's 3.33 s; it idled 0.55 s in adjust's tail at |d^n| ≈ 2 cm. The rule
+            alone over the blend-time skills ran open_cap's 25 evaluation starts 24/25 in 3.22 s;
+            the network trained on it (16 + 16 episodes) 25/25 in 3.29 s.
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
@@ -517,11 +508,9 @@ class StateBlendConfig:
             blended system's own state, which s_t alone does not carry. Without them the
             network must tell from the object alone which skill is due; transferred to the dial
             it then flipped between adjust and contact above the fin (0/25 as shipped before).
-            With them it keeps its teacher's schedule: imitation alone (``episodes=0``) hands
-            over at x = 0.73 / 0.63 / 0.78 where the teacher's skills end at 0.75 / 0.61 / 0.70,
-            so contact ran 0.45 s of the teacher's 0.71 s and on the breaker the final press
-            never flipped the rocker (timeouts, f_c 0 throughout); hence
-            ``teacher_contact_scale``.
+            With them it keeps its teacher's schedule (with the time-schedule teacher,
+            imitation alone handed over at x = 0.73 / 0.63 / 0.78 where the teacher's skills
+            ended at 0.75 / 0.61 / 0.70); the rule's contact → final hand-over is on x itself.
     """
 
     teacher_episodes: int = 16

@@ -15,8 +15,8 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
    (both), REPS-refined in baseline 1's chain.
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
-   ``blend-state`` (imitation of the time strategy at its sequential prior, then SAC on
-   s_t), ``no-blend`` (REPS on the monolithic DMP,
+   ``blend-state`` (imitation of a hand-set hand-over rule, :mod:`pbhw.handover_rule`, then
+   SAC on s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
    unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. Each

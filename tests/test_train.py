@@ -23,7 +23,7 @@ from pbhw.blend_training import (
     train_state_blending,
     train_time_blending,
 )
-from pbhw.blending import StateBlendingStrategy, TimeBlendingStrategy, softmax
+from pbhw.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy, softmax
 from pbhw.blending_state import BlendingState, Entry
 from pbhw.demonstrator import task_skills
 from pbhw.dmp import DMP, SKILLS
@@ -189,12 +189,38 @@ def test_time_blending_in_two_worker_processes_is_the_same_training(tmp_path: Pa
         EpisodeRunner(TASK, workers=0)
 
 
+class _RecordingTeacher(BlendingStrategy):
+    """A time strategy that records every call (time, ratios) and every reset."""
+
+    def __init__(self, inner: TimeBlendingStrategy) -> None:
+        self.inner, self.calls, self.resets = inner, [], 0  # type: ignore[var-annotated]
+
+    @property
+    def n_primitives(self) -> int:
+        return self.inner.n_primitives
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def ratios(self, t_s: float, state: object = None) -> np.ndarray:
+        r = self.inner.ratios(t_s)
+        self.calls.append((t_s, r))
+        return r
+
+
 def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Path) -> None:
     runner = EpisodeRunner(TASK, seed=0, protocol=SHORT)
-    teacher = TimeBlendingStrategy(4, 4, 1.0, theta=np.tile([3.0, 0.0, 0.0, 0.0], 4))
+    teacher = _RecordingTeacher(TimeBlendingStrategy(4, 4, 1.0, theta=np.tile([3.0, 0.0, 0.0, 0.0], 4)))
     cfg = StateBlendConfig(teacher_episodes=1, episodes=1, decision_every=5, bc_steps=40, critic_warmup=5)
     ck = tmp_path / "state.pt"
     out = train_state_blending(TASK, _dmps(), teacher, runner, cfg, seed=0, checkpoint=ck)
+    # The teacher drove its episode at every policy step (not held between decisions), and what
+    # the imitation learnt from is what it chose at each decision step; SAC's episode ran alone.
+    t_called = np.array([t for t, _ in teacher.calls])
+    assert teacher.resets >= 1 and len(t_called) > 10
+    np.testing.assert_allclose(np.diff(t_called), SHORT.policy_period_s, atol=1e-9)
+    taught = np.asarray(torch.load(ck, weights_only=True)["teacher_ratios"])
+    np.testing.assert_allclose(taught, np.array([r for _, r in teacher.calls[:: cfg.decision_every]]))
     assert out.episodes == 2 and [r["group"] for r in out.curve.rows] == [0, 1]
     assert out.extra["sac_updates"] > 0
     strategy = out.policy.strategy
