@@ -511,12 +511,6 @@ class StateBlendConfig:
             With them it keeps its teacher's schedule (with the time-schedule teacher,
             imitation alone handed over at x = 0.73 / 0.63 / 0.78 where the teacher's skills
             ended at 0.75 / 0.61 / 0.70); the rule's contact → final hand-over is on x itself.
-        scramble_f_c_p_c: In each imitation copy f_c and p_c no longer go with the label
-            (:func:`geometry_augmented`); right for a teacher that reads neither (the hand-over
-            rule). Without it the network imitating the rule learnt forces the cap shows only
-            in its final skill: transferred to the dial it went back to reach when the final
-            turn met 5.8 N (|f_c| on open_cap: ≤ 0.22 N before the final skill) and the next
-            reach motion ended in a reflex (eval start 7; 9 of the first 10 succeeded).
     """
 
     teacher_episodes: int = 16
@@ -536,7 +530,6 @@ class StateBlendConfig:
     hold_targets: bool = True
     farther_offset_m: float = 0.12
     phases: bool = True
-    scramble_f_c_p_c: bool = True
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -592,15 +585,11 @@ def geometry_augmented(
       in half the copies b^f is also lost where the teacher ran reach: the far part may leave
       the view during reach (the dial's knob does), and only its held d^f then goes on;
     * with ``cfg.farther_offset_m``, where the teacher ran adjust, d^n moves farther from where
-      adjust handed over (see :class:`StateBlendConfig`);
-    * with ``cfg.scramble_f_c_p_c``, f_c and p_c (with their validity) are taken from other
-      rows of the copy, f_c turned by a random rotation and scaled by a factor in [1/3, 3],
-      p_c's pixel moved by up to ``geometry_box_px``: the teacher's hand-over rule reads
-      neither, so its labels hold for any f_c and p_c.
+      adjust handed over (see :class:`StateBlendConfig`).
 
     Columns past the validity flags (the primitives' phases, :attr:`StateBlendConfig.phases`)
-    stay exact. The entries that decide a hand-over (d^n ends reach and adjust, contact's phase
-    ends contact) so stay exact, but the network cannot key on what one object has and another has
+    stay exact. The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
+    contact) so stay exact, but the network cannot key on what one object has and another has
     not: the fixed offset between its far and near parts, the size of its near part, the moment
     its far part leaves the view (the causes of a transferred state blend that never left
     reach, or never left adjust). Invalid (zeroed) entries stay zero."""
@@ -641,18 +630,6 @@ def geometry_augmented(
             s[rows, values] = 0.0
             s[rows, flag] = 0.0
 
-    def scramble(s: FloatArray) -> None:
-        # f_c and p_c (with their flags) drawn from other rows, f_c turned and scaled, p_c moved.
-        rows = rng.permutation(len(s))
-        (fs, f_flag), (ps, p_flag) = BlendingState.vector_slice("f_c"), BlendingState.vector_slice("p_c")
-        for cols in (fs, ps, [f_flag], [p_flag]):
-            s[:, cols] = s[rows][:, cols]
-        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-        turn = q * np.sign(np.diag(r))
-        s[:, fs] = s[:, fs] @ turn.T * math.exp(rng.uniform(-math.log(3.0), math.log(3.0)))
-        on_p = s[:, p_flag] > 0
-        s[on_p, ps] += rng.uniform(-cfg.geometry_box_px, cfg.geometry_box_px, 2)
-
     for _ in range(cfg.geometry_copies):
         s = states.copy()
         move(s, reach, "b_n", "d_n")
@@ -664,8 +641,6 @@ def geometry_augmented(
             lose(s, ~reach, ("b_f", "d_f"))
         move(s, ~reach, "b_n", None)
         farther(s)
-        if cfg.scramble_f_c_p_c:
-            scramble(s)
         out_s.append(s)
         out_r.append(ratios)
     return np.concatenate(out_s), np.concatenate(out_r)

@@ -456,38 +456,3 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
         transfer = json.loads((root / "blend-state" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
         assert transfer["final_skill_refined_in_chain"]["episodes"] == 128
-
-
-def test_imitation_copies_scramble_the_entries_the_rule_does_not_read() -> None:
-    """With ``scramble_f_c_p_c`` each copy's f_c / p_c come from other rows (flags with them),
-    f_c turned by one rotation and scaled by one factor in [1/3, 3] per copy, valid p_c moved;
-    the labels as without it, and the copy's other entries (the first copy's, before the scramble
-    draws from the stream). Off, f_c and p_c stay exact."""
-    rng = np.random.default_rng(11)
-    n = 30
-    states = rng.uniform(-5.0, 5.0, size=(n, BlendingState.size()))
-    states[:, -6:] = 1.0
-    fc, fc_flag = BlendingState.vector_slice("f_c")
-    pc, pc_flag = BlendingState.vector_slice("p_c")
-    states[:10, fc], states[:10, fc_flag] = 0.0, 0.0  # no force reading in the first ten rows
-    states[5:15, pc], states[5:15, pc_flag] = 0.0, 0.0
-    ratios = np.zeros((n, 4))
-    ratios[:10, 1] = ratios[10:, 3] = 1.0  # adjust, then the final skill (near entries stay put)
-    cfg = StateBlendConfig(geometry_copies=5, farther_offset_m=0.0)
-    on = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
-    off = geometry_augmented(states, ratios, replace(cfg, scramble_f_c_p_c=False), np.random.default_rng(0))
-    np.testing.assert_array_equal(on[1], off[1])
-    np.testing.assert_array_equal(off[0][:, fc], np.tile(states[:, fc], (6, 1)))
-    norms = np.sort(np.linalg.norm(states[:, fc], axis=1))
-    scrambled = {*range(fc.start, fc.stop), *range(pc.start, pc.stop), fc_flag, pc_flag}
-    other = [c for c in range(BlendingState.size()) if c not in scrambled]
-    np.testing.assert_array_equal(on[0][n : 2 * n, other], off[0][n : 2 * n, other])
-    for c in range(1, 6):
-        copy = on[0][c * n : (c + 1) * n]
-        assert sorted(copy[:, fc_flag]) == sorted(states[:, fc_flag])
-        assert not np.array_equal(copy[:, fc_flag], states[:, fc_flag])
-        factor = np.sort(np.linalg.norm(copy[:, fc], axis=1))[10:] / norms[10:]
-        assert 1 / 3 <= factor[0] <= 3 and np.allclose(factor, factor[0])
-        np.testing.assert_array_equal(copy[copy[:, fc_flag] == 0][:, fc], 0.0)
-        np.testing.assert_array_equal(copy[copy[:, pc_flag] == 0][:, pc], 0.0)
-        assert sum(copy[:, pc_flag]) == sum(states[:, pc_flag])
