@@ -21,8 +21,10 @@ the trial runs in a worker thread and its policy asks the agent for the ratios e
 holding them in between. The step reward is the episode return spread over time
 (:class:`~pbhw.training_episode.StepReward`). A timeout ends the episode as terminal: the time
 limit belongs to the task as the evaluation scores it. The agent's actor is first fitted by
-cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential prior: the states
-its rollouts visit and the ratios it chose there, also put in the replay buffer as actions), the
+cross-entropy to a teacher's ratios (by default the hand-set hand-over rule,
+:class:`pbhw.handover_rule.HandoverRule`, which runs the teacher's trials at every policy step;
+the states those rollouts visit and the ratios it chose there, also put in the replay buffer as
+actions), the
 critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
 SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
 The imitation data are the teacher's states and copies of them with the object's geometry
@@ -33,15 +35,23 @@ Measured (open_cap, the shipped skill sets, 2-core machine shared with other job
 eval --method blend-state --method blend-time --trials 100`` / ``pbhw train check --trials
 100``, run seed 0): blend-time, 4 × 8 REPS episodes in 205 s (32/32 training successes),
 **100/100** (Wilson 95 % 0.96–1.00), 5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²;
-blend-state (:class:`StateBlendConfig`'s defaults: targets held, the primitives' phases, farther
-d^n copies, a teacher that holds contact twice its demonstrated length), 16 teacher + 16 SAC
-episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
-(without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
-baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
-low corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
-teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
-they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
-of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
+blend-state (:class:`StateBlendConfig`'s defaults: the hand-over rule as teacher, targets
+held, the primitives' phases, farther d^n copies), 16 teacher + 16 SAC episodes in 217 s (31/32
+training successes), **100/100** (0.96–1.00), **3.22 ± 0.34 s**, peak |ÿ| 0.98/0.22/1.14 m/s².
+Durations and peaks are means over all trials, failures included, as the evaluation reports
+them. Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s
+(its learnt reach of 0.95 s cuts the reach short from the start cube's low corner, three
+reflexes, each ending its trial at about 1.5 s). The state blend's teacher was until d4ab7bc
+the time strategy at the demonstrated schedule (reach handed over at 60 % of its path,
+contact held twice its demonstrated length): 100/100 in 4.54 s, idling in adjust's tail. The
+time blend has no state to hand over on: fixed schedules faster than the demonstrated one
+(the time strategy at its sequential prior over these skills, first 10–17 starts) failed where
+the start needs a longer reach or adjust: reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17
+(5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s 11/12 in 3.55 s over the successes, 0.7 / 1.4 /
+0.3 s 8/10 in 3.05 s (a timeout, a reflex) with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 /
+1.4 / 0.6 s 11/12 in 3.61 s. Start 4, from the cube's low corner, failed in all four. Both
+blends started from baseline 2's schedule (prior and old teacher) were as fast
+(3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25).
 
 Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
 REPS-refined in the state blend's own chain, :data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the
@@ -511,6 +521,12 @@ class StateBlendConfig:
             With them it keeps its teacher's schedule (with the time-schedule teacher,
             imitation alone handed over at x = 0.73 / 0.63 / 0.78 where the teacher's skills
             ended at 0.75 / 0.61 / 0.70); the rule's contact → final hand-over is on x itself.
+        vary_unread: Vary in the imitation copies what the hand-over rule does not read
+            (:func:`geometry_augmented`): f_c in the final skill, reach's phase after reach.
+            Without it, the network that imitated the rule on the cap (where |f_c| stays under
+            0.22 N until the final skill, and the rule hands reach over at x ≈ 0.98) went back
+            to reach during the dial's final turn, at 4–7 N with reach's x at 0.74, and the
+            next reach motion ended in a reflex: 4 of the dial's first 8 evaluation starts.
     """
 
     teacher_episodes: int = 16
@@ -530,6 +546,7 @@ class StateBlendConfig:
     hold_targets: bool = True
     farther_offset_m: float = 0.12
     phases: bool = True
+    vary_unread: bool = True
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -585,7 +602,11 @@ def geometry_augmented(
       in half the copies b^f is also lost where the teacher ran reach: the far part may leave
       the view during reach (the dial's knob does), and only its held d^f then goes on;
     * with ``cfg.farther_offset_m``, where the teacher ran adjust, d^n moves farther from where
-      adjust handed over (see :class:`StateBlendConfig`).
+      adjust handed over (see :class:`StateBlendConfig`);
+    * with ``cfg.vary_unread``, what the hand-over rule does not read changes: where the
+      teacher ran the final skill, f_c turns by a random rotation, scales by a factor in
+      [1/3, 3] and gains noise of up to 8 N per axis and row; past reach, reach's phase (frozen
+      there) drops to a draw in [0.4, 1] where it was higher.
 
     Columns past the validity flags (the primitives' phases, :attr:`StateBlendConfig.phases`)
     stay exact. The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
@@ -630,6 +651,19 @@ def geometry_augmented(
             s[rows, values] = 0.0
             s[rows, flag] = 0.0
 
+    final = running == ratios.shape[1] - 1
+    n_entries = BlendingState.size()
+
+    def vary_unread(s: FloatArray) -> None:
+        # What the hand-over rule does not read: f_c in the final skill, reach's phase after it.
+        fs, f_flag = BlendingState.vector_slice("f_c")
+        on = final & (s[:, f_flag] > 0)
+        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+        scale = math.exp(rng.uniform(-math.log(3.0), math.log(3.0)))
+        s[on, fs] = s[on, fs] @ (q * np.sign(np.diag(r))).T * scale + rng.uniform(-8.0, 8.0, (int(on.sum()), 3))
+        if s.shape[1] > n_entries:  # the primitives' phases; reach's is frozen once it is past
+            s[~reach, n_entries] = np.minimum(s[~reach, n_entries], rng.uniform(0.4, 1.0))
+
     for _ in range(cfg.geometry_copies):
         s = states.copy()
         move(s, reach, "b_n", "d_n")
@@ -641,6 +675,8 @@ def geometry_augmented(
             lose(s, ~reach, ("b_f", "d_f"))
         move(s, ~reach, "b_n", None)
         farther(s)
+        if cfg.vary_unread:
+            vary_unread(s)
         out_s.append(s)
         out_r.append(ratios)
     return np.concatenate(out_s), np.concatenate(out_r)

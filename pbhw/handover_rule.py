@@ -10,8 +10,7 @@ Each skill hands over to the next on what s_t shows, not on the clock:
   fixed schedule would wait out the rest of its demonstrated duration;
 * contact → final once contact's canonical state x has run down to ``contact_phase``: contact
   brings the finger onto the object and the final skill presses on (contact's own DMP does not
-  press: handed over on |f_c| ≥ 2 N instead, 4 of the first 6 open_cap starts timed out with
-  the finger resting on the cap).
+  press hard enough to hand over on the force: see :class:`HandoverRuleConfig`).
 
 The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over
 is a short blend, not a jump in the commanded acceleration. The state is read raw (a lost d^n hands
@@ -29,7 +28,7 @@ from pbhw.blending_state import BlendingState
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.samples import FloatArray
 
-__all__ = ["HandoverRule", "HandoverRuleConfig"]
+__all__ = ["CHAIN", "HandoverRule", "HandoverRuleConfig"]
 
 CHAIN = ("reach", "adjust", "contact", "final")
 
@@ -38,12 +37,14 @@ CHAIN = ("reach", "adjust", "contact", "final")
 class HandoverRuleConfig:
     """Thresholds of :class:`HandoverRule` (module docstring); SI units.
 
-    Measured on open_cap's 25 evaluation starts over the shipped blend-time skills, the rule as
-    the blending strategy (run seed 0): 16 cm / 4 cm / 3 cm/s / 0.3 s with contact handed over
-    at contact's x = 0.9 ran 24/25 in 3.22 s, peak |ÿ| 0.99 / 0.24 / 1.10 m/s²
-    (baseline 2: 22/25, 3.33 s, 0.99 / 0.38 / 1.15); hand-overs at 13.5 cm / 4 cm / 1.5 cm/s
-    10/10 at 3.58 s; on distance alone (12.8 cm / 2.4 cm) 10/10 at 4.31 s, adjust's tail then
-    differing per start.
+    Measured on open_cap's 25 evaluation starts (run seed 0) with the rule as the blending
+    strategy over the shipped blend-time skills, durations as the evaluation reports them (mean
+    over all trials): the defaults 24/25, 3.49 s (3.22 s over the successes; the failure a
+    timeout, adjust handed over at 1.7 cm while still closing), peak |ÿ| 0.98 / 0.24 / 1.08
+    m/s²; baseline 2 there 22/25, 3.33 s, 0.99 / 0.38 / 1.15. Hand-overs at 13.5 cm / 4 cm /
+    1.5 cm/s ran 10/10 in 3.58 s; on distance alone (12.8 cm / 2.4 cm) 10/10 in 4.31 s, adjust's
+    tail then differing per start. Handing contact over on |f_c| ≥ 2 N instead of its phase
+    timed out 4 of the first 6 starts.
     """
 
     reach_dn_m: float = 0.16

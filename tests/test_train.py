@@ -432,11 +432,12 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
 
 def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> None:
     """The shipped blend-state artifacts record the config and teacher they were trained with:
-    the current :class:`StateBlendConfig` defaults (seed aside), a teacher whose contact is
-    ``teacher_contact_scale`` times the skill set's demonstrated contact, the network seeing the
-    phases, and the transfers' final skills refined in the state blend's own chain."""
+    the current :class:`StateBlendConfig` defaults (seed aside), the hand-over rule with its
+    default thresholds as the teacher, the network seeing the phases, and the transfers' final
+    skills refined in the state blend's own chain."""
     from dataclasses import asdict
 
+    from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
     from pbhw.train_cli import REFINED_IN_CHAIN
 
@@ -446,10 +447,7 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     recorded = meta["config"]
     assert {k: v for k, v in recorded.items() if k != "sac"} == {k: v for k, v in defaults.items() if k != "sac"}
     assert {**recorded["sac"], "seed": None} == {**defaults["sac"], "seed": None}
-    demonstrated = json.loads((root / "skills" / f"{TASK}.json").read_text())["durations_s"]
-    teacher = meta["teacher"]["durations_s"]
-    assert teacher["contact"] == pytest.approx(defaults["teacher_contact_scale"] * demonstrated["contact"])
-    assert teacher["adjust"] == demonstrated["adjust"] and teacher["reach"] < demonstrated["reach"]
+    assert meta["teacher"] == {"kind": "hand-over rule", **asdict(HandoverRuleConfig())}
     assert load_policy("blend-state", TASK).strategy.phases  # type: ignore[attr-defined]
     assert "blend-state" in REFINED_IN_CHAIN
     for task in ("turn_dial", "turn_breaker"):
