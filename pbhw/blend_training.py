@@ -21,10 +21,10 @@ the trial runs in a worker thread and its policy asks the agent for the ratios e
 holding them in between. The step reward is the episode return spread over time
 (:class:`~pbhw.training_episode.StepReward`). A timeout ends the episode as terminal: the time
 limit belongs to the task as the evaluation scores it. The agent's actor is first fitted by
-cross-entropy to a teacher's ratios (by default the hand-set hand-over rule,
-:class:`pbhw.handover_rule.HandoverRule`, which runs the teacher's trials at every policy step;
-the states those rollouts visit and the ratios it chose there, also put in the replay buffer as
-actions), the
+cross-entropy to a teacher's ratios (a time strategy, e.g. at its sequential prior, or a
+state rule such as :class:`pbhw.handover_rule.HandoverRule`, which then drives the teacher's
+trials at every policy step: the states its rollouts visit and the ratios it chose there, also
+put in the replay buffer as actions), the
 critics are warmed up on those transitions with the actor held, then SAC runs on its own episodes, each
 SAC update followed by an imitation step on the teacher's data (a behaviour-cloning anchor).
 The imitation data are the teacher's states and copies of them with the object's geometry
@@ -35,23 +35,26 @@ Measured (open_cap, the shipped skill sets, 2-core machine shared with other job
 eval --method blend-state --method blend-time --trials 100`` / ``pbhw train check --trials
 100``, run seed 0): blend-time, 4 × 8 REPS episodes in 205 s (32/32 training successes),
 **100/100** (Wilson 95 % 0.96–1.00), 5.09 ± 0.05 s, peak |ÿ| x/y/z 0.91/0.18/0.71 m/s²;
-blend-state (:class:`StateBlendConfig`'s defaults: the hand-over rule as teacher, targets
-held, the primitives' phases, farther d^n copies), 16 teacher + 16 SAC episodes in 217 s (31/32
-training successes), **100/100** (0.96–1.00), **3.22 ± 0.34 s**, peak |ÿ| 0.98/0.22/1.14 m/s².
+blend-state (:class:`StateBlendConfig`'s defaults: targets held, the primitives' phases, farther
+d^n copies, a teacher that holds contact twice its demonstrated length), 16 teacher + 16 SAC
+episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
+(without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
+baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
+low corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
+teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
+they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
+of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
 Durations and peaks are means over all trials, failures included, as the evaluation reports
-them. Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s
-(its learnt reach of 0.95 s cuts the reach short from the start cube's low corner, three
-reflexes, each ending its trial at about 1.5 s). The state blend's teacher was until d4ab7bc
-the time strategy at the demonstrated schedule (reach handed over at 60 % of its path,
-contact held twice its demonstrated length): 100/100 in 4.54 s, idling in adjust's tail. The
-time blend has no state to hand over on: fixed schedules faster than the demonstrated one
-(the time strategy at its sequential prior over these skills, first 10–17 starts) failed where
-the start needs a longer reach or adjust: reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17
-(5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s 11/12 in 3.55 s over the successes, 0.7 / 1.4 /
-0.3 s 8/10 in 3.05 s (a timeout, a reflex) with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 /
-1.4 / 0.6 s 11/12 in 3.61 s. Start 4, from the cube's low corner, failed in all four. Both
-blends started from baseline 2's schedule (prior and old teacher) were as fast
-(3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25).
+them. With the hand-over rule as teacher (``StateBlendConfig(teacher="rule")``) the state
+blend ran open_cap 100/100 in 3.22 ± 0.34 s, shorter than both baselines, peak |ÿ|
+0.98/0.22/1.14 m/s² (below baseline 2's 0.99/0.38/1.15), but did not transfer (see
+:attr:`StateBlendConfig.teacher`). The time blend has no state to hand over on: fixed
+schedules faster than the demonstrated one (the time strategy at its sequential prior over
+these skills, first 10–17 starts) failed where the start needs a longer reach or adjust:
+reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17 (5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s
+11/12 in 3.55 s over the successes, 0.7 / 1.4 / 0.3 s 8/10 in 3.05 s (a timeout, a reflex)
+with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 / 1.4 / 0.6 s 11/12 in 3.61 s. Start 4, from
+the cube's low corner, failed in all four.
 
 Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
 REPS-refined in the state blend's own chain, :data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the
@@ -467,6 +470,10 @@ class TrialBlendEnv:
         self._to_trial = queue.Queue()
 
 
+TEACHERS = ("schedule", "rule")
+"""The state blend's imitation teachers (:attr:`StateBlendConfig.teacher`)."""
+
+
 @dataclass(frozen=True)
 class StateBlendConfig:
     """SAC over the state-blending network.
@@ -490,14 +497,36 @@ class StateBlendConfig:
         anchor_steps: Imitation steps on the teacher's data after every SAC update (0: none), a
             behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor (18
             episodes, 1900 updates) ended at 0/10 check successes where the teacher had 6/6.
-        teacher: The hand-over rule the network imitates (:class:`pbhw.handover_rule.HandoverRule`:
-            reach → adjust and adjust → contact on d^n, contact → final on contact's phase), run
-            at every policy step of the teacher's episodes. Until d4ab7bc the teacher was the
-            time strategy at the demonstrated schedule (reach handed over at 60 % of its path,
-            contact held twice its demonstrated 0.71 s): open_cap 100/100 in 4.54 s, against
-            baseline 2's 3.33 s; it idled 0.55 s in adjust's tail at |d^n| ≈ 2 cm. The rule
-            alone over the blend-time skills ran open_cap's 25 evaluation starts 24/25 in 3.22 s;
-            the network trained on it (16 + 16 episodes) 25/25 in 3.29 s.
+        teacher: ``"schedule"``: the time strategy at the demonstrated schedule (the entries
+            below); ``"rule"``: the hand-over rule in :attr:`rule`
+            (:class:`pbhw.handover_rule.HandoverRule`: reach → adjust and adjust → contact on
+            d^n, contact → final on contact's phase), run at every policy step of the teacher's
+            episodes (``pbhw train --teacher rule``, which also sets :attr:`vary_unread`). The
+            schedule teacher's network is shipped: open_cap 100/100 in 4.54 s (baseline 2: 3.33
+            s), transferred dial 100/100, breaker 95/100; it idles 0.55 s in adjust's tail at
+            |d^n| ≈ 2 cm. The rule's network (16 + 16 episodes, run seed 0): open_cap 100/100 in
+            **3.22 ± 0.34 s**, peak |ÿ| 0.98/0.22/1.14 m/s², but its transfer to the dial went back
+            to reach in the final turn (4 of the first 8 starts failed); with
+            :attr:`vary_unread` open_cap 24/25 in 3.51 s (a timeout) and the dial, refined in its
+            chain, **82/100**, under the 85 % the transfer must reach. So it is not the default.
+        teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
+            hands over from reach when the demonstrations' reach had covered this fraction of its
+            path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the
+            other skills keep their demonstrated durations). At the demonstrated end the arm has
+            been still for half a second: s_t no longer changes, and the network learnt the
+            hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
+            never left reach (0/25 on dial and breaker). With 0.6 (1.17 s) and the geometry
+            copies below it does: breaker 7/25 on the evaluation's starts (each change alone
+            still left it in reach: 0/6 and 0/8 on other starts); open_cap 99/100, 5.33 s
+            (was 97/100, 5.86 s).
+        teacher_contact_scale: The teacher holds contact this multiple of its demonstrated
+            duration (1: as demonstrated). The network that sees the phases hands over from
+            contact early (above), so its teacher holds contact longer. Seed-7 starts, 8 trials,
+            with phases and ``farther_offset_m=0.12``, final skills not refined in this chain:
+            1 → dial 4/8, breaker 0/8; 1.5 → 6/8, 3/8; 2 → 8/8, 3/8 (5 reflexes: the final
+            press starting from a blend of skills; refined in this chain, see
+            :data:`pbhw.train_cli.REFINED_IN_CHAIN`).
+        rule: The hand-over rule's thresholds (:class:`pbhw.handover_rule.HandoverRuleConfig`).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
@@ -518,9 +547,11 @@ class StateBlendConfig:
             blended system's own state, which s_t alone does not carry. Without them the
             network must tell from the object alone which skill is due; transferred to the dial
             it then flipped between adjust and contact above the fin (0/25 as shipped before).
-            With them it keeps its teacher's schedule (with the time-schedule teacher,
-            imitation alone handed over at x = 0.73 / 0.63 / 0.78 where the teacher's skills
-            ended at 0.75 / 0.61 / 0.70); the rule's contact → final hand-over is on x itself.
+            With them it keeps its teacher's schedule: imitation alone (``episodes=0``) hands
+            over at x = 0.73 / 0.63 / 0.78 where the teacher's skills end at 0.75 / 0.61 / 0.70,
+            so contact ran 0.45 s of the teacher's 0.71 s and on the breaker the final press
+            never flipped the rocker (timeouts, f_c 0 throughout); hence
+            ``teacher_contact_scale``.
         vary_unread: Vary in the imitation copies what the hand-over rule does not read
             (:func:`geometry_augmented`): f_c in the final skill, reach's phase after reach.
             Without it, the network that imitated the rule on the cap (where |f_c| stays under
@@ -539,14 +570,17 @@ class StateBlendConfig:
     critic_warmup: int = 1000
     updates_per_step: int = 1
     anchor_steps: int = 1
-    teacher: HandoverRuleConfig = field(default_factory=HandoverRuleConfig)
+    teacher: str = "schedule"
+    teacher_reach_path_fraction: float = 0.6
+    teacher_contact_scale: float = 2.0
+    rule: HandoverRuleConfig = field(default_factory=HandoverRuleConfig)
     geometry_copies: int = 8
     geometry_offset_m: float = 0.06
     geometry_box_px: float = 40.0
     hold_targets: bool = True
     farther_offset_m: float = 0.12
     phases: bool = True
-    vary_unread: bool = True
+    vary_unread: bool = False
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -558,6 +592,15 @@ class StateBlendConfig:
             raise ConfigError("train.blend-state", "need teacher_episodes >= 1, episodes >= 0, decision_every >= 1")
         if self.geometry_copies < 0 or not (self.geometry_offset_m >= 0 and self.geometry_box_px >= 0):
             raise ConfigError("train.blend-state.geometry", "copies, offset and box range must be >= 0")
+        if self.teacher not in TEACHERS:
+            raise ConfigError("train.blend-state.teacher", f"must be one of {TEACHERS}, got {self.teacher!r}")
+        fraction = self.teacher_reach_path_fraction
+        if not 0.0 < fraction <= 1.0:
+            raise ConfigError("train.blend-state.teacher_reach_path_fraction", f"must be in (0, 1], got {fraction}")
+        if not 0.0 < self.teacher_contact_scale <= 4.0:
+            raise ConfigError(
+                "train.blend-state.teacher_contact_scale", f"must be in (0, 4], got {self.teacher_contact_scale}"
+            )
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 
@@ -771,9 +814,16 @@ def train_state_blending(
         )  # fmt: skip
         tmp.replace(checkpoint)
 
+    # A time strategy is asked at each decision and held; any other teacher (it reads s_t)
+    # drives the trial at every policy step.
+    per_step = not isinstance(teacher, TimeBlendingStrategy)
+
     def teacher_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
-        assert env.last_taught is not None
-        r = np.asarray(env.last_taught, dtype=float)
+        if per_step:
+            assert env.last_taught is not None
+            r = np.asarray(env.last_taught, dtype=float)
+        else:
+            r = teacher.ratios(env.last_t_s)
         return ratios_to_action(r, agent.actor.logit_scale), r
 
     def agent_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -782,7 +832,7 @@ def train_state_blending(
 
     progress(done_eps, total, None)
     try:
-        env.teacher = teacher
+        env.teacher = teacher if per_step else None
         while done_eps < cfg.teacher_episodes:
             result, _, states, ratios = _run_sac_episode(env, agent, teacher_choice)
             teacher_states += states

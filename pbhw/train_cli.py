@@ -15,8 +15,9 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
    (both), REPS-refined in baseline 1's chain.
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
-   ``blend-state`` (imitation of a hand-set hand-over rule, :mod:`pbhw.handover_rule`, then
-   SAC on s_t), ``no-blend`` (REPS on the monolithic DMP,
+   ``blend-state`` (imitation of the time strategy at the demonstrated schedule, or with
+   ``--teacher rule`` of a hand-set hand-over rule, :mod:`pbhw.handover_rule`; then SAC on
+   s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
    unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. Each
@@ -207,30 +208,45 @@ def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.blend_training import StateBlendConfig, train_state_blending
+    from pbhw.blend_training import StateBlendConfig, TimeBlendConfig, time_strategy, train_state_blending
+    from pbhw.blending import BlendingStrategy
     from pbhw.handover_rule import CHAIN, HandoverRule
+    from pbhw.skill_sequence import mean_path_time_s
 
     wall0 = time.perf_counter()
     skills = ensure_skills(task, args)
     if task != SOURCE_TASK:
         return transfer_blend("blend-state", task, skills, args, wall0)
     defaults = StateBlendConfig()
+    teacher_kind = defaults.teacher if args.teacher is None else args.teacher
     cfg = StateBlendConfig(
         episodes=defaults.episodes if args.episodes is None else args.episodes,
         mask=defaults.mask if args.mask is None else args.mask,
+        teacher=teacher_kind,
+        vary_unread=teacher_kind == "rule",
     )
-    # The imitation teacher is the hand-set hand-over rule (StateBlendConfig.teacher), not the
-    # REPS-refined blend-time policy: the two learners stay independent (and can run side by side).
-    teacher = HandoverRule(cfg.teacher)
-    if tuple(skills.skills[:3]) != CHAIN[:3] or len(skills.skills) != len(CHAIN):
-        raise ConfigError("train.blend-state.teacher", f"the hand-over rule runs {CHAIN}, not {skills.skills}")
+    # The imitation teacher (StateBlendConfig.teacher) is not the REPS-refined blend-time
+    # policy: the two learners stay independent (and can run side by side).
+    teacher: BlendingStrategy
+    if cfg.teacher == "rule":
+        if tuple(skills.skills[:3]) != CHAIN[:3] or len(skills.skills) != len(CHAIN):
+            raise ConfigError("train.blend-state.teacher", f"the hand-over rule runs {CHAIN}, not {skills.skills}")
+        teacher = HandoverRule(cfg.rule)
+        teacher_doc: dict[str, Any] = {"kind": "hand-over rule", **_asdict(cfg.rule)}
+    else:  # the time strategy at the demonstrated schedule, reach handed over earlier
+        durations = dict(skills.durations_s)
+        durations["reach"] = mean_path_time_s(
+            _demonstrations(task, args, "blend-state"), "reach", cfg.teacher_reach_path_fraction
+        )
+        durations["contact"] *= cfg.teacher_contact_scale
+        teacher = time_strategy([durations[s] for s in skills.skills], TimeBlendConfig())
+        teacher_doc = {"kind": "time strategy at its sequential prior", "durations_s": durations}
     with _progress_bar(f"blend-state {task} (SAC)", args.quiet) as progress:
         out = train_state_blending(
             task, skills.fresh_dmps(), teacher, _runner(task, args), cfg, seed=args.seed,
             checkpoint=args.work / task / "blend-state.ckpt.pt", resume=args.resume, progress=progress,
         )  # fmt: skip
     metrics = _check(out.policy, task, args, out.episodes)
-    teacher_doc = {"kind": "hand-over rule", **_asdict(cfg.teacher)}
     return _finish(out, metrics, task, args, wall0, {"config": _asdict(cfg), "teacher": teacher_doc})
 
 
@@ -463,6 +479,10 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     train.add_argument("--mask", default=None, metavar="ENTRIES",
                        help="blend-state: the entries of s_t its network sees, e.g. 'all', '-b^f,-b^r' "
                        "(default: the StateBlendConfig's)")  # fmt: skip
+    train.add_argument("--teacher", default=None, choices=("schedule", "rule"),
+                       help="blend-state: the imitation teacher, the time strategy at the demonstrated schedule "
+                       "(default) or the hand-over rule on d^n and the phases (faster on open_cap; its network "
+                       "transferred to the dial 82/100)")  # fmt: skip
     train.add_argument("--out", default=None, metavar="DIR",
                        help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
     train.add_argument("--work", default="out/train", metavar="DIR",

@@ -428,29 +428,75 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
     assert geometry_augmented(states, ratios, StateBlendConfig(geometry_copies=0), rng)[0].shape == states.shape
     with pytest.raises(ConfigError, match="geometry"):
         StateBlendConfig(geometry_copies=-1)
+    with pytest.raises(ConfigError, match="teacher_reach_path_fraction"):
+        StateBlendConfig(teacher_reach_path_fraction=0.0)
+    for bad_scale in (0.0, 4.5, float("nan")):
+        with pytest.raises(ConfigError, match=r"teacher_contact_scale.*\(0, 4\]"):
+            StateBlendConfig(teacher_contact_scale=bad_scale)
+    with pytest.raises(ConfigError, match=r"train\.blend-state\.teacher: must be one of \('schedule', 'rule'\)"):
+        StateBlendConfig(teacher="oracle")
 
 
 def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> None:
     """The shipped blend-state artifacts record the config and teacher they were trained with:
-    the current :class:`StateBlendConfig` defaults (seed aside), the hand-over rule with its
-    default thresholds as the teacher, the network seeing the phases, and the transfers' final
+    the current :class:`StateBlendConfig` defaults (seed aside; the fields added since default
+    to what it was trained with), a teacher whose contact is ``teacher_contact_scale`` times the
+    skill set's demonstrated contact, the network seeing the phases, and the transfers' final
     skills refined in the state blend's own chain."""
     from dataclasses import asdict
 
-    from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
     from pbhw.train_cli import REFINED_IN_CHAIN
 
     root = default_policies_dir()
     meta = json.loads((root / "blend-state" / f"{TASK}.json").read_text())
     defaults = asdict(StateBlendConfig())
+    added = {"teacher": "schedule", "vary_unread": False}  # the behaviour before these fields
+    assert {k: defaults[k] for k in added} == added
     recorded = meta["config"]
-    assert {k: v for k, v in recorded.items() if k != "sac"} == {k: v for k, v in defaults.items() if k != "sac"}
+    later = {*added, "rule", "sac"}
+    assert {k: v for k, v in recorded.items() if k not in later} == {k: defaults[k] for k in defaults if k not in later}
     assert {**recorded["sac"], "seed": None} == {**defaults["sac"], "seed": None}
-    assert meta["teacher"] == {"kind": "hand-over rule", **asdict(HandoverRuleConfig())}
+    demonstrated = json.loads((root / "skills" / f"{TASK}.json").read_text())["durations_s"]
+    teacher = meta["teacher"]["durations_s"]
+    assert teacher["contact"] == pytest.approx(defaults["teacher_contact_scale"] * demonstrated["contact"])
+    assert teacher["adjust"] == demonstrated["adjust"] and teacher["reach"] < demonstrated["reach"]
     assert load_policy("blend-state", TASK).strategy.phases  # type: ignore[attr-defined]
     assert "blend-state" in REFINED_IN_CHAIN
     for task in ("turn_dial", "turn_breaker"):
         transfer = json.loads((root / "blend-state" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
         assert transfer["final_skill_refined_in_chain"]["episodes"] == 128
+
+
+def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
+    """With ``vary_unread`` each copy's f_c changes where the teacher ran the final skill (and only
+    there), and reach's phase, past reach, drops to one draw per copy in [0.4, 1] where it was
+    higher; reach's own rows, the other phases and the labels stay. Off, both stay exact."""
+    rng = np.random.default_rng(2)
+    n, size = 30, BlendingState.size()
+    states = np.concatenate([rng.uniform(-1.0, 1.0, (n, size)), np.ones((n, 4))], axis=1)
+    states[:, size - 6 : size] = 1.0
+    states[10:, size] = 0.97  # reach's phase, frozen once reach is past
+    states[:10, size] = np.linspace(1.0, 0.97, 10)
+    fc, _ = BlendingState.vector_slice("f_c")
+    ratios = np.zeros((n, 4))
+    ratios[:10, 0] = ratios[10:20, 1] = ratios[20:, 3] = 1.0  # reach, adjust, the final skill
+    cfg = StateBlendConfig(geometry_copies=6, farther_offset_m=0.0)
+    aug_s, aug_r = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
+    plain = geometry_augmented(states, ratios, replace(cfg, vary_unread=False), np.random.default_rng(0))[0]
+    np.testing.assert_array_equal(aug_r, np.tile(ratios, (7, 1)))
+    np.testing.assert_array_equal(plain[:, fc], np.tile(states[:, fc], (7, 1)))
+    np.testing.assert_array_equal(plain[:, size], np.tile(states[:, size], 7))
+    lowered = 0
+    for c in range(1, 7):
+        copy = aug_s[c * n : (c + 1) * n]
+        np.testing.assert_array_equal(copy[:20, fc], states[:20, fc])
+        assert np.all(np.abs(copy[20:, fc] - states[20:, fc]).max(axis=1) > 1e-3)
+        assert np.all(np.abs(copy[20:, fc]) <= 3 * np.sqrt(3) + 8.0)
+        np.testing.assert_array_equal(copy[:10, size], states[:10, size])
+        past = copy[10:, size]
+        assert np.all(past == past[0]) and 0.4 <= past[0] <= 0.97
+        lowered += past[0] < 0.97
+        np.testing.assert_array_equal(copy[:, size + 1 :], states[:, size + 1 :])
+    assert lowered >= 4
