@@ -482,7 +482,7 @@ def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
     fc, _ = BlendingState.vector_slice("f_c")
     ratios = np.zeros((n, 4))
     ratios[:10, 0] = ratios[10:20, 1] = ratios[20:, 3] = 1.0  # reach, adjust, the final skill
-    cfg = StateBlendConfig(geometry_copies=6, farther_offset_m=0.0)
+    cfg = StateBlendConfig(geometry_copies=6, farther_offset_m=0.0, vary_unread=True)
     aug_s, aug_r = geometry_augmented(states, ratios, cfg, np.random.default_rng(0))
     plain = geometry_augmented(states, ratios, replace(cfg, vary_unread=False), np.random.default_rng(0))[0]
     np.testing.assert_array_equal(aug_r, np.tile(ratios, (7, 1)))
