@@ -1,5 +1,7 @@
 """A hand-set state-dependent blending rule over the chain reach → adjust → contact → final:
-the state blend's imitation teacher (:func:`pbhw.blend_training.train_state_blending`).
+an imitation teacher for the state blend (:func:`pbhw.blend_training.train_state_blending`,
+``pbhw train --method blend-state --teacher rule``; not the default, see
+:attr:`pbhw.blend_training.StateBlendConfig.teacher`).
 
 Each skill hands over to the next on what s_t shows, not on the clock:
 
