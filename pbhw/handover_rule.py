@@ -62,12 +62,12 @@ class HandoverRuleConfig:
                          ("contact_phase", 1.0), ("ramp_s", 2.0)):  # fmt: skip
             v = getattr(self, name)
             if not 0.0 < v <= hi:
-                raise ConfigError(f"train.blend-state.teacher.{name}", f"must be in (0, {hi}], got {v}")
+                raise ConfigError(f"train.blend-state.rule.{name}", f"must be in (0, {hi}], got {v}")
         if not 0.0 <= self.min_adjust_s <= 10.0:
-            raise ConfigError("train.blend-state.teacher.min_adjust_s", f"must be in [0, 10], got {self.min_adjust_s}")
+            raise ConfigError("train.blend-state.rule.min_adjust_s", f"must be in [0, 10], got {self.min_adjust_s}")
         if self.adjust_dn_m >= self.reach_dn_m:
             raise ConfigError(
-                "train.blend-state.teacher.adjust_dn_m",
+                "train.blend-state.rule.adjust_dn_m",
                 f"must be below reach_dn_m ({self.reach_dn_m}), got {self.adjust_dn_m}",
             )
 

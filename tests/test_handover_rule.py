@@ -70,13 +70,13 @@ def test_adjust_holds_while_closing_or_too_early_and_a_lost_target_hands_nothing
 
 
 def test_bad_thresholds_name_the_field_and_the_state_is_required() -> None:
-    with pytest.raises(ConfigError, match=r"teacher\.reach_dn_m.*\(0, 1\.0\]"):
+    with pytest.raises(ConfigError, match=r"train\.blend-state\.rule\.reach_dn_m.*\(0, 1\.0\]"):
         HandoverRuleConfig(reach_dn_m=0.0)
-    with pytest.raises(ConfigError, match=r"teacher\.contact_phase"):
+    with pytest.raises(ConfigError, match=r"rule\.contact_phase"):
         HandoverRuleConfig(contact_phase=1.5)
-    with pytest.raises(ConfigError, match=r"teacher\.adjust_dn_m.*below reach_dn_m"):
+    with pytest.raises(ConfigError, match=r"rule\.adjust_dn_m.*below reach_dn_m"):
         HandoverRuleConfig(reach_dn_m=0.05, adjust_dn_m=0.06)
-    with pytest.raises(ConfigError, match=r"teacher\.min_adjust_s"):
+    with pytest.raises(ConfigError, match=r"rule\.min_adjust_s"):
         HandoverRuleConfig(min_adjust_s=float("nan"))
     with pytest.raises(PbhwError, match="BlendingState"):
         HandoverRule().ratios(0.0, np.zeros(3))
