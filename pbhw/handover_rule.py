@@ -6,7 +6,10 @@ an imitation teacher for the state blend (:func:`pbhw.blend_training.train_state
 Each skill hands over to the next on what s_t shows, not on the clock:
 
 * reach → adjust once the near plane's distance |d^n| is below ``reach_dn_m``: the skill that
-  servos on d^n takes over as soon as the near part is seen close by;
+  servos on d^n takes over as soon as the near part is seen close by; or, at least
+  ``min_reach_s`` into reach, once the near part is seen and |d^n| closes slower than
+  ``settle_m_s``: reach has arrived where it goes, farther from the near part than
+  ``reach_dn_m`` (the dial's fin stays 18–23 cm below where reach ends);
 * adjust → contact once |d^n| is below ``adjust_dn_m`` and closes slower than ``settle_m_s``
   (over ``window_s``), at least ``min_adjust_s`` into adjust: adjust has converged, where a
   fixed schedule would wait out the rest of its demonstrated duration;
@@ -47,6 +50,12 @@ class HandoverRuleConfig:
     1.5 cm/s ran 10/10 in 3.58 s; on distance alone (12.8 cm / 2.4 cm) 10/10 in 4.31 s, adjust's
     tail then differing per start. Handing contact over on |f_c| ≥ 2 N instead of its phase
     timed out 4 of the first 6 starts.
+
+    ``min_reach_s``: without the settled-reach hand-over the rule never left reach on the dial
+    (2/16 on its evaluation starts over its skill set, 14 timeouts at |d^n| ≈ 21 cm); with it
+    after 1 s, 12/12 there (4.25 s), and open_cap's figures above are unchanged (its near part
+    comes within ``reach_dn_m`` first). After 0.5 s it also fired on open_cap: 23/25, peak z
+    1.17 m/s².
     """
 
     reach_dn_m: float = 0.16
@@ -54,6 +63,7 @@ class HandoverRuleConfig:
     settle_m_s: float = 0.03
     window_s: float = 0.1
     min_adjust_s: float = 0.3
+    min_reach_s: float = 1.0
     contact_phase: float = 0.9
     ramp_s: float = 0.1
 
@@ -63,8 +73,10 @@ class HandoverRuleConfig:
             v = getattr(self, name)
             if not 0.0 < v <= hi:
                 raise ConfigError(f"train.blend-state.rule.{name}", f"must be in (0, {hi}], got {v}")
-        if not 0.0 <= self.min_adjust_s <= 10.0:
-            raise ConfigError("train.blend-state.rule.min_adjust_s", f"must be in [0, 10], got {self.min_adjust_s}")
+        for name in ("min_adjust_s", "min_reach_s"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 10.0:
+                raise ConfigError(f"train.blend-state.rule.{name}", f"must be in [0, 10], got {v}")
         if self.adjust_dn_m >= self.reach_dn_m:
             raise ConfigError(
                 "train.blend-state.rule.adjust_dn_m",
@@ -104,7 +116,9 @@ class HandoverRule(BlendingStrategy):
         cfg, dn = self.cfg, state["d_n"]
         dn_m = float(np.linalg.norm(dn.value)) if dn.valid else None
         closing = self._closing_m_s(t_s, dn_m) if dn_m is not None else float("inf")
-        if self.skill == 0 and dn_m is not None and dn_m < cfg.reach_dn_m:
+        if self.skill == 0 and dn_m is not None and (
+            dn_m < cfg.reach_dn_m or (closing < cfg.settle_m_s and t_s - self._since_s >= cfg.min_reach_s)
+        ):
             return 1
         if (self.skill == 1 and dn_m is not None and dn_m < cfg.adjust_dn_m and closing < cfg.settle_m_s
                 and t_s - self._since_s >= cfg.min_adjust_s):  # fmt: skip

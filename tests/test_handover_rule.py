@@ -69,6 +69,21 @@ def test_adjust_holds_while_closing_or_too_early_and_a_lost_target_hands_nothing
     assert rule.skill == 0 and rule.switch_times_s == []
 
 
+def test_reach_hands_over_where_it_settles_far_from_the_near_part() -> None:
+    # d^n seen at 21 cm and still (the dial's fin below where reach ends): reach hands over
+    # min_reach_s in, not before; still closing at 5 cm/s from 30 cm (above the settle speed)
+    # it waits for 16 cm (2.8 s) however long reach has run.
+    cfg = HandoverRuleConfig()
+    rule = HandoverRule(cfg)
+    _run(rule, lambda t: 0.21, 2.0)
+    assert rule.switch_times_s[0] == pytest.approx(cfg.min_reach_s, abs=1.5 * DT)
+    rule = HandoverRule(cfg)
+    _run(rule, lambda t: 0.30 - 0.05 * t, 3.0)
+    assert rule.switch_times_s[0] == pytest.approx(2.8, abs=2 * DT)
+    with pytest.raises(ConfigError, match=r"rule\.min_reach_s.*\[0, 10\]"):
+        HandoverRuleConfig(min_reach_s=-1.0)
+
+
 def test_bad_thresholds_name_the_field_and_the_state_is_required() -> None:
     with pytest.raises(ConfigError, match=r"train\.blend-state\.rule\.reach_dn_m.*\(0, 1\.0\]"):
         HandoverRuleConfig(reach_dn_m=0.0)
