@@ -558,10 +558,6 @@ class StateBlendConfig:
             0.22 N until the final skill, and the rule hands reach over at x ≈ 0.98) went back
             to reach during the dial's final turn, at 4–7 N with reach's x at 0.74, and the
             next reach motion ended in a reflex: 4 of the dial's first 8 evaluation starts.
-            Adjust's phase is varied too where d^n is still beyond the rule's hand-over: with
-            f_c and reach's phase alone, the network handed adjust over at adjust's phase
-            (x ≈ 0.73, where the cap's adjust ends) on the dial, d^n still 5–7 cm away (2
-            timeouts on its first 12 evaluation starts over its skill set).
     """
 
     teacher_episodes: int = 16
@@ -653,9 +649,7 @@ def geometry_augmented(
     * with ``cfg.vary_unread``, what the hand-over rule does not read changes: where the
       teacher ran the final skill, f_c turns by a random rotation, scales by a factor in
       [1/3, 3] and gains noise of up to 8 N per axis and row; past reach, reach's phase (frozen
-      there) drops to a draw in [0.4, 1] where it was higher; where the teacher ran adjust with
-      |d^n| (after the ``farther`` move) beyond the rule's ``adjust_dn_m``, adjust's phase drops
-      to a draw in [0.4, 1] per row where it was higher.
+      there) drops to a draw in [0.4, 1] where it was higher.
 
     Columns past the validity flags (the primitives' phases, :attr:`StateBlendConfig.phases`)
     stay exact. The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
@@ -712,10 +706,6 @@ def geometry_augmented(
         s[on, fs] = s[on, fs] @ (q * np.sign(np.diag(r))).T * scale + rng.uniform(-8.0, 8.0, (int(on.sum()), 3))
         if s.shape[1] > n_entries:  # the primitives' phases; reach's is frozen once it is past
             s[~reach, n_entries] = np.minimum(s[~reach, n_entries], rng.uniform(0.4, 1.0))
-            # Adjust holds while d^n is beyond the rule's hand-over distance, however long it
-            # has run (the rule reads only its minimum time, which the teacher's rows have met).
-            far = adjust & (s[:, dn_flag] > 0) & (np.linalg.norm(s[:, dns], axis=1) > cfg.rule.adjust_dn_m)
-            s[far, n_entries + 1] = np.minimum(s[far, n_entries + 1], rng.uniform(0.4, 1.0, int(far.sum())))
 
     for _ in range(cfg.geometry_copies):
         s = states.copy()

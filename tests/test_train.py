@@ -471,18 +471,14 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
 
 def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
     """With ``vary_unread`` each copy's f_c changes where the teacher ran the final skill (and only
-    there), reach's phase, past reach, drops to one draw per copy in [0.4, 1] where it was
-    higher, and adjust's phase to a draw per row where d^n is beyond the rule's hand-over
-    distance; reach's own rows, the other phases and the labels stay. Off, all stay exact."""
+    there), and reach's phase, past reach, drops to one draw per copy in [0.4, 1] where it was
+    higher; reach's own rows, the other phases and the labels stay. Off, both stay exact."""
     rng = np.random.default_rng(2)
     n, size = 30, BlendingState.size()
     states = np.concatenate([rng.uniform(-1.0, 1.0, (n, size)), np.ones((n, 4))], axis=1)
     states[:, size - 6 : size] = 1.0
     states[10:, size] = 0.97  # reach's phase, frozen once reach is past
     states[:10, size] = np.linspace(1.0, 0.97, 10)
-    dn, _ = BlendingState.vector_slice("d_n")
-    states[10:15, dn] = 0.01  # adjust within the rule's hand-over distance (1.7 cm)...
-    states[15:20, dn] = 0.5  # ...and beyond it
     fc, _ = BlendingState.vector_slice("f_c")
     ratios = np.zeros((n, 4))
     ratios[:10, 0] = ratios[10:20, 1] = ratios[20:, 3] = 1.0  # reach, adjust, the final skill
@@ -502,9 +498,5 @@ def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
         past = copy[10:, size]
         assert np.all(past == past[0]) and 0.4 <= past[0] <= 0.97
         lowered += past[0] < 0.97
-        np.testing.assert_array_equal(copy[:15, size + 1], states[:15, size + 1])
-        far = copy[15:20, size + 1]
-        assert np.all((far >= 0.4) & (far < 1.0)) and len(set(far)) == 5  # a draw per row
-        np.testing.assert_array_equal(copy[20:, size + 1], states[20:, size + 1])
-        np.testing.assert_array_equal(copy[:, size + 2 :], states[:, size + 2 :])
+        np.testing.assert_array_equal(copy[:, size + 1 :], states[:, size + 1 :])
     assert lowered >= 4
