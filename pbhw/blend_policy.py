@@ -204,8 +204,10 @@ def load_blend_policy(path: Path, meta: Mapping[str, object]) -> BlendPolicy:
         )
         # Artifacts from before the target hold have no key: their networks saw the losses.
         # Nor those from before the phases: their networks saw the sensors alone.
+        # Nor those from before the closing speed: their networks did not see it.
         hold, phases = bool(ckpt.get("hold_targets", False)), bool(ckpt.get("phases", False))
-        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])), hold, phases)
+        closing = float(ckpt.get("closing_window_s", 0.0))
+        strategy = StateBlendingStrategy(actor, AblationMask.parse(str(ckpt["mask"])), hold, phases, closing)
         strategy.load_state_dict(ckpt, source=str(path))
     else:
         raise PolicyArtifactError(f"{path}: method {method!r} is not a blending method {list(BLEND_METHODS)}")

@@ -367,10 +367,11 @@ class TrialBlendEnv:
         first_index: int = 0,
         hold_targets: bool = False,
         phases: bool = False,
+        closing_window_s: float = 0.0,
     ) -> None:
         self.task = task
         self.runner = runner
-        self.observe = BlendObservation(mask, hold_targets, len(dmps) if phases else 0)
+        self.observe = BlendObservation(mask, hold_targets, len(dmps) if phases else 0, closing_window_s)
         self.mask = self.observe.mask
         self.strategy = _AgentRatios(len(dmps), decision_every, self._exchange, self.observe.n_phases > 0)
         self.policy = BlendPolicy("blend-state", task, dmps, self.strategy)
@@ -558,6 +559,12 @@ class StateBlendConfig:
             0.22 N until the final skill, and the rule hands reach over at x ≈ 0.98) went back
             to reach during the dial's final turn, at 4–7 N with reach's x at 0.74, and the
             next reach motion ended in a reflex: 4 of the dial's first 8 evaluation starts.
+        closing_window_s: The network also sees how fast |d^n| closed over this window [s]
+            (:class:`pbhw.blending_state.BlendObservation`; 0: not), what the hand-over rule
+            ends adjust on (``pbhw train --teacher rule`` sets the rule's window). Without it the
+            rule's network handed adjust over on adjust's phase (x ≈ 0.73, where the cap's adjust
+            ends): on the dial with d^n still 5–7 cm away in 2 of its first 12 evaluation starts
+            (timeouts; 82/100 once its final skill was refined in the chain).
     """
 
     teacher_episodes: int = 16
@@ -581,6 +588,7 @@ class StateBlendConfig:
     farther_offset_m: float = 0.12
     phases: bool = True
     vary_unread: bool = False
+    closing_window_s: float = 0.0
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000
@@ -600,6 +608,10 @@ class StateBlendConfig:
         if not 0.0 < self.teacher_contact_scale <= 4.0:
             raise ConfigError(
                 "train.blend-state.teacher_contact_scale", f"must be in (0, 4], got {self.teacher_contact_scale}"
+            )
+        if not 0.0 <= self.closing_window_s <= 1.0:
+            raise ConfigError(
+                "train.blend-state.closing_window_s", f"must be in [0, 1] s, got {self.closing_window_s}"
             )
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
@@ -776,7 +788,8 @@ def train_state_blending(
     sac_cfg = SACConfig(**{**asdict(cfg.sac), "seed": seed})
     mask = AblationMask.parse(cfg.mask)
     env = TrialBlendEnv(
-        task, dmps, runner, cfg.decision_every, mask=mask, hold_targets=cfg.hold_targets, phases=cfg.phases
+        task, dmps, runner, cfg.decision_every, mask=mask, hold_targets=cfg.hold_targets, phases=cfg.phases,
+        closing_window_s=cfg.closing_window_s,
     )
     agent = SAC(env.observe.size(), len(dmps), sac_cfg, mask)
     curve = TrainingCurve("blend-state", task)
@@ -868,8 +881,9 @@ def train_state_blending(
         env.close()
     strategy = agent.strategy()
     policy = BlendPolicy(
-        "blend-state", task, dmps, StateBlendingStrategy(strategy.actor, strategy.mask, cfg.hold_targets, cfg.phases)
-    )
+        "blend-state", task, dmps,
+        StateBlendingStrategy(strategy.actor, strategy.mask, cfg.hold_targets, cfg.phases, cfg.closing_window_s),
+    )  # fmt: skip
     return TrainedBlend(
         policy, curve, done_eps, wall_before + time.perf_counter() - wall0,
         {"imitation_tv": bc_tv, "sac_updates": agent.updates, "alpha": agent.alpha},

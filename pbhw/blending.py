@@ -447,13 +447,16 @@ class StateBlendingStrategy(BlendingStrategy):
             (:class:`pbhw.blending_state.TargetHold`), as the skills do; what it was trained on.
         phases: The network also sees the primitives' canonical states
             (:class:`pbhw.blending_state.BlendObservation`); what it was trained on.
+        closing_window_s: The network also sees |d^n|'s closing speed over this window [s]
+            (0: not; :class:`pbhw.blending_state.BlendObservation`); what it was trained on.
     """
 
     def __init__(
-        self, actor: BlendActor, mask: AblationMask | None = None, hold_targets: bool = False, phases: bool = False
-    ) -> None:
+        self, actor: BlendActor, mask: AblationMask | None = None, hold_targets: bool = False, phases: bool = False,
+        closing_window_s: float = 0.0,
+    ) -> None:  # fmt: skip
         self.actor = actor
-        self.observe = BlendObservation(mask, hold_targets, actor.n_primitives if phases else 0)
+        self.observe = BlendObservation(mask, hold_targets, actor.n_primitives if phases else 0, closing_window_s)
         self.mask = self.observe.mask
 
     @property
@@ -482,15 +485,16 @@ class StateBlendingStrategy(BlendingStrategy):
         seed: int = 0,
         hold_targets: bool = False,
         phases: bool = False,
+        closing_window_s: float = 0.0,
     ) -> StateBlendingStrategy:
         """A strategy with freshly initialised weights (seeded, global RNG untouched); D is
         the observation's unless given."""
         if state_dim is None:
-            state_dim = BlendingState.size() + (n_primitives if phases else 0)
+            state_dim = BlendObservation(None, hold_targets, n_primitives if phases else 0, closing_window_s).size()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             actor = BlendActor(state_dim, n_primitives, hidden, logit_scale)
-        return cls(actor, mask, hold_targets, phases)
+        return cls(actor, mask, hold_targets, phases, closing_window_s)
 
     @property
     def n_primitives(self) -> int:
@@ -532,6 +536,7 @@ class StateBlendingStrategy(BlendingStrategy):
             "mask": str(self.mask),
             "hold_targets": self.hold is not None,
             "phases": self.phases,
+            "closing_window_s": self.observe.closing_window_s,
             "actor": self.actor.state_dict(),
         }
 

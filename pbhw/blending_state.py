@@ -172,6 +172,11 @@ class TargetHold:
         return replace(state, entries=entries)
 
 
+CLOSING_UNKNOWN_M_S = 1.0
+"""The closing-speed entry of :class:`BlendObservation` while it is unknown: closing fast (no
+hand-over waits on a settled d^n that is not seen)."""
+
+
 class BlendObservation:
     """What the state-dependent strategy's network takes: s_t under an ablation mask
     (:meth:`BlendingState.vector`), each lost target held (:class:`TargetHold`) where asked, and
@@ -181,29 +186,57 @@ class BlendObservation:
     The phases are the blended system's own state: eq. 6 advances a primitive's x only while
     the blend holds it, so x says how far each skill has run. Without them the network sees
     only the sensors and must tell from the object alone which skill is due, which ties it to
-    the object it was trained on. One instance per strategy or environment; :meth:`reset` at
-    every episode start."""
+    the object it was trained on.
 
-    def __init__(self, mask: AblationMask | None = None, hold_targets: bool = False, n_phases: int = 0) -> None:
+    With ``closing_window_s`` > 0 one more entry follows: how fast the sensed |d^n| shrank over
+    the last ``closing_window_s`` [m/s] (raw d^n, not held; clipped to ±1), or
+    :data:`CLOSING_UNKNOWN_M_S` while d^n is not seen or the window has not half filled. It is
+    what the hand-over rule reads to end adjust (:class:`pbhw.handover_rule.HandoverRule`) and
+    s_t alone does not carry. One instance per strategy or environment; :meth:`reset` at every
+    episode start."""
+
+    def __init__(
+        self, mask: AblationMask | None = None, hold_targets: bool = False, n_phases: int = 0,
+        closing_window_s: float = 0.0,
+    ) -> None:  # fmt: skip
         if n_phases < 0:
             raise ConfigError("blend-state.phases", f"n_phases must be >= 0, got {n_phases}")
+        if not 0.0 <= closing_window_s <= 1.0:
+            raise ConfigError("blend-state.closing_window_s", f"must be in [0, 1] s, got {closing_window_s}")
         self.mask = mask or AblationMask()
         self.hold = TargetHold() if hold_targets else None
         self.n_phases = int(n_phases)
+        self.closing_window_s = float(closing_window_s)
+        self._dn_history: list[tuple[float, float]] = []
 
     def size(self) -> int:
         """D, the length of the observation."""
-        return BlendingState.size() + self.n_phases
+        return BlendingState.size() + self.n_phases + (1 if self.closing_window_s > 0 else 0)
 
     def reset(self) -> None:
         if self.hold is not None:
             self.hold.reset()
+        self._dn_history = []
+
+    def _closing_m_s(self, state: BlendingState) -> float:
+        dn, t_s, window = state["d_n"], state.time_s, self.closing_window_s
+        if dn.valid:
+            self._dn_history.append((t_s, float(np.linalg.norm(dn.value))))
+        # The tolerance keeps a reading one window back (the last decision, while training).
+        self._dn_history = [(t, d) for t, d in self._dn_history if t_s - t <= window + 1e-6]
+        if not dn.valid or t_s - self._dn_history[0][0] < 0.5 * window:
+            return CLOSING_UNKNOWN_M_S
+        t0, d0 = self._dn_history[0]
+        return float(np.clip((d0 - self._dn_history[-1][1]) / (t_s - t0), -1.0, 1.0))
 
     def __call__(self, state: BlendingState) -> FloatArray:
         vec = (state if self.hold is None else self.hold(state)).vector(self.mask)
-        if not self.n_phases:
-            return vec
-        if state.phases is None or len(state.phases) != self.n_phases:
-            got = None if state.phases is None else len(state.phases)
-            raise ValueError(f"the observation takes {self.n_phases} primitive phases, the state has {got}")
-        return np.concatenate([vec, np.asarray(state.phases, dtype=np.float64)])
+        parts = [vec]
+        if self.n_phases:
+            if state.phases is None or len(state.phases) != self.n_phases:
+                got = None if state.phases is None else len(state.phases)
+                raise ValueError(f"the observation takes {self.n_phases} primitive phases, the state has {got}")
+            parts.append(np.asarray(state.phases, dtype=np.float64))
+        if self.closing_window_s > 0:
+            parts.append(np.array([self._closing_m_s(state)]))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)

@@ -224,6 +224,7 @@ def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
         mask=defaults.mask if args.mask is None else args.mask,
         teacher=teacher_kind,
         vary_unread=teacher_kind == "rule",
+        closing_window_s=defaults.rule.window_s if teacher_kind == "rule" else 0.0,
     )
     # The imitation teacher (StateBlendConfig.teacher) is not the REPS-refined blend-time
     # policy: the two learners stay independent (and can run side by side).

@@ -23,6 +23,7 @@ from pbhw.blending import (
     update_primitives,
 )
 from pbhw.blending_state import AblationMask, BlendingState, BlendObservation, Entry, TargetHold
+from pbhw.errors import ConfigError
 from pbhw.samples import FloatArray
 
 torch.set_num_threads(1)
@@ -419,3 +420,33 @@ def test_dmp_adapter_satisfies_protocol() -> None:
         step.primitive_accelerations[0], dmp.acceleration(dmp.phi_from_state(state), y, np.zeros(3))
     )
     assert dmp.state.x == pytest.approx(np.exp(-0.5 * dmp.tau * 0.01))
+
+
+def test_the_closing_speed_entry_is_what_the_hand_over_rule_reads_at_any_call_rate() -> None:
+    """With ``closing_window_s`` the observation ends with |d^n|'s closing speed over the window,
+    the same asked every 10 ms (evaluation) or every 0.1 s (a training decision); unknown (1 m/s)
+    before half a window of sightings and while d^n is lost; reset clears it; the artifact
+    keeps the window."""
+
+    def state(t_s: float, dn_m: float | None) -> BlendingState:
+        s = BlendingState(t_s)
+        if dn_m is not None:
+            s.entries["d_n"] = Entry(np.array([0.0, dn_m * 0.6, -dn_m * 0.8]), 0.0, True)
+        return s
+
+    dn = lambda t: 0.20 - 0.05 * t if t < 1.0 else 0.15  # noqa: E731  closing at 5 cm/s, then still
+    for every in (1, 10):
+        observe = BlendObservation(closing_window_s=0.1)
+        assert observe.size() == BlendingState.size() + 1
+        out = {k: observe(state(k * 0.01, dn(k * 0.01)))[-1] for k in range(0, 150, every)}
+        assert out[0] == 1.0  # one sighting: unknown
+        np.testing.assert_allclose([out[k] for k in (20, 50, 90)], 0.05, atol=1e-9)
+        np.testing.assert_allclose([out[k] for k in (120, 140)], 0.0, atol=1e-12)
+    assert observe(state(1.5, None))[-1] == 1.0  # lost: unknown
+    observe.reset()
+    assert observe(state(1.6, 0.15))[-1] == 1.0
+    np.testing.assert_array_equal(observe(state(1.7, 0.15))[:-1], state(1.7, 0.15).vector(observe.mask))
+    strategy = StateBlendingStrategy.create(n_primitives=2, seed=1, closing_window_s=0.1)
+    assert strategy.state_dim == BlendingState.size() + 1 and strategy.state_dict()["closing_window_s"] == 0.1
+    with pytest.raises(ConfigError, match=r"closing_window_s.*\[0, 1\]"):
+        BlendObservation(closing_window_s=-0.1)

@@ -451,7 +451,7 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     root = default_policies_dir()
     meta = json.loads((root / "blend-state" / f"{TASK}.json").read_text())
     defaults = asdict(StateBlendConfig())
-    added = {"teacher": "schedule", "vary_unread": False}  # the behaviour before these fields
+    added = {"teacher": "schedule", "vary_unread": False, "closing_window_s": 0.0}  # before these fields
     assert {k: defaults[k] for k in added} == added
     recorded = meta["config"]
     later = {*added, "rule", "sac"}
