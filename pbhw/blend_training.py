@@ -509,7 +509,8 @@ class StateBlendConfig:
             **3.22 ± 0.34 s**, peak |ÿ| 0.98/0.22/1.14 m/s², but its transfer to the dial went back
             to reach in the final turn (4 of the first 8 starts failed); with
             :attr:`vary_unread` open_cap 24/25 in 3.51 s (a timeout) and the dial, refined in its
-            chain, **82/100**, under the 85 % the transfer must reach. So it is not the default.
+            chain, **82/100**, under the 85 % the transfer must reach (so too with
+            :attr:`closing_window_s`; the breaker does worse). So it is not the default.
         teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
             hands over from reach when the demonstrations' reach had covered this fraction of its
             path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the
@@ -564,7 +565,14 @@ class StateBlendConfig:
             ends adjust on (``pbhw train --teacher rule`` sets the rule's window). Without it the
             rule's network handed adjust over on adjust's phase (x ≈ 0.73, where the cap's adjust
             ends): on the dial with d^n still 5–7 cm away in 2 of its first 12 evaluation starts
-            (timeouts; 82/100 once its final skill was refined in the chain).
+            (timeouts; 82/100 once its final skill was refined in the chain). With it (window
+            0.1 s) it hands adjust over at |d^n| = 3.4–4.2 cm and adjust's phase 0.61–0.71 there,
+            as the rule does; open_cap 24/25 in 3.49 s (the timeout is the final skill's: the
+            network and the rule agree at every hand-over of that trial), the dial still 82/100
+            (15 timeouts in the final turn, 2 reflexes, a safety stop), the breaker 4 successes in
+            its first 40 refinement episodes (32 timeouts: contact hands over at its phase 0.9,
+            above the rocker; the rule alone holding contact to 0.75 went 3/8 there, unrefined,
+            but a longer contact costs the cap the time it gains).
     """
 
     teacher_episodes: int = 16

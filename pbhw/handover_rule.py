@@ -55,7 +55,9 @@ class HandoverRuleConfig:
     (2/16 on its evaluation starts over its skill set, 14 timeouts at |d^n| ≈ 21 cm); with it
     after 1 s, 12/12 there (4.25 s), and open_cap's figures above are unchanged (its near part
     comes within ``reach_dn_m`` first). After 0.5 s it also fired on open_cap: 23/25, peak z
-    1.17 m/s².
+    1.17 m/s². On the breaker the rule hands contact over above the rocker: 0/6 over its skill
+    set (timeouts; the final skill was refined in a chain whose contact ran its whole length),
+    3/8 with ``contact_phase`` 0.75 (5 reflexes), where the cap would lose the time it gains.
     """
 
     reach_dn_m: float = 0.16

@@ -482,8 +482,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
                        "(default: the StateBlendConfig's)")  # fmt: skip
     train.add_argument("--teacher", default=None, choices=("schedule", "rule"),
                        help="blend-state: the imitation teacher, the time strategy at the demonstrated schedule "
-                       "(default) or the hand-over rule on d^n and the phases (faster on open_cap; its network "
-                       "transferred to the dial 82/100)")  # fmt: skip
+                       "(default) or the hand-over rule on d^n and the phases (faster on open_cap; its network, "
+                       "which then also sees d^n's closing speed, transferred to the dial 82/100 and failed the "
+                       "breaker)")  # fmt: skip
     train.add_argument("--out", default=None, metavar="DIR",
                        help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
     train.add_argument("--work", default="out/train", metavar="DIR",
