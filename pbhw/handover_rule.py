@@ -57,7 +57,11 @@ class HandoverRuleConfig:
     comes within ``reach_dn_m`` first). After 0.5 s it also fired on open_cap: 23/25, peak z
     1.17 m/s². On the breaker the rule hands contact over above the rocker: 0/6 over its skill
     set (timeouts; the final skill was refined in a chain whose contact ran its whole length),
-    3/8 with ``contact_phase`` 0.75 (5 reflexes), where the cap would lose the time it gains.
+    1/8 with ``contact_phase`` 0.82 and 3/8 with 0.75 (5 reflexes each: the final skill, not
+    refined in this chain, presses into the rocker's stop). On open_cap a longer contact costs
+    time and smooths the press: ``contact_phase`` 0.82 → 25/25, 3.39 s, peak 0.88 / 0.24 / 0.84
+    m/s²; 0.75 → 25/25, 3.50 s, 0.78 / 0.24 / 0.80 (baseline 2: 3.33 s over all trials, 3.58 s
+    over its 22 successes).
     """
 
     reach_dn_m: float = 0.16
