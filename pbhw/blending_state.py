@@ -172,6 +172,29 @@ class TargetHold:
         return replace(state, entries=entries)
 
 
+class ClosingSpeed:
+    """How fast a distance shrank over the last ``window_s`` [m/s]: (d then − d now) / elapsed,
+    from the oldest reading still inside the window (a reading one window back is kept, within a
+    1 µs tolerance). ``None`` while the distance is not seen or the window has not half filled.
+    :meth:`reset` forgets the readings."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = float(window_s)
+        self._history: list[tuple[float, float]] = []
+
+    def reset(self) -> None:
+        self._history = []
+
+    def __call__(self, t_s: float, d_m: float | None) -> float | None:
+        if d_m is not None:
+            self._history.append((t_s, d_m))
+        self._history = [(t, d) for t, d in self._history if t_s - t <= self.window_s + 1e-6]
+        if d_m is None or t_s - self._history[0][0] < 0.5 * self.window_s:
+            return None
+        t0, d0 = self._history[0]
+        return (d0 - d_m) / (t_s - t0)
+
+
 CLOSING_UNKNOWN_M_S = 1.0
 """The closing-speed entry of :class:`BlendObservation` while it is unknown: closing fast (no
 hand-over waits on a settled d^n that is not seen)."""
@@ -207,7 +230,7 @@ class BlendObservation:
         self.hold = TargetHold() if hold_targets else None
         self.n_phases = int(n_phases)
         self.closing_window_s = float(closing_window_s)
-        self._dn_history: list[tuple[float, float]] = []
+        self._closing = ClosingSpeed(self.closing_window_s)
 
     def size(self) -> int:
         """D, the length of the observation."""
@@ -216,18 +239,14 @@ class BlendObservation:
     def reset(self) -> None:
         if self.hold is not None:
             self.hold.reset()
-        self._dn_history = []
+        self._closing.reset()
 
     def _closing_m_s(self, state: BlendingState) -> float:
-        dn, t_s, window = state["d_n"], state.time_s, self.closing_window_s
-        if dn.valid:
-            self._dn_history.append((t_s, float(np.linalg.norm(dn.value))))
-        # The tolerance keeps a reading one window back (the last decision, while training).
-        self._dn_history = [(t, d) for t, d in self._dn_history if t_s - t <= window + 1e-6]
-        if not dn.valid or t_s - self._dn_history[0][0] < 0.5 * window:
-            return CLOSING_UNKNOWN_M_S
-        t0, d0 = self._dn_history[0]
-        return float(np.clip((d0 - self._dn_history[-1][1]) / (t_s - t0), -1.0, 1.0))
+        dn = state["d_n"]
+        # Asked every step (evaluation) or every decision (training): the window keeps the
+        # reading one decision back.
+        v = self._closing(state.time_s, float(np.linalg.norm(dn.value)) if dn.valid else None)
+        return CLOSING_UNKNOWN_M_S if v is None else float(np.clip(v, -1.0, 1.0))
 
     def __call__(self, state: BlendingState) -> FloatArray:
         vec = (state if self.hold is None else self.hold(state)).vector(self.mask)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pbhw.blending import BlendingStrategy
-from pbhw.blending_state import BlendingState
+from pbhw.blending_state import BlendingState, ClosingSpeed
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.samples import FloatArray
 
@@ -109,19 +109,13 @@ class HandoverRule(BlendingStrategy):
         self._ratios: FloatArray = np.eye(len(CHAIN))[0]
         self._t_prev: float | None = None
         self._since_s = 0.0
-        self._dn_history: list[tuple[float, float]] = []
-
-    def _closing_m_s(self, t_s: float, dn_m: float) -> float:
-        """How fast |d^n| shrank over the last ``window_s`` (inf until the window has filled)."""
-        self._dn_history.append((t_s, dn_m))
-        self._dn_history = [(t, d) for t, d in self._dn_history if t_s - t <= self.cfg.window_s + 1e-9]
-        t0, d0 = self._dn_history[0]
-        return (d0 - dn_m) / (t_s - t0) if t_s - t0 >= 0.5 * self.cfg.window_s else float("inf")
+        self._closing = ClosingSpeed(self.cfg.window_s)
 
     def _due(self, t_s: float, state: BlendingState) -> int:
         cfg, dn = self.cfg, state["d_n"]
         dn_m = float(np.linalg.norm(dn.value)) if dn.valid else None
-        closing = self._closing_m_s(t_s, dn_m) if dn_m is not None else float("inf")
+        speed = self._closing(t_s, dn_m)  # over window_s; unknown: not settled
+        closing = float("inf") if speed is None else speed
         if self.skill == 0 and dn_m is not None and (
             dn_m < cfg.reach_dn_m or (closing < cfg.settle_m_s and t_s - self._since_s >= cfg.min_reach_s)
         ):
@@ -140,7 +134,7 @@ class HandoverRule(BlendingStrategy):
         if due != self.skill:
             self.skill, self._since_s = due, t_s
             self.switch_times_s.append(t_s)
-            self._dn_history = []
+            self._closing.reset()
         dt = 0.0 if self._t_prev is None else max(0.0, t_s - self._t_prev)
         self._t_prev = t_s
         a = min(1.0, dt / self.cfg.ramp_s)
