@@ -178,6 +178,10 @@ class _Probed:
         return out
 
 
+KEEP = ("last", "best")
+"""The values of :attr:`RefineConfig.keep`."""
+
+
 @dataclass(frozen=True)
 class RefineConfig:
     """Budget and search of one skill's refinement.
@@ -193,6 +197,12 @@ class RefineConfig:
         press_weight: Weight of the final skill's press term (module docstring) [-].
         press_cap: Its cap, in demonstrated presses [-] (on the breaker it was not reached in
             the first 6 updates: their returns equal those with a cap of 1).
+        keep: Which weights the skill ends with: ``"last"``, the search mean after the last
+            update; or ``"best"``, the search mean whose batch had the highest mean return.
+            Once a batch succeeds throughout, the press term still pays for pressing deeper,
+            and the search can follow it past the point where presses start to fail: the
+            state blend's dial chain went 8/8 for six updates (mean return 2.39-2.42), then
+            3/8 and 2/8.
     """
 
     iterations: int = 3
@@ -204,12 +214,15 @@ class RefineConfig:
     margin_s: float = 0.05
     press_weight: float = 0.5
     press_cap: float = 1.5
+    keep: str = "last"
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.samples < 2 or self.rel_std < 0 or not self.abs_std > 0:
             raise ConfigError(
                 "refine", f"need iterations >= 1, samples >= 2, rel_std >= 0, abs_std > 0; got {asdict(self)}"
             )
+        if self.keep not in KEEP:
+            raise ConfigError("refine.keep", f"must be one of {KEEP}, got {self.keep!r}")
 
 
 TRANSFER_REFINE: dict[str, RefineConfig] = {
@@ -233,6 +246,9 @@ class Refinement:
     mean_returns: list[float] = field(default_factory=list)
     kl: list[float] = field(default_factory=list)
     wall_s: float = 0.0
+    kept_iteration: int = -1
+    """The iteration whose search mean the skill ends with (``keep``; the last update's mean is
+    iteration ``len(mean_returns)``)."""
 
 
 def refine_skill(
@@ -291,12 +307,14 @@ def refine_skill(
     returns: list[float] = []
     wall0, wall_before = time.perf_counter(), 0.0
     kind = f"refine-{skill}"
+    best: dict[str, Any] = {"iteration": -1, "mean_return": -math.inf, "mean": list(w0)}
     if resume and checkpoint is not None and Path(checkpoint).exists():
         doc = read_checkpoint(checkpoint, kind, skills.task)
         reps = REPS.from_state_dict(doc["reps"])
         out.curve = curve = TrainingCurve.from_json(doc["curve"])
         batch, returns, out.kl, out.mean_returns = doc["batch"], doc["returns"], doc["kl"], doc["mean_returns"]
         wall_before = float(doc["wall_s"])
+        best = doc.get("best", best)
 
     def save() -> None:
         if checkpoint is not None:
@@ -305,7 +323,8 @@ def refine_skill(
                 {
                     "kind": kind, "task": skills.task, "config": asdict(cfg), "reps": reps.state_dict(),
                     "curve": curve.to_json(), "batch": batch, "returns": returns, "kl": out.kl,
-                    "mean_returns": out.mean_returns, "wall_s": wall_before + time.perf_counter() - wall0,
+                    "mean_returns": out.mean_returns, "best": best,
+                    "wall_s": wall_before + time.perf_counter() - wall0,
                 },
             )  # fmt: skip
 
@@ -331,12 +350,20 @@ def refine_skill(
             save()
             if progress is not None:
                 progress(len(curve.rows), total, result)
+        searched = {"iteration": reps.iteration, "mean": reps.mean.tolist()}
         upd = reps.tell(np.asarray(batch), np.asarray(returns))
         out.kl.append(upd.kl)
         out.mean_returns.append(upd.mean_return)
+        if upd.mean_return > best["mean_return"]:
+            best = {**searched, "mean_return": upd.mean_return}
         batch, returns = [], []
         save()
-    dmp.set_params(reps.mean)
+    if cfg.keep == "best":
+        dmp.set_params(np.asarray(best["mean"]))
+        out.kept_iteration = int(best["iteration"])
+    else:
+        dmp.set_params(reps.mean)
+        out.kept_iteration = reps.iteration
     out.wall_s = wall_before + time.perf_counter() - wall0
     return out
 

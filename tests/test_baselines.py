@@ -322,6 +322,62 @@ def test_a_final_skill_refined_in_another_chain_is_scored_on_what_that_chain_run
         refine_skill(skills, "adjust", _PointMassRunner("open_cap"), RefineConfig(), chain=lambda s: _Fixed({}))  # type: ignore[arg-type]
 
 
+@dataclass
+class _ScheduledReturnRunner(EpisodeRunner):
+    """Episode returns set by the REPS iteration of the episode (``base[index // samples]``,
+    plus a spread within the batch so the update has weights); the policy is not run."""
+
+    base: tuple[float, ...] = ()
+    samples: int = 4
+
+    def run(self, policy: SkillSequencePolicy, index: int) -> EpisodeResult:  # type: ignore[override]
+        ret = self.base[index // self.samples] + 0.1 * (index % self.samples)
+        return EpisodeResult(index, True, 1.0, 3.0, (0.0, 0.0, 0.0), "", ret, 0.0)
+
+
+def test_refinement_keeps_the_last_or_the_best_search_mean(tmp_path: Path) -> None:
+    """``RefineConfig.keep``: "last" ends on the search mean after the last update; "best" on
+    the mean whose batch scored the highest mean return (here iteration 1's, the mean after the
+    first update), recomputed by an independent REPS fed the same returns. "best" survives a
+    resume mid-run, and a bad value names the field."""
+    from pbhw.reps import REPS
+
+    base = (0.0, 2.0, 1.0, -1.0)
+    t = np.arange(0.0, 0.5, 0.01)
+    demo = Demonstration(0.01, np.outer(np.sin(np.pi * t / 0.5), [0.0, 0.0, -0.01]) + np.array([0.5, 0.0, 0.2]), {})
+    got = {}
+    for keep in ("last", "best"):
+        skills = _skillset()
+        w0 = skills.dmps["open_cap"].get_params()
+        cfg = RefineConfig(iterations=4, samples=4, keep=keep)
+        res = refine_skill(skills, "open_cap", _ScheduledReturnRunner("open_cap", base=base), cfg, demos=[demo],  # type: ignore[arg-type]
+                           seed=5, checkpoint=tmp_path / f"{keep}.json")  # fmt: skip
+        np.testing.assert_allclose(res.mean_returns, np.array(base) + 0.15)
+        got[keep] = (res.kept_iteration, skills.dmps["open_cap"].get_params())
+    std = cfg.rel_std * np.abs(w0) + cfg.abs_std
+    reps, means = REPS(w0, std, cfg.epsilon, min_std=1e-3 * std, seed=5), []
+    for i in range(4):
+        means.append(reps.mean.copy())
+        reps.tell(reps.ask(4), np.array(base[i]) + 0.1 * np.arange(4))
+    assert got["last"][0] == 4 and got["best"][0] == 1
+    np.testing.assert_allclose(got["last"][1], reps.mean)
+    np.testing.assert_allclose(got["best"][1], means[1])
+    assert not np.allclose(means[1], reps.mean)
+    # Stopped after two updates and resumed: the best mean is the checkpoint's, not forgotten.
+    skills = _skillset()
+    half = RefineConfig(iterations=2, samples=4, keep="best")
+    refine_skill(skills, "open_cap", _ScheduledReturnRunner("open_cap", base=base), half, demos=[demo], seed=5,  # type: ignore[arg-type]
+                 checkpoint=tmp_path / "resumed.json")  # fmt: skip
+    skills = _skillset()
+    full = RefineConfig(iterations=4, samples=4, keep="best")
+    res = refine_skill(skills, "open_cap", _ScheduledReturnRunner("open_cap", base=base), full, demos=[demo], seed=5,  # type: ignore[arg-type]
+                       checkpoint=tmp_path / "resumed.json", resume=True)  # fmt: skip
+    assert res.kept_iteration == 1
+    np.testing.assert_allclose(skills.dmps["open_cap"].get_params(), means[1])
+    with pytest.raises(ConfigError, match=r"refine\.keep.*'last', 'best'"):
+        RefineConfig(keep="first")
+
+
 def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skills_are_not() -> None:
     from pbhw.train_skills_cli import refine_config
 
