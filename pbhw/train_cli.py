@@ -288,7 +288,7 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
 
 REFINED_IN_CHAIN: dict[str, dict[str, dict[str, Any]]] = {
     "blend-time": {},
-    "blend-state": {"turn_dial": {"keep": "best"}, "turn_breaker": {"keep": "best", "iterations": 24}},
+    "blend-state": {"turn_dial": {"keep": "best"}, "turn_breaker": {"keep": "best", "iterations": 28}},
 }
 """Transfers whose final skill is REPS-refined again in their own chain: the task's
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry with the changes given here per method and
