@@ -70,7 +70,7 @@ class HandoverRuleConfig:
     window_s: float = 0.1
     min_adjust_s: float = 0.3
     min_reach_s: float = 1.0
-    contact_phase: float = 0.82
+    contact_phase: float = 0.9
     ramp_s: float = 0.1
 
     def __post_init__(self) -> None:

@@ -34,7 +34,7 @@ def test_each_hand_over_waits_for_what_the_state_shows() -> None:
     # (0.9 s); adjust may not hand over while d^n still closes fast, only once it has settled
     # (at 2 cm from 2.3 s on, so after a window there), and then contact's phase decides.
     dn = lambda t: max(0.02, 0.25 - 0.1 * t)  # noqa: E731
-    x_contact = lambda t: 1.0 if t < 2.6 else cfg.contact_phase - 0.05  # noqa: E731
+    x_contact = lambda t: 1.0 if t < 2.6 else 0.85  # noqa: E731
     ratios = _run(rule, dn, 3.5, x_contact)
     t_reach, t_adjust, t_contact = rule.switch_times_s
     assert t_reach == pytest.approx(0.9 + DT, abs=1.5 * DT)  # first step with d^n < 16 cm
