@@ -286,17 +286,11 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN: dict[str, dict[str, dict[str, Any]]] = {
-    "blend-time": {},
-    "blend-state": {"turn_dial": {"keep": "best"}, "turn_breaker": {"keep": "best", "iterations": 28}},
-}
-"""Transfers whose final skill is REPS-refined again in their own chain: the task's
-:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry with the changes given here per method and
-task. The state blend keeps the best search mean (:attr:`pbhw.skill_refinement.RefineConfig.keep`)
-and searches the breaker's press longer: its hand-over rule gives the press over 1.2-2.1 cm above
-the press point, where the skill set's press, fitted from the touch, ends 0.5-0.6 cm short; in
-batches of 8 it went 1, 0, 1, 1, 1, 3, 2, 1, 4, 2, 1, 4, 4, 4 … successes. The shipped time-blend
-transfers were trained as the task's entry is. The skill set's final skill was refined in
+REFINED_IN_CHAIN = {"blend-time": "last", "blend-state": "best"}
+"""Transfers whose final skill is REPS-refined again in their own chain (with the task's
+:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry, keeping the search mean named here,
+:attr:`pbhw.skill_refinement.RefineConfig.keep`; the shipped time-blend transfers were trained
+keeping the last one): the skill set's final skill was refined in
 baseline 1's chain, and each blend hands over at its own height and time. The time blend hands
 over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
 contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
@@ -319,7 +313,7 @@ def _refine_final_in_chain(
     cfg = TRANSFER_REFINE.get(task)
     if method not in REFINED_IN_CHAIN or cfg is None:
         return {}
-    cfg = replace(cfg, **REFINED_IN_CHAIN[method].get(task, {}))
+    cfg = replace(cfg, keep=REFINED_IN_CHAIN[method])
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:
