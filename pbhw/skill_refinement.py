@@ -197,12 +197,14 @@ class RefineConfig:
         press_weight: Weight of the final skill's press term (module docstring) [-].
         press_cap: Its cap, in demonstrated presses [-] (on the breaker it was not reached in
             the first 6 updates: their returns equal those with a cap of 1).
-        keep: Which weights the skill ends with: ``"last"``, the search mean after the last
-            update; or ``"best"``, the search mean whose batch had the highest mean return.
-            Once a batch succeeds throughout, the press term still pays for pressing deeper,
-            and the search can follow it past the point where presses start to fail: the
-            state blend's dial chain went 8/8 for six updates (mean return 2.39-2.42), then
-            3/8 and 2/8.
+        keep: Which weights the skill ends with: ``"last"`` (every shipped artifact), the
+            search mean after the last update; or ``"best"``, the search mean whose batch had
+            the highest mean return. Once a batch succeeds throughout, the press term still
+            pays for pressing deeper, and the search can follow it past the point where presses
+            start to fail: the dial's final skill in the chain of a state blend taught by the
+            hand-over rule (``pbhw train --teacher rule``) went 8/8 for six updates (mean
+            return 2.39-2.42), then 3/8, 4/8 and 4/8 (mean return 0.94-1.52), where "best"
+            would keep a mean whose batch went 8/8.
     """
 
     iterations: int = 3
