@@ -42,7 +42,9 @@ d^n copies, a teacher that holds contact twice its demonstrated length), 16 teac
 episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
 (without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
 baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
-low corner, three reflexes). Both blends started from baseline 2's schedule instead (prior and
+low corner, three reflexes); over all 100, baseline 2 96/100, 3.50 ± 0.60 s (3.58 s over its
+successes; 4 reflexes at 1.4-1.5 s, all from starts at z ≈ 0.25-0.26 m), peak |ÿ|
+1.07/0.35/1.12 m/s². Both blends started from baseline 2's schedule instead (prior and
 teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
 they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
 of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
@@ -50,7 +52,17 @@ Durations and peaks are means over all trials, failures included, as the evaluat
 them. With the hand-over rule as teacher (``StateBlendConfig(teacher="rule")``) the state
 blend ran open_cap 100/100 in 3.22 ± 0.34 s, shorter than both baselines, peak |ÿ|
 0.98/0.22/1.14 m/s² (below baseline 2's 0.99/0.38/1.15), but did not transfer (see
-:attr:`StateBlendConfig.teacher`). The time blend has no state to hand over on: fixed
+:attr:`StateBlendConfig.teacher`); as ``pbhw train --teacher rule`` trains it now (with
+``vary_unread`` and the closing speed) 99/100, 3.26 ± 0.77 s (3.19 s over the successes), peak
+0.98/0.24/1.10, and with the rule's contact handed over at phase 0.82 instead of 0.9 98/100,
+3.46 s (3.39 s), 0.91/0.24/0.87: both shorter than baseline 2 over the same 100 starts, with
+lower peaks. Neither transfers to the breaker: the early hand-over that makes them fast starts
+the breaker's press 1.2-2.1 cm above its press point, before the touch, and the press is a
+displacement from where it starts (no feature of the final skill carries the depth), while the
+rocker takes a press deep enough to latch and not so deep that it hits the stop. Refined in
+that chain the press went 1, 0, 1, 1, 1, 3, 2, 1, 4, 2, 1, 4, 4, 4, 2, 4, 5, 3, 3 of 8 per
+update (phase 0.9, mostly timeouts) and 3, 1, 3, 3, 4, 4, 5, 1, 3, 4, 7, 4, 5, 1 (phase 0.82,
+40 reflexes and 24 timeouts in 118 episodes). The time blend has no state to hand over on: fixed
 schedules faster than the demonstrated one (the time strategy at its sequential prior over
 these skills, first 10–17 starts) failed where the start needs a longer reach or adjust:
 reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17 (5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s
