@@ -42,8 +42,9 @@ d^n copies, a teacher that holds contact twice its demonstrated length), 16 teac
 episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
 (without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
 baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
-low corner, three reflexes); over all 100, baseline 2 96/100, 3.50 ± 0.60 s (3.58 s over its
-successes; 4 reflexes at 1.4-1.5 s, all from starts at z ≈ 0.25-0.26 m), peak |ÿ|
+low corner, three reflexes); over all 100, baseline 1 100/100, 5.02 ± 0.05 s (peak |ÿ|
+0.94/0.17/0.75 m/s²) and baseline 2 96/100, 3.50 ± 0.42 s (3.58 s over its
+successes; 4 reflexes at 1.4-1.5 s, all from starts near and low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ|
 1.07/0.35/1.12 m/s². Both blends started from baseline 2's schedule instead (prior and
 teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
 they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
