@@ -14,8 +14,12 @@ Each skill hands over to the next on what s_t shows, not on the clock:
   (over ``window_s``), at least ``min_adjust_s`` into adjust: adjust has converged, where a
   fixed schedule would wait out the rest of its demonstrated duration;
 * contact → final once contact's canonical state x has run down to ``contact_phase``: contact
-  brings the finger onto the object and the final skill presses on (contact's own DMP does not
-  press hard enough to hand over on the force: see :class:`HandoverRuleConfig`).
+  brings the finger towards the object and the final skill presses on. It cannot hand over on
+  the force: contact's DMP does not reach the touch within its demonstrated 0.71 s (run that
+  long in baseline 1's chain, open_cap's 100 evaluation starts: largest |f_c| 0.19 N median,
+  0.29 N at most); held about twice as long, as the shipped state blend holds it, it reaches
+  1 N 0.83-1.1 s in (17 of 25 trials; the others hand over before). So the final skill of
+  every faster chain starts before the touch (see :class:`HandoverRuleConfig`).
 
 The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over
 is a short blend, not a jump in the commanded acceleration. The state is read raw (a lost d^n hands
