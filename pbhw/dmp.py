@@ -251,13 +251,18 @@ class Skill:
         return np.concatenate(parts, axis=-1)
 
 
-# The paper's skills. Durations are the defaults of the sim tasks.
+# The paper's skills. Durations are the defaults of the sim tasks. The breaker's press also has
+# d^n as a target feature (the paper lists [1, p_g − p_c] for every final skill): its reward
+# sensor reads only off / on and its contact point says nothing of the depth, so without d^n
+# the press is a displacement from where it starts, while the rocker latches only in a narrow
+# band of depths and a hand-over before the touch leaves the finger 1.2–2.1 cm above it. With
+# d^n the press ends at a depth below the sensed rocker (the demonstrated one, then REPS's).
 REACH = Skill("reach", 2.0, (_target("d_f"), ONE, _err("b_f", PX_SCALE)))
 ADJUST = Skill("adjust", 1.5, (_target("d_n"), ONE, _err("b_n", PX_SCALE)))
 CONTACT = Skill("contact", 1.0, (ONE, _err("f_c", F_SCALE_N)))
 OPEN_CAP = Skill("open_cap", 2.0, (ONE, _err("p_c", PX_SCALE)))
 TURN_DIAL = Skill("turn_dial", 2.0, (ONE, _err("p_c", PX_SCALE)))
-TURN_BREAKER = Skill("turn_breaker", 1.0, (ONE, _err("p_c", PX_SCALE)))
+TURN_BREAKER = Skill("turn_breaker", 1.0, (_target("d_n"), ONE, _err("p_c", PX_SCALE)))
 SKILLS: dict[str, Skill] = {s.name: s for s in (REACH, ADJUST, CONTACT, OPEN_CAP, TURN_DIAL, TURN_BREAKER)}
 
 

@@ -12,7 +12,9 @@ from pbhw.dmp import (
     DMP,
     REACH,
     SKILLS,
+    TURN_BREAKER,
     Demonstration,
+    Skill,
     DMPState,
     FeatureHold,
     min_jerk,
@@ -133,6 +135,41 @@ def test_zero_weights_rest_at_the_attractor_moved_to_the_sensed_target() -> None
     phi[REACH.slices()["d_f"]] = 0.0
     _, y, _ = dmp.integrate(phi, 3 * REACH.duration_s, 0.01, y0=y0, yd0=[0.2, 0.0, -0.1])
     np.testing.assert_allclose(y[-1], y0, atol=1e-4)
+
+
+def rocker_press_demo(rng: np.random.Generator, height_m: float) -> Demonstration:
+    """The breaker's press: from ``height_m`` above the sensed rocker g (where a fast hand-over
+    leaves the finger) to the latch depth 1.6 cm below it, then at rest; d^n = g − y, the
+    contact point p_c at its goal throughout."""
+    T = TURN_BREAKER.duration_s
+    t = np.arange(0.0, 1.5 * T + 1e-9, DT)
+    s = np.clip(t / (rng.uniform(0.85, 0.95) * T), 0.0, 1.0)
+    g = OBJ + rng.uniform(-0.01, 0.01, 3)
+    y = g + np.array([0.0, 0.0, height_m]) + np.array([0.0, 0.0, -0.016 - height_m]) * min_jerk(s)[:, None]
+    return Demonstration(DT, y, {"d_n": g - y, "p_c": np.zeros((t.size, 2))})
+
+
+def test_breaker_press_ends_at_its_depth_below_the_rocker_from_any_start_height() -> None:
+    """The rocker latches only in a narrow band of press depths, while the hand-over leaves the
+    finger 1.2–2.1 cm above it. With d^n as a target feature the press ends 1.6 cm below the
+    sensed rocker from every start height; with the paper's [1, p_g − p_c] alone it is a
+    displacement from its start, and its end inherits the spread of the start heights."""
+    rng = np.random.default_rng(7)
+    demos = [rocker_press_demo(rng, h) for h in np.linspace(0.012, 0.021, 10)]
+    paper = Skill("turn_breaker", TURN_BREAKER.duration_s, TURN_BREAKER.features[1:])
+    assert [f.name for f in paper.features] == ["one", "p_c_err"]
+    depth = {}
+    for skill in (TURN_BREAKER, paper):
+        dmp = DMP.fit(skill, demos, n_basis=10, max_dt_s=0.005)
+        ends = []
+        for h in (0.012, 0.0165, 0.021):
+            raw = {"d_n": OBJ - (OBJ + [0.0, 0.0, h]), "p_c": np.zeros(2)}
+            _, y, _ = dmp.integrate(lambda _t, st: dmp.phi(raw, y=OBJ + [0, 0, h], y0=st.y0), 3 * skill.duration_s, DT,
+                                    y0=OBJ + [0.0, 0.0, h])
+            ends.append(y[-1, 2] - OBJ[2])
+        depth[skill is TURN_BREAKER] = np.array(ends)
+    np.testing.assert_allclose(depth[True], -0.016, atol=1e-3)
+    assert np.ptp(depth[False]) > 0.005, depth[False]
 
 
 def test_closed_loop_reach_from_new_starts_is_stable_and_arrives(reach: tuple[DMP, list[Demonstration]]) -> None:
