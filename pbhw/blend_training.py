@@ -621,7 +621,7 @@ class StateBlendConfig:
     critic_warmup: int = 1000
     updates_per_step: int = 1
     anchor_steps: int = 1
-    teacher: str = "schedule"
+    teacher: str = "rule"
     teacher_reach_path_fraction: float = 0.6
     teacher_contact_scale: float = 2.0
     rule: HandoverRuleConfig = field(default_factory=HandoverRuleConfig)
@@ -631,8 +631,8 @@ class StateBlendConfig:
     hold_targets: bool = True
     farther_offset_m: float = 0.12
     phases: bool = True
-    vary_unread: bool = False
-    closing_window_s: float = 0.0
+    vary_unread: bool = True
+    closing_window_s: float = 0.1
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000

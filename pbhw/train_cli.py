@@ -60,6 +60,7 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -285,9 +286,11 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN = ("blend-time", "blend-state")
+REFINED_IN_CHAIN = {"blend-time": "last", "blend-state": "best"}
 """Transfers whose final skill is REPS-refined again in their own chain (with the task's
-:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry): the skill set's final skill was refined in
+:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry, keeping the search mean named here,
+:attr:`pbhw.skill_refinement.RefineConfig.keep`; the shipped time-blend transfers were trained
+keeping the last one): the skill set's final skill was refined in
 baseline 1's chain, and each blend hands over at its own height and time. The time blend hands
 over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
 contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
@@ -310,6 +313,7 @@ def _refine_final_in_chain(
     cfg = TRANSFER_REFINE.get(task)
     if method not in REFINED_IN_CHAIN or cfg is None:
         return {}
+    cfg = replace(cfg, keep=REFINED_IN_CHAIN[method])
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:

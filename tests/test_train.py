@@ -225,7 +225,9 @@ def test_state_blending_trains_with_sac_through_the_trial_protocol(tmp_path: Pat
     assert out.extra["sac_updates"] > 0
     strategy = out.policy.strategy
     assert isinstance(strategy, StateBlendingStrategy)
-    fresh = StateBlendingStrategy.create(n_primitives=4, seed=0, phases=strategy.phases)
+    fresh = StateBlendingStrategy.create(
+        n_primitives=4, seed=0, phases=strategy.phases, closing_window_s=cfg.closing_window_s
+    )
     w_new = torch.cat([p.detach().flatten() for p in strategy.actor.parameters()])
     w_old = torch.cat([p.detach().flatten() for p in fresh.actor.parameters()])
     assert float((w_new - w_old).abs().max()) > 1e-3  # imitation + SAC changed the network
@@ -455,34 +457,32 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
 
 def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> None:
     """The shipped blend-state artifacts record the config and teacher they were trained with:
-    the current :class:`StateBlendConfig` defaults (seed aside; the fields added since default
-    to what it was trained with), a teacher whose contact is ``teacher_contact_scale`` times the
-    skill set's demonstrated contact, the network seeing the phases, and the transfers' final
-    skills refined in the state blend's own chain."""
+    the current :class:`StateBlendConfig` defaults (seed aside), the hand-over rule at its
+    defaults as the teacher, the network seeing the phases and |d^n|'s closing speed over the
+    rule's window, and the transfers' final skills refined in the state blend's own chain,
+    keeping the search mean :data:`REFINED_IN_CHAIN` names."""
     from dataclasses import asdict
 
+    from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
     from pbhw.train_cli import REFINED_IN_CHAIN
 
     root = default_policies_dir()
     meta = json.loads((root / "blend-state" / f"{TASK}.json").read_text())
     defaults = asdict(StateBlendConfig())
-    added = {"teacher": "schedule", "vary_unread": False, "closing_window_s": 0.0}  # before these fields
-    assert {k: defaults[k] for k in added} == added
     recorded = meta["config"]
-    later = {*added, "rule", "sac"}
-    assert {k: v for k, v in recorded.items() if k not in later} == {k: defaults[k] for k in defaults if k not in later}
+    assert {**recorded, "sac": None} == {**defaults, "sac": None}
     assert {**recorded["sac"], "seed": None} == {**defaults["sac"], "seed": None}
-    demonstrated = json.loads((root / "skills" / f"{TASK}.json").read_text())["durations_s"]
-    teacher = meta["teacher"]["durations_s"]
-    assert teacher["contact"] == pytest.approx(defaults["teacher_contact_scale"] * demonstrated["contact"])
-    assert teacher["adjust"] == demonstrated["adjust"] and teacher["reach"] < demonstrated["reach"]
-    assert load_policy("blend-state", TASK).strategy.phases  # type: ignore[attr-defined]
-    assert "blend-state" in REFINED_IN_CHAIN
+    assert defaults["teacher"] == "rule" and defaults["closing_window_s"] == HandoverRuleConfig().window_s
+    assert meta["teacher"] == {"kind": "hand-over rule", **asdict(HandoverRuleConfig())}
+    strategy = load_policy("blend-state", TASK).strategy
+    assert strategy.phases  # type: ignore[attr-defined]
+    assert strategy.observe.closing_window_s == defaults["closing_window_s"]  # type: ignore[attr-defined]
     for task in ("turn_dial", "turn_breaker"):
         transfer = json.loads((root / "blend-state" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
-        assert transfer["final_skill_refined_in_chain"]["episodes"] == 128
+        refined = transfer["final_skill_refined_in_chain"]
+        assert refined["episodes"] == 128 and refined["config"]["keep"] == REFINED_IN_CHAIN["blend-state"]
 
 
 def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
