@@ -14,9 +14,9 @@ from pbhw.dmp import (
     SKILLS,
     TURN_BREAKER,
     Demonstration,
-    Skill,
     DMPState,
     FeatureHold,
+    Skill,
     min_jerk,
 )
 from pbhw.errors import ConfigError
@@ -163,9 +163,10 @@ def test_breaker_press_ends_at_its_depth_below_the_rocker_from_any_start_height(
         dmp = DMP.fit(skill, demos, n_basis=10, max_dt_s=0.005)
         ends = []
         for h in (0.012, 0.0165, 0.021):
-            raw = {"d_n": OBJ - (OBJ + [0.0, 0.0, h]), "p_c": np.zeros(2)}
-            _, y, _ = dmp.integrate(lambda _t, st: dmp.phi(raw, y=OBJ + [0, 0, h], y0=st.y0), 3 * skill.duration_s, DT,
-                                    y0=OBJ + [0.0, 0.0, h])
+            start = OBJ + np.array([0.0, 0.0, h])
+            # d^n = g − y as the finger moves: the target feature y + d − y_0 stays g − y_0.
+            phi = dmp.phi({"d_n": OBJ - start, "p_c": np.zeros(2)}, y=start, y0=start)
+            _, y, _ = dmp.integrate(phi, 3 * skill.duration_s, DT, y0=start)
             ends.append(y[-1, 2] - OBJ[2])
         depth[skill is TURN_BREAKER] = np.array(ends)
     np.testing.assert_allclose(depth[True], -0.016, atol=1e-3)
