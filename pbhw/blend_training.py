@@ -37,33 +37,30 @@ eval --method blend-state --method blend-time --trials 100`` / ``pbhw train chec
 :attr:`TimeBlendConfig.reach_path_fraction`), 4 × 8 REPS episodes in 102 s (32/32 training
 successes), **100/100** (Wilson 95 % 0.96–1.00), 4.71 ± 0.06 s, peak |ÿ| x/y/z 0.80/0.21/0.65
 m/s² (from the demonstrated schedule it took 5.09 s, longer than baseline 1);
-blend-state (:class:`StateBlendConfig`'s defaults: targets held, the primitives' phases, farther
-d^n copies, a teacher that holds contact twice its demonstrated length), 16 teacher + 16 SAC
-episodes in 371 s (32/32), **100/100** (0.96–1.00), 4.54 ± 0.14 s, peak |ÿ| 0.94/0.25/0.84 m/s²
-(without the phases: 98/100, 5.53 s). Baseline 1 on the first 25 of those starts: 25/25, 5.03 s;
-baseline 2 22/25, 3.33 s (its learnt reach of 0.95 s cuts the reach short from the start cube's
-low corner, three reflexes); over all 100, baseline 1 100/100, 5.02 ± 0.05 s (peak |ÿ|
-0.94/0.17/0.75 m/s²) and baseline 2 96/100, 3.50 ± 0.42 s (3.58 s over its
-successes; 4 reflexes at 1.4-1.5 s, all from starts near and low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ|
-1.07/0.35/1.12 m/s². Both blends started from baseline 2's schedule instead (prior and
-teacher) were as fast (3.3–3.9 s) but inherited its low-start collisions (21/25, 22/25), so
-they start from the demonstrated one (the state blend's teacher with reach handed over at 60 %
-of its path, :attr:`StateBlendConfig.teacher_reach_path_fraction`).
-Durations and peaks are means over all trials, failures included, as the evaluation reports
-them. With the hand-over rule as teacher (``StateBlendConfig(teacher="rule")``) the state
-blend ran open_cap 100/100 in 3.22 ± 0.34 s, shorter than both baselines, peak |ÿ|
-0.98/0.22/1.14 m/s² (below baseline 2's 0.99/0.38/1.15), but did not transfer (see
-:attr:`StateBlendConfig.teacher`); as ``pbhw train --teacher rule`` trains it now (with
-``vary_unread`` and the closing speed) 99/100, 3.26 ± 0.77 s (3.19 s over the successes), peak
-0.98/0.24/1.10, and with the rule's contact handed over at phase 0.82 instead of 0.9 98/100,
-3.46 s (3.39 s), 0.91/0.24/0.87: both shorter than baseline 2 over the same 100 starts, with
-lower peaks. Neither transfers to the breaker: the early hand-over that makes them fast starts
-the breaker's press 1.2-2.1 cm above its press point, before the touch, and the press is a
-displacement from where it starts (no feature of the final skill carries the depth), while the
-rocker takes a press deep enough to latch and not so deep that it hits the stop. Refined in
-that chain the press went 1, 0, 1, 1, 1, 3, 2, 1, 4, 2, 1, 4, 4, 4, 2, 4, 5, 3, 3 of 8 per
-update (phase 0.9, mostly timeouts) and 3, 1, 3, 3, 4, 4, 5, 1, 3, 4, 7, 4, 5, 1 (phase 0.82,
-40 reflexes and 24 timeouts in 118 episodes). The time blend has no state to hand over on: fixed
+blend-state (:class:`StateBlendConfig`'s defaults: the hand-over rule as teacher, targets held,
+the primitives' phases and |d^n|'s closing speed, copies varied in geometry and in what the rule
+does not read), 16 teacher + 16 SAC episodes in 224 s (30/32), **99/100** (0.95–1.00), **3.26 ±
+0.77 s** (3.19 s over the successes; the failure a timeout), peak |ÿ| 0.98/0.24/1.10 m/s².
+Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s (its learnt
+reach of 0.95 s cuts the reach short from the start cube's low corner, three reflexes); over all
+100, baseline 1 100/100, 5.02 ± 0.05 s (peak |ÿ| 0.94/0.17/0.75 m/s²) and baseline 2 96/100,
+3.50 ± 0.42 s (3.58 s over its successes; 4 reflexes at 1.4-1.5 s, all from starts near and
+low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So the state blend is
+shorter than both baselines with lower peaks than baseline 2 on every axis; the time blend is
+shorter than baseline 1 only. Durations and peaks are means over all trials, failures
+included, as the evaluation reports them. The state blend taught by the time schedule instead
+(``--teacher schedule``, reach handed over at 60 % of its path and contact held twice its
+demonstrated length, :attr:`StateBlendConfig.teacher_reach_path_fraction`, shipped before):
+100/100, 4.54 ± 0.14 s, 0.94/0.25/0.84 m/s² (without the phases: 98/100, 5.53 s); both blends
+started from baseline 2's schedule (prior and teacher) were as fast (3.3–3.9 s) but inherited
+its low-start collisions (21/25, 22/25). The rule's contact handed over at phase 0.82 instead of
+0.9: 98/100, 3.46 s (3.39 s), 0.91/0.24/0.87. The rule hands contact over before the touch, so
+the breaker's press starts 1.2-2.1 cm above the rocker; while that press was a displacement from
+where it starts (its features [1, p_g − p_c] only), the rocker, which latches only in a narrow
+band of press depths, took no press that fitted every start: refined in this chain it went 1,
+0, 1, 1, 1, 3, 2, 1, 4, 2, 1, 4, 4, 4, 2, 4 of 8 per update (mostly timeouts). With d^n as a
+target feature (:data:`pbhw.dmp.TURN_BREAKER`) it ends at a depth below the sensed rocker
+instead (below). The time blend has no state to hand over on: fixed
 schedules faster than the demonstrated one (the time strategy at its sequential prior over
 these skills, first 10–17 starts) failed where the start needs a longer reach or adjust:
 reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17 (5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s
@@ -72,19 +69,22 @@ with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 / 1.4 / 0.6 s 11/12 in 3.61 s. 
 the cube's low corner, failed in all four.
 
 Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
-REPS-refined in the state blend's own chain, :data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the
-evaluation's starts, 100 trials (``pbhw eval --task turn_dial|turn_breaker --method
-blend-state --trials 100``): the dial **100/100** (0.96–1.00), 5.13 ± 0.17 s; the breaker
-**95/100** (0.89–0.98), 4.42 ± 0.31 s; its failures are 3 contact-force safety stops (35–37 N)
-and 2 collision reflexes (61 N; joint 2), all 4.0–4.3 s in, while the final skill presses.
+REPS-refined in the state blend's own chain, keeping the best search mean,
+:data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the evaluation's starts, 100 trials (``pbhw eval
+--task turn_dial|turn_breaker --method blend-state --trials 100``): the dial **95/100** (0.89–0.98),
+3.63 ± 1.25 s (3.46 s over the successes; 3 timeouts in the final turn, 2 collision reflexes,
+63 N and 87 N); the breaker **94/100** (0.88–0.97), 3.65 ± 0.47 s (5 contact-force safety stops
+at 35–38 N and a 62 N reflex, all while the final skill presses).
+The schedule teacher's network had transferred dial 100/100 (5.13 s) and breaker 95/100 (4.42 s).
 Without the phases the state blend transferred 0/25 and 17/25: on the dial the knob's d^f is
 triangulated only from about 3 s on, and that network flipped between adjust and contact above
 the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred (its
 final skill refined in its own chain) succeeds on the dial **94/100** (0.88–0.97), 4.78 ± 0.57 s
 (6 joint-2 collision reflexes about 2.5 s in, in adjust, all from the start cube's high, far
-corner: x 0.56–0.60 m, z 0.41–0.45 m) and on the breaker **90/100**
-(0.83–0.94), 4.69 ± 1.01 s (7 contact-force safety stops and a reflex in the press, 2
-timeouts); from the demonstrated schedule it had been 100/100 (5.33 s) and 90/100 (5.57 s).
+corner: x 0.56–0.60 m, z 0.41–0.45 m) and on the breaker **95/100**
+(0.89–0.98), 4.72 ± 1.08 s (4 timeouts, a contact-force safety stop; with the press before its
+d^n feature 90/100, 4.69 s, 7 safety stops and a reflex in the press); from the demonstrated
+schedule it had been 100/100 (5.33 s) on the dial.
 """
 
 from __future__ import annotations
@@ -538,15 +538,18 @@ class StateBlendConfig:
             below); ``"rule"``: the hand-over rule in :attr:`rule`
             (:class:`pbhw.handover_rule.HandoverRule`: reach → adjust and adjust → contact on
             d^n, contact → final on contact's phase), run at every policy step of the teacher's
-            episodes (``pbhw train --teacher rule``, which also sets :attr:`vary_unread`). The
-            schedule teacher's network is shipped: open_cap 100/100 in 4.54 s (baseline 2: 3.33
-            s), transferred dial 100/100, breaker 95/100; it idles 0.55 s in adjust's tail at
-            |d^n| ≈ 2 cm. The rule's network (16 + 16 episodes, run seed 0): open_cap 100/100 in
-            **3.22 ± 0.34 s**, peak |ÿ| 0.98/0.22/1.14 m/s², but its transfer to the dial went back
-            to reach in the final turn (4 of the first 8 starts failed); with
-            :attr:`vary_unread` open_cap 24/25 in 3.51 s (a timeout) and the dial, refined in its
-            chain, **82/100**, under the 85 % the transfer must reach (so too with
-            :attr:`closing_window_s`; the breaker does worse). So it is not the default.
+            episodes (with it :attr:`vary_unread` and :attr:`closing_window_s`; ``pbhw train
+            --teacher schedule`` turns both off). The rule's network is shipped: open_cap
+            **99/100** in **3.26 ± 0.77 s** (3.19 s over the successes), peak |ÿ| 0.98/0.24/1.10
+            m/s² (baseline 2 over the same 100 starts: 96/100, 3.50 s, 1.07/0.35/1.12),
+            transferred dial 95/100, breaker 94/100 (module docstring). It is fast because
+            contact hands over at its phase 0.9, before the touch; the breaker's press
+            transfers since it ends at a depth below the sensed rocker (its d^n target feature,
+            :data:`pbhw.dmp.TURN_BREAKER`), where without it the press, a displacement from
+            wherever the early hand-over left the finger (1.2–2.1 cm above the rocker), was
+            refined to 4/8 per batch at best. The schedule teacher's network (shipped before):
+            open_cap 100/100 in 4.54 s, dial 100/100, breaker 95/100; it idled 0.55 s in
+            adjust's tail at |d^n| ≈ 2 cm and held contact twice its demonstrated length.
         teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
             hands over from reach when the demonstrations' reach had covered this fraction of its
             path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the

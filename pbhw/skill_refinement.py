@@ -30,7 +30,12 @@ in, so each blend's transfer refines it once more in that blend's own chain (``c
 :data:`pbhw.train_cli.REFINED_IN_CHAIN`): blend-time 20/25, 2 reflexes (90/100 over 100
 trials; 90/100 again in the time blend with the shorter reach,
 :attr:`pbhw.blend_training.TimeBlendConfig.reach_path_fraction`); blend-state 95/100 (3
-contact-force stops, 2 reflexes, all in the press). turn_dial,
+contact-force stops, 2 reflexes, all in the press). Since the press has d^n as a target feature
+(it ends at a depth below the sensed rocker, :data:`pbhw.dmp.TURN_BREAKER`), its refinement in
+baseline 1's chain ended at 8/8 per batch for six updates (mean return 2.35–2.41, where the
+press before it levelled off at 1.3–1.6), and over the same 25 starts baseline 1 went 25/25
+(5.55 s), baseline 2 23/25 (a reflex, a timeout); refined in their own chains, blend-time
+95/100 and the state blend taught by the hand-over rule 94/100 over 100 trials. turn_dial,
 the same way (its final skill demonstrated from where the transferred chain touches the fin,
 see :data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
 blend-time 25/25 (5.32 s; 100/100 over 100 trials; with the shorter reach 94/100, 4.78 s); the

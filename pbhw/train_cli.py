@@ -298,7 +298,13 @@ phases, :attr:`pbhw.blend_training.StateBlendConfig.phases`) hands the breaker's
 skills: unrefined 3/8 on seed-7 starts (5 reflexes); refined (batches of 8: 3, 3, 2, 2, 6, then
 8 or 7 successes), 8/8 there and 95/100 on the evaluation's starts. (The state blend without
 phases was not helped: 7/25 → 4/25 on the breaker, its failures beginning before the final
-skill.)"""
+skill.) Those figures are the schedule teacher's network's, with the breaker's press before its
+d^n feature. The network taught by the hand-over rule (shipped) hands over sooner; its dial
+batches went 4, 7, 7, 7, 6, then 8 six times, then 3, 4, 4, 5, 7 (the press term paying for
+deeper presses past where they fail), so the state blend keeps its best search mean (that of
+the 9th batch): dial 95/100; its breaker batches 2, 4, 5, 8, 7, 7, 6, 5, 8, 8, 8, 8, 7, 8, 8, 7 (kept: the
+15th batch's mean): 94/100 The time blend's breaker, keeping its last mean: 5, 8, 7, 8, 7, then 8
+eleven times; 95/100 (90/100 before the press's d^n)."""
 
 
 def _refine_final_in_chain(
