@@ -635,7 +635,7 @@ class StateBlendConfig:
     farther_offset_m: float = 0.12
     phases: bool = True
     vary_unread: bool = True
-    closing_window_s: float = 0.1
+    closing_window_s: float = HandoverRuleConfig.window_s
     sac: SACConfig = field(
         default_factory=lambda: SACConfig(
             gamma=0.98, batch_size=128, lr_actor=3e-5, init_alpha=0.02, target_entropy=-20.0, buffer_size=50_000

@@ -17,13 +17,13 @@ Each skill hands over to the next on what s_t shows, not on the clock:
   brings the finger towards the object and the final skill presses on. It cannot hand over on
   the force: contact's DMP does not reach the touch within its demonstrated 0.71 s (run that
   long in baseline 1's chain, open_cap's 100 evaluation starts: largest |f_c| 0.19 N median,
-  0.29 N at most); held about twice as long, as the schedule teacher's network held it, it reaches
-  1 N 0.83-1.1 s in (17 of 25 trials; the others hand over before). So the final skill of
+  0.29 N at most); held about twice as long, as the schedule teacher's network held it, it
+  reaches 1 N 0.83-1.1 s in (17 of 25 trials; the others hand over before). So the final skill of
   every faster chain starts before the touch (see :class:`HandoverRuleConfig`). Held to the
   touch (1 N) the rule took 5.09 s on open_cap's first 10 evaluation starts (10/10, over its
   skill set); with contact's DMP run twice as fast (τ × 2) still 3.97 s, and three
-  times as fast 7/10 (reflexes, a safety stop). The breaker's press, which starts above the
-  rocker so, ends at a depth below the sensed rocker (its d^n target feature,
+  times as fast 7/10 (reflexes, a safety stop). The breaker's press, started above the rocker
+  this way, ends at a depth below the sensed rocker (its d^n target feature,
   :data:`pbhw.dmp.TURN_BREAKER`).
 
 The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over

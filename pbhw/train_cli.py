@@ -237,8 +237,9 @@ def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
         episodes=defaults.episodes if args.episodes is None else args.episodes,
         mask=defaults.mask if args.mask is None else args.mask,
         teacher=teacher_kind,
-        vary_unread=teacher_kind == "rule",
-        closing_window_s=defaults.rule.window_s if teacher_kind == "rule" else 0.0,
+        # The schedule teacher's network was trained without what the rule's needs.
+        vary_unread=defaults.vary_unread and teacher_kind == "rule",
+        closing_window_s=defaults.closing_window_s if teacher_kind == "rule" else 0.0,
     )
     # The imitation teacher (StateBlendConfig.teacher) is not the REPS-refined blend-time
     # policy: the two learners stay independent (and can run side by side).
@@ -302,9 +303,9 @@ skill.) Those figures are the schedule teacher's network's, with the breaker's p
 d^n feature. The network taught by the hand-over rule (shipped) hands over sooner; its dial
 batches went 4, 7, 7, 7, 6, then 8 six times, then 3, 4, 4, 5, 7 (the press term paying for
 deeper presses past where they fail), so the state blend keeps its best search mean (that of
-the 9th batch): dial 95/100; its breaker batches 2, 4, 5, 8, 7, 7, 6, 5, 8, 8, 8, 8, 7, 8, 8, 7 (kept: the
-15th batch's mean): 94/100 The time blend's breaker, keeping its last mean: 5, 8, 7, 8, 7, then 8
-eleven times; 95/100 (90/100 before the press's d^n)."""
+the 9th batch): dial 95/100; its breaker batches 2, 4, 5, 8, 7, 7, 6, 5, 8, 8, 8, 8, 7, 8, 8, 7
+(kept: the 15th batch's mean): 94/100. The time blend's breaker, keeping its last mean: 5, 8, 7,
+8, 7, then 8 eleven times; 95/100 (90/100 before the press's d^n)."""
 
 
 def _refine_final_in_chain(
