@@ -195,6 +195,9 @@ class TimeBlendConfig:
             that chain stayed at 2–6 of 8 per batch over 10 iterations (42 contact reflexes in
             86 episodes). 0.95 (1.68 s), the default: open_cap 100/100 in 4.71 s, its breaker
             refinement rising from 2/8 to 7–8/8 per batch after 7 iterations (module docstring).
+        adjust_scale: The prior's schedule holds adjust this multiple of its demonstrated
+            duration (1: as demonstrated).
+        contact_scale: The same for contact.
     """
 
     n_bases: int = 16
@@ -206,6 +209,8 @@ class TimeBlendConfig:
     prior_logit: float = 8.0
     horizon_scale: float = 1.0
     reach_path_fraction: float = 0.95
+    adjust_scale: float = 1.0
+    contact_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.n_bases < 1 or self.iterations < 1 or self.samples < 2:
@@ -214,6 +219,9 @@ class TimeBlendConfig:
             raise ConfigError(
                 "train.blend-time.reach_path_fraction", f"must be in (0, 1], got {self.reach_path_fraction}"
             )
+        for name in ("adjust_scale", "contact_scale"):
+            if not 0.0 < getattr(self, name) <= 4.0:
+                raise ConfigError(f"train.blend-time.{name}", f"must be in (0, 4], got {getattr(self, name)}")
 
 
 def time_strategy(durations_s: Sequence[float], cfg: TimeBlendConfig) -> TimeBlendingStrategy:

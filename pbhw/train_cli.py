@@ -200,6 +200,8 @@ def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
     iterations, samples = _budget(args, TimeBlendConfig().iterations)
     cfg = TimeBlendConfig(iterations=iterations, samples=samples)
     durations = _reach_cut_schedule(task, skills, args, "blend-time", cfg.reach_path_fraction)
+    durations["adjust"] *= cfg.adjust_scale
+    durations["contact"] *= cfg.contact_scale
     with _progress_bar(f"blend-time {task} (REPS)", args.quiet) as progress:
         out = train_time_blending(
             task, skills.fresh_dmps(), durations, _runner(task, args), cfg, seed=args.seed,

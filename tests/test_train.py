@@ -451,6 +451,9 @@ def test_geometry_augmentation_moves_one_plane_per_phase_and_keeps_the_labels() 
     for bad_scale in (0.0, 4.5, float("nan")):
         with pytest.raises(ConfigError, match=r"teacher_contact_scale.*\(0, 4\]"):
             StateBlendConfig(teacher_contact_scale=bad_scale)
+        for field_name in ("adjust_scale", "contact_scale"):
+            with pytest.raises(ConfigError, match=rf"train\.blend-time\.{field_name}.*\(0, 4\]"):
+                TimeBlendConfig(**{field_name: bad_scale})
     with pytest.raises(ConfigError, match=r"train\.blend-state\.teacher: must be one of \('schedule', 'rule'\)"):
         StateBlendConfig(teacher="oracle")
 
