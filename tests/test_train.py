@@ -4,8 +4,9 @@ change the parameters, checkpoint and resume), and the ``pbhw train`` command li
 
 from __future__ import annotations
 
+import functools
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -285,8 +286,13 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
     # The transfer alone: the dial's default REPS refinement in the chain (16 x 8 trials on
     # recorded demonstrations) is a training run, not a test.
     monkeypatch.delitem(skill_refinement.TRANSFER_REFINE, "turn_dial")
-    # The prior's reach is cut where the demonstrations' reach covered 95 % of its path: one
-    # demonstration here, where the CLI records ten.
+    # The prior's reach is cut where the demonstrations' reach covered reach_path_fraction of
+    # its path (one demonstration here, where the CLI records ten); adjust and contact are
+    # scaled from their demonstrated durations (here by other scales than the defaults').
+    from pbhw import blend_training
+
+    faster = functools.partial(TimeBlendConfig, adjust_scale=0.5, contact_scale=0.25)
+    monkeypatch.setattr(blend_training, "TimeBlendConfig", faster)
     from pbhw import train_cli
     from pbhw.demonstrator import load_demonstrations, record_demonstrations
     from pbhw.skill_sequence import mean_path_time_s
@@ -301,10 +307,12 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
             "--time-limit", "0.3", *common]  # fmt: skip
     assert main(args) == 0
     meta = json.loads((tmp_path / "blend-time" / f"{TASK}.json").read_text())
-    prior = meta["prior_durations_s"]
-    assert prior["reach"] == pytest.approx(mean_path_time_s(demos, "reach", 0.95))
+    prior, cfg = meta["prior_durations_s"], faster()
+    assert prior["reach"] == pytest.approx(mean_path_time_s(demos, "reach", cfg.reach_path_fraction))
     assert prior["reach"] < mean_path_time_s(demos, "reach", 1.0)
-    assert {k: v for k, v in prior.items() if k != "reach"} == {"adjust": 0.8, "contact": 0.6, "open_cap": 1.2}
+    scaled = {"adjust": 0.8 * 0.5, "contact": 0.6 * 0.25, "open_cap": 1.2}  # _skillset's durations, scaled
+    assert {k: v for k, v in prior.items() if k != "reach"} == pytest.approx(scaled)
+    assert meta["config"]["adjust_scale"] == 0.5 and meta["config"]["contact_scale"] == 0.25
     assert meta["seed"] == 4 and meta["training"]["episodes"] == 2 and meta["commit"] and meta["wall_s"] > 0
     assert "pbhw" in meta["command"] or "pytest" in meta["command"]
     for suffix in (".csv", ".json", ".png"):
@@ -464,8 +472,6 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     defaults as the teacher, the network seeing the phases and |d^n|'s closing speed over the
     rule's window, and the transfers' final skills refined in the state blend's own chain,
     keeping the search mean :data:`REFINED_IN_CHAIN` names."""
-    from dataclasses import asdict
-
     from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
     from pbhw.train_cli import REFINED_IN_CHAIN
@@ -486,6 +492,37 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
         assert transfer["transferred_from"] == TASK
         refined = transfer["final_skill_refined_in_chain"]
         assert refined["episodes"] == 128 and refined["config"]["keep"] == REFINED_IN_CHAIN["blend-state"]
+
+
+def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None:
+    """The shipped blend-time open_cap artifact records the current :class:`TimeBlendConfig`
+    defaults and the prior they give over the shipped skill set (reach cut, adjust and contact
+    scaled), and its dial and breaker transfers run its θ unchanged, their final skills refined
+    in the time blend's own chain keeping the search mean :data:`REFINED_IN_CHAIN` names."""
+    from pbhw.policy import default_policies_dir
+    from pbhw.task_skills import load_skills, shipped_skills_dir
+    from pbhw.train_cli import REFINED_IN_CHAIN
+
+    root, cfg = default_policies_dir(), asdict(TimeBlendConfig())
+    meta = json.loads((root / "blend-time" / f"{TASK}.json").read_text())
+    assert {**cfg, **meta["config"]} == cfg  # fields added since it was trained are at their defaults
+    assert meta["training"]["episodes"] == cfg["iterations"] * cfg["samples"]
+    demonstrated = load_skills(shipped_skills_dir() / f"{TASK}.pt", TASK).durations_s
+    prior = meta["prior_durations_s"]
+    assert prior["reach"] < demonstrated["reach"]
+    assert prior["adjust"] == pytest.approx(demonstrated["adjust"] * cfg["adjust_scale"])
+    assert prior["contact"] == pytest.approx(demonstrated["contact"] * cfg["contact_scale"])
+    assert prior[TASK] == pytest.approx(demonstrated[TASK])
+    source = load_policy("blend-time", TASK)
+    assert isinstance(source, BlendPolicy)
+    for task in ("turn_dial", "turn_breaker"):
+        transfer = json.loads((root / "blend-time" / f"{task}.json").read_text())
+        assert transfer["transferred_from"] == TASK
+        keep = transfer["final_skill_refined_in_chain"]["config"].get("keep", "last")  # "last" before keep existed
+        assert keep == REFINED_IN_CHAIN["blend-time"]
+        policy = load_policy("blend-time", task)
+        assert isinstance(policy, BlendPolicy)
+        np.testing.assert_array_equal(policy.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
 
 
 def test_imitation_copies_vary_what_the_rule_does_not_read() -> None:
