@@ -47,7 +47,8 @@ reach of 0.95 s cuts the reach short from the start cube's low corner, three ref
 3.50 ± 0.42 s (3.58 s over its successes; 4 reflexes at 1.4-1.5 s, all from starts near and
 low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So the state blend is
 shorter than both baselines with lower peaks than baseline 2 on every axis; the time blend is
-shorter than baseline 1 only. Durations and peaks are means over all trials, failures
+shorter than baseline 1 only (from a faster prior it beat both, 95/100 in 3.46 s, but then
+transferred 80/100 and 81/100, :attr:`TimeBlendConfig.contact_scale`). Durations and peaks are means over all trials, failures
 included, as the evaluation reports them. The state blend taught by the time schedule instead
 (``--teacher schedule``, reach handed over at 60 % of its path and contact held twice its
 demonstrated length, :attr:`StateBlendConfig.teacher_reach_path_fraction`, shipped before):
@@ -179,7 +180,7 @@ class TimeBlendConfig:
             other skill, transitions a basis wide) the skills that succeed one after the other
             failed 4/4 open_cap episodes (the press began off the tab and was stopped at 35 N);
             L = 16 and logit 8 succeeded 2/2, like the one-hot schedule. The search is kept
-            local (σ 0.5, ε 0.3, 4 × 8 episodes): with σ 1 and ε 0.5 over 6 × 8 the mean drifted
+            local (σ 0.5, ε 0.3, batches of 8): with σ 1 and ε 0.5 over 6 × 8 the mean drifted
             from the prior's 8/8 successes to 4/8 in the last batch (10 check episodes of the
             final mean: 7/10, 0.3 s faster), trading success for speed on 8-sample batches.
         horizon_scale: The bases span this multiple of the summed skill durations.
@@ -196,8 +197,38 @@ class TimeBlendConfig:
             86 episodes). 0.95 (1.68 s), the default: open_cap 100/100 in 4.71 s, its breaker
             refinement rising from 2/8 to 7–8/8 per batch after 7 iterations (module docstring).
         adjust_scale: The prior's schedule holds adjust this multiple of its demonstrated
-            duration (1: as demonstrated).
-        contact_scale: The same for contact.
+            duration (1: as demonstrated, 1.49 s on open_cap).
+        contact_scale: The same for contact (0.71 s on open_cap). A faster prior than the
+            default's beats both baselines on open_cap but not the transfers' 85 %: reach at 0.5
+            of its path with adjust 0.84 and contact 0.42 (1.06 / 1.25 / 0.30 s; baseline 2's
+            learnt switches are 0.95 / 1.36 / 0.62 s), trained 8 × 8 (batches 8, 7, then 8 six
+            times, 342 s), went **95/100** on open_cap's evaluation starts in 3.46 ± 0.97 s
+            (3.37 ± 0.05 s over the successes; baseline 2 96/100, 3.50 s, 3.58 s), peak |ÿ|
+            0.97/0.30/1.05 m/s² (baseline 2 1.07/0.35/1.12). Its failures: reflexes from starts
+            4 and 22 (the start cube's near, low corner, where baseline 2 fails too), timeouts
+            from 26 and 35 (their reach ends 10–11 cm short in x, and the adjust that is cut
+            short hands the cap's final skill a start 1.1 cm off in x, 0.9 cm in y and 3 cm
+            above the cap, by d^n; trial 27, a success, started it 0.4, 0.3 and 2.1 cm off) and
+            a contact-force safety stop. Transferred, its final skills refined in its chain
+            (16 × 8, keeping the best mean, as the state blend's do: the last batches had
+            fallen from 8/8 to 5–7/8), it went **80/100** on the dial (0.71–0.87; 16 timeouts
+            in the final turn, 4 reflexes about 1.8 s in) and **81/100** on the breaker
+            (0.72–0.87; 11 contact-force safety stops, 8 reflexes), where the default's
+            transfers went 94/100 and 95/100. Contact now hands over before the touch, and the
+            dial's final skill (features [1, p_g − p_c], a displacement from where it starts)
+            began, in the timeouts of the first 36 trials, 1.2–1.4 cm off the fin in x and
+            2.3–2.4 cm above it (by d^n; the successes from up to 1.3 cm off and 1.7–4.5 cm
+            above) and pushed into the dial without turning it (f_c up to 20 N). The breaker's
+            press, which ends at a depth below the sensed rocker (:data:`pbhw.dmp.TURN_BREAKER`),
+            began 1.0–1.2 cm above it in 11 of the 19 failures, as in many successes (not
+            analysed further). So this prior is not the default: a time blend this fast needs
+            final skills that succeed from wherever the schedule hands over, and every artifact
+            over them retrained.
+            Other fast schedules, trained the same way: reach at 0.45 (1.00 s), 61/67 on the
+            first 67 starts, 3.58 s (3 timeouts, 2 reflexes, a safety stop); adjust 0.92
+            (1.37 s) and 0.88 (1.31 s), reach at 0.5, went 4, 6, 4 and 8, 7, 8, 5 of 8 in
+            their first training batches and were stopped (a longer adjust was not safer here;
+            not investigated).
     """
 
     n_bases: int = 16

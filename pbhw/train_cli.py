@@ -15,8 +15,8 @@ Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
    demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
    (both), REPS-refined in baseline 1's chain.
 2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
-   ``blend-state`` (imitation of the time strategy at the demonstrated schedule, or with
-   ``--teacher rule`` of a hand-set hand-over rule, :mod:`pbhw.handover_rule`; then SAC on
+   ``blend-state`` (imitation of a hand-set hand-over rule, :mod:`pbhw.handover_rule`, or
+   with ``--teacher schedule`` of the time strategy at the demonstrated schedule; then SAC on
    s_t), ``no-blend`` (REPS on the monolithic DMP,
    :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
    and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
@@ -504,10 +504,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
                        help="blend-state: the entries of s_t its network sees, e.g. 'all', '-b^f,-b^r' "
                        "(default: the StateBlendConfig's)")  # fmt: skip
     train.add_argument("--teacher", default=None, choices=("schedule", "rule"),
-                       help="blend-state: the imitation teacher, the time strategy at the demonstrated schedule "
-                       "(default) or the hand-over rule on d^n and the phases (faster on open_cap; its network, "
-                       "which then also sees d^n's closing speed, transferred to the dial 82/100 and failed the "
-                       "breaker)")  # fmt: skip
+                       help="blend-state: the imitation teacher, the hand-over rule on d^n and the phases "
+                       "(default; open_cap 99/100 in 3.26 s, dial 95/100, breaker 94/100) or the time strategy "
+                       "at the demonstrated schedule (open_cap 100/100 in 4.54 s)")  # fmt: skip
     train.add_argument("--out", default=None, metavar="DIR",
                        help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
     train.add_argument("--work", default="out/train", metavar="DIR",
