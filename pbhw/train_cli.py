@@ -38,13 +38,12 @@ its episodes one after the other: each depends on the updates before it. Measure
 blend-time 477 s and blend-state 731 s, each refining the final skill in its own chain, 16 × 8
 episodes; baseline 1 3 s, baseline 2 55 s, no-blend 48 s), and wrote the six shipped artifacts
 bit for bit. (Before the state blend's refinement it took 1117 s; in one process, about 2350
-s.) open_cap's, from nothing (10 demonstrations recorded, then the shipped flags: ``no-blend
---episodes 16``, the rest default), took 799 s (skills 90 s, blend-time 138 s, blend-state 311
-s, baseline 1 4 s, baseline 2 138 s, no-blend 117 s); its skills, baseline 1 and blend-state
-came out bit for bit, while blend-time, baseline 2 and no-blend, trained before the finger body
-was narrowed (d7c5715), differ from episode 0 on in their peak accelerations (return 1.71162
-against 1.71167): baseline 2's switch times by 4 µs, the time blend's θ by up to 0.21 (of
-logits up to 8.6).
+s.) open_cap's, from nothing in a fresh clone of 47e8d6d (10 demonstrations recorded, then the
+shipped flags: ``no-blend --episodes 16``, ``--check-trials 0``, the rest default), took 673 s
+(skills 80 s, blend-time 119 s, blend-state 241 s, baseline 1 3 s, baseline 2 126 s, no-blend
+105 s); its skills, baseline 1, blend-time and blend-state came out bit for bit, while
+baseline 2 and no-blend, trained before the finger body was narrowed (d7c5715), differ: baseline
+2's switch times by up to 4 µs, no-blend's weights by up to 9e-5.
 
 Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
 every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
