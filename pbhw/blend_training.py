@@ -48,11 +48,12 @@ reach of 0.95 s cuts the reach short from the start cube's low corner, three ref
 low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So the state blend is
 shorter than both baselines with lower peaks than baseline 2 on every axis; the time blend is
 shorter than baseline 1 only (from a faster prior it beat both, 95/100 in 3.46 s, but then
-transferred 80/100 and 81/100, :attr:`TimeBlendConfig.contact_scale`). Durations and peaks are means over all trials, failures
-included, as the evaluation reports them. The state blend taught by the time schedule instead
-(``--teacher schedule``, reach handed over at 60 % of its path and contact held twice its
-demonstrated length, :attr:`StateBlendConfig.teacher_reach_path_fraction`, shipped before):
-100/100, 4.54 ± 0.14 s, 0.94/0.25/0.84 m/s² (without the phases: 98/100, 5.53 s); both blends
+transferred 80/100 and 81/100, :attr:`TimeBlendConfig.contact_scale`). Durations and peaks are
+means over all trials, failures included, as the evaluation reports them. The state blend
+taught by the time schedule instead (``--teacher schedule``, reach handed over at 60 % of its
+path and contact held twice its demonstrated length,
+:attr:`StateBlendConfig.teacher_reach_path_fraction`, shipped before): 100/100, 4.54 ± 0.14 s,
+0.94/0.25/0.84 m/s² (without the phases: 98/100, 5.53 s); both blends
 started from baseline 2's schedule (prior and teacher) were as fast (3.3–3.9 s) but inherited
 its low-start collisions (21/25, 22/25). The rule's contact handed over at phase 0.82 instead of
 0.9: 98/100, 3.46 s (3.39 s), 0.91/0.24/0.87. The rule hands contact over before the touch, so
