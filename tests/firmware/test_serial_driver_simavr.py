@@ -156,17 +156,20 @@ def test_board_reset_reconnects(firmware_build: FirmwareBuild, tmp_path: Path, h
         wait_until(lambda: not board.session_up, 3, "the loss to be noticed")
         with pytest.raises(StaleDataError):
             board.read_reward()
-        start(firmware_build, tmp_path, harnesses)
+        h2 = start(firmware_build, tmp_path, harnesses)
         wait_until(lambda: board.session_up, 5, "reconnection")
         wait_until(lambda: board.health().ok, 2, "fresh samples")
         wait_until(lambda: (e := board.clock_estimate()) is not None and e.n_samples >= 5, 2, "new time sync")
         c = board.health().counters
         samples = board.drain_rewards()
         est = board.clock_estimate()
+    lag_s = h2.stop_lag_s()
     assert c["board_resets"] == 1 and c["sessions"] == 2, c
     seqs = [x.seq for x in samples]
     assert seqs == sorted(set(seqs)), "sample seq continues across the reset"
-    assert est is not None and abs(est.offset_s + harnesses[-1].clock0_s) < 5e-3  # the new board's clock
+    # The new board's clock, to within how far the paced simulation fell behind the host's
+    # (a CI run saw 6.6 ms against a fixed 5 ms bound).
+    assert est is not None and abs(est.offset_s + h2.clock0_s) < 5e-3 + lag_s, (est, lag_s)
 
 
 def test_stalled_link_is_declared_dead(firmware_build: FirmwareBuild, tmp_path: Path, harnesses: list[Harness]) -> None:
