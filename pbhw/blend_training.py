@@ -201,16 +201,16 @@ class TimeBlendConfig:
     """
 
     n_bases: int = 16
-    iterations: int = 4
+    iterations: int = 8
     samples: int = 8
     epsilon: float = 0.3
     init_std: float = 0.5
     min_std: float = 0.05
     prior_logit: float = 8.0
     horizon_scale: float = 1.0
-    reach_path_fraction: float = 0.95
-    adjust_scale: float = 1.0
-    contact_scale: float = 1.0
+    reach_path_fraction: float = 0.5
+    adjust_scale: float = 0.84
+    contact_scale: float = 0.42
 
     def __post_init__(self) -> None:
         if self.n_bases < 1 or self.iterations < 1 or self.samples < 2:
