@@ -289,7 +289,7 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN = {"blend-time": "last", "blend-state": "best"}
+REFINED_IN_CHAIN = {"blend-time": "best", "blend-state": "best"}
 """Transfers whose final skill is REPS-refined again in their own chain (with the task's
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry, keeping the search mean named here,
 :attr:`pbhw.skill_refinement.RefineConfig.keep`; the shipped time-blend transfers were trained
