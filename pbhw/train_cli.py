@@ -323,6 +323,8 @@ def _refine_final_in_chain(
     if method not in REFINED_IN_CHAIN or cfg is None:
         return {}
     cfg = replace(cfg, keep=REFINED_IN_CHAIN[method])
+    if method == "blend-time":  # candidate: a steadier search (smaller steps, twice the batch)
+        cfg = replace(cfg, iterations=12, samples=16, epsilon=0.3)
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:
