@@ -288,7 +288,7 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN = {"blend-time": "last", "blend-state": "best"}
+REFINED_IN_CHAIN = {"blend-time": "best", "blend-state": "best"}
 """Transfers whose final skill is REPS-refined again in their own chain (with the task's
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry, keeping the search mean named here,
 :attr:`pbhw.skill_refinement.RefineConfig.keep`; the shipped time-blend transfers were trained
@@ -322,6 +322,8 @@ def _refine_final_in_chain(
     if method not in REFINED_IN_CHAIN or cfg is None:
         return {}
     cfg = replace(cfg, keep=REFINED_IN_CHAIN[method])
+    if method == "blend-time":  # candidate: a steadier search (smaller steps, twice the batch)
+        cfg = replace(cfg, iterations=12, samples=16, epsilon=0.3)
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:
