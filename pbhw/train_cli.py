@@ -288,11 +288,13 @@ def transfer_blend(method: str, task: str, skills: Any, args: argparse.Namespace
     return prov
 
 
-REFINED_IN_CHAIN = {"blend-time": "best", "blend-state": "best"}
-"""Transfers whose final skill is REPS-refined again in their own chain (with the task's
-:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry, keeping the search mean named here,
-:attr:`pbhw.skill_refinement.RefineConfig.keep`; the shipped time-blend transfers were trained
-keeping the last one): the skill set's final skill was refined in
+REFINED_IN_CHAIN: dict[str, dict[str, Any]] = {
+    "blend-time": {"keep": "best", "iterations": 12, "samples": 16, "epsilon": 0.3},
+    "blend-state": {"keep": "best"},
+}
+"""Transfers whose final skill is REPS-refined again in their own chain: the task's
+:data:`pbhw.skill_refinement.TRANSFER_REFINE` entry with the fields named here replaced
+(:class:`pbhw.skill_refinement.RefineConfig`). The skill set's final skill was refined in
 baseline 1's chain, and each blend hands over at its own height and time. The time blend hands
 over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
 contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
@@ -305,8 +307,14 @@ d^n feature. The network taught by the hand-over rule (shipped) hands over soone
 batches went 4, 7, 7, 7, 6, then 8 six times, then 3, 4, 4, 5, 7 (the press term paying for
 deeper presses past where they fail), so the state blend keeps its best search mean (that of
 the 9th batch): dial 95/100; its breaker batches 2, 4, 5, 8, 7, 7, 6, 5, 8, 8, 8, 8, 7, 8, 8, 7
-(kept: the 15th batch's mean): 94/100. The time blend's breaker, keeping its last mean: 5, 8, 7,
-8, 7, then 8 eleven times; 95/100 (90/100 before the press's d^n)."""
+(kept: the 15th batch's mean): 94/100.
+
+The time blend (its fast prior, :class:`pbhw.blend_training.TimeBlendConfig`) hands over before
+the touch, so its final skills start 1-5 cm above the object; with the default search (16 × 8,
+ε 0.5) their batches rose and fell by 2-3 successes in 8 (breaker 2, 6, 6, 7, 6, 6, 6, 8, 7, 7,
+7, 5, 6, 6, 6, 5; dial 8, 7, 8, 8, 8, 8, 6, 7, 7, 7, 8, 5, 6, 5, 5, 7) and the best mean went
+80/100 on the dial, 81/100 on the breaker. Smaller steps over batches twice the size (12 × 16,
+ε 0.3; about 13 min each on one core) rose steadily: TIME_BLEND_REFINE_FIGURES."""
 
 
 def _refine_final_in_chain(
@@ -321,9 +329,7 @@ def _refine_final_in_chain(
     cfg = TRANSFER_REFINE.get(task)
     if method not in REFINED_IN_CHAIN or cfg is None:
         return {}
-    cfg = replace(cfg, keep=REFINED_IN_CHAIN[method])
-    if method == "blend-time":  # candidate: a steadier search (smaller steps, twice the batch)
-        cfg = replace(cfg, iterations=12, samples=16, epsilon=0.3)
+    cfg = replace(cfg, **REFINED_IN_CHAIN[method])
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:

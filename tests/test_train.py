@@ -471,9 +471,10 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     the current :class:`StateBlendConfig` defaults (seed aside), the hand-over rule at its
     defaults as the teacher, the network seeing the phases and |d^n|'s closing speed over the
     rule's window, and the transfers' final skills refined in the state blend's own chain,
-    keeping the search mean :data:`REFINED_IN_CHAIN` names."""
+    with the search :data:`REFINED_IN_CHAIN` gives it."""
     from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
+    from pbhw.skill_refinement import TRANSFER_REFINE
     from pbhw.train_cli import REFINED_IN_CHAIN
 
     root = default_policies_dir()
@@ -491,15 +492,17 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
         transfer = json.loads((root / "blend-state" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
         refined = transfer["final_skill_refined_in_chain"]
-        assert refined["episodes"] == 128 and refined["config"]["keep"] == REFINED_IN_CHAIN["blend-state"]
+        cfg = asdict(replace(TRANSFER_REFINE[task], **REFINED_IN_CHAIN["blend-state"]))
+        assert refined["config"] == cfg and refined["episodes"] == cfg["iterations"] * cfg["samples"]
 
 
 def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None:
     """The shipped blend-time open_cap artifact records the current :class:`TimeBlendConfig`
     defaults and the prior they give over the shipped skill set (reach cut, adjust and contact
     scaled), and its dial and breaker transfers run its θ unchanged, their final skills refined
-    in the time blend's own chain keeping the search mean :data:`REFINED_IN_CHAIN` names."""
+    in the time blend's own chain with the search :data:`REFINED_IN_CHAIN` gives it."""
     from pbhw.policy import default_policies_dir
+    from pbhw.skill_refinement import TRANSFER_REFINE
     from pbhw.task_skills import load_skills, shipped_skills_dir
     from pbhw.train_cli import REFINED_IN_CHAIN
 
@@ -518,8 +521,10 @@ def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None
     for task in ("turn_dial", "turn_breaker"):
         transfer = json.loads((root / "blend-time" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
-        keep = transfer["final_skill_refined_in_chain"]["config"].get("keep", "last")  # "last" before keep existed
-        assert keep == REFINED_IN_CHAIN["blend-time"]
+        refined = transfer["final_skill_refined_in_chain"]
+        refine_cfg = asdict(replace(TRANSFER_REFINE[task], **REFINED_IN_CHAIN["blend-time"]))
+        assert refined["config"] == refine_cfg
+        assert refined["episodes"] == refine_cfg["iterations"] * refine_cfg["samples"]
         policy = load_policy("blend-time", task)
         assert isinstance(policy, BlendPolicy)
         np.testing.assert_array_equal(policy.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
