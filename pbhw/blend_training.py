@@ -33,10 +33,14 @@ is the hand-overs, not the cap's shape, and transfers (paper Fig. 3).
 
 Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
 eval --method blend-state --method blend-time --trials 100`` / ``pbhw train check --trials
-100``, run seed 0): blend-time (from the prior with reach cut at 95 % of its path,
-:attr:`TimeBlendConfig.reach_path_fraction`), 4 × 8 REPS episodes in 102 s (32/32 training
-successes), **100/100** (Wilson 95 % 0.96–1.00), 4.71 ± 0.06 s, peak |ÿ| x/y/z 0.80/0.21/0.65
-m/s² (from the demonstrated schedule it took 5.09 s, longer than baseline 1);
+100``, run seed 0): blend-time (:class:`TimeBlendConfig`'s defaults: from the prior with reach
+handed over at half its path and adjust and contact held 0.84 and 0.42 of their demonstrated
+durations, 1.06 / 1.25 / 0.30 s), 8 × 8 REPS episodes in 342 s on one worker (63/64 training
+successes), **95/100** (Wilson 95 % 0.89–0.98), **3.46 ± 0.97 s** (3.37 ± 0.05 s over the
+successes; two reflexes from the start cube's near, low corner, two timeouts, a contact-force
+safety stop), peak |ÿ| x/y/z 0.97/0.30/1.05 m/s² (from reach at 95 % of its path and the
+demonstrated adjust and contact, shipped before: 100/100, 4.71 ± 0.06 s, 0.80/0.21/0.65 m/s²;
+from the demonstrated schedule 5.09 s, longer than baseline 1);
 blend-state (:class:`StateBlendConfig`'s defaults: the hand-over rule as teacher, targets held,
 the primitives' phases and |d^n|'s closing speed, copies varied in geometry and in what the rule
 does not read), 16 teacher + 16 SAC episodes in 224 s (30/32), **99/100** (0.95–1.00), **3.26 ±
@@ -45,10 +49,10 @@ Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2 22/25, 3.3
 reach of 0.95 s cuts the reach short from the start cube's low corner, three reflexes); over all
 100, baseline 1 100/100, 5.02 ± 0.05 s (peak |ÿ| 0.94/0.17/0.75 m/s²) and baseline 2 96/100,
 3.50 ± 0.42 s (3.58 s over its successes; 4 reflexes at 1.4-1.5 s, all from starts near and
-low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So the state blend is
-shorter than both baselines with lower peaks than baseline 2 on every axis; the time blend is
-shorter than baseline 1 only (from a faster prior it beat both, 95/100 in 3.46 s, but then
-transferred 80/100 and 81/100, :attr:`TimeBlendConfig.contact_scale`). Durations and peaks are
+low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So both blends are shorter
+than both baselines, over all trials and over the successes, with lower peaks than baseline 2 on
+every axis (Table II's ordering); the time blend's margin over baseline 2 is thin over all
+trials (0.04 s; 0.21 s over the successes). Durations and peaks are
 means over all trials, failures included, as the evaluation reports them. The state blend
 taught by the time schedule instead (``--teacher schedule``, reach handed over at 60 % of its
 path and contact held twice its demonstrated length,
@@ -68,7 +72,8 @@ these skills, first 10–17 starts) failed where the start needs a longer reach 
 reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17 (5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s
 11/12 in 3.55 s over the successes, 0.7 / 1.4 / 0.3 s 8/10 in 3.05 s (a timeout, a reflex)
 with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 / 1.4 / 0.6 s 11/12 in 3.61 s. Start 4, from
-the cube's low corner, failed in all four.
+the cube's low corner, failed in all four. Trained by REPS from such a prior (the default), the
+time blend learns where to overlap them.
 
 Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
 REPS-refined in the state blend's own chain, keeping the best search mean,
@@ -81,12 +86,15 @@ The schedule teacher's network had transferred dial 100/100 (5.13 s) and breaker
 Without the phases the state blend transferred 0/25 and 17/25: on the dial the knob's d^f is
 triangulated only from about 3 s on, and that network flipped between adjust and contact above
 the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred (its
-final skill refined in its own chain) succeeds on the dial **94/100** (0.88–0.97), 4.78 ± 0.57 s
-(6 joint-2 collision reflexes about 2.5 s in, in adjust, all from the start cube's high, far
-corner: x 0.56–0.60 m, z 0.41–0.45 m) and on the breaker **95/100**
-(0.89–0.98), 4.72 ± 1.08 s (4 timeouts, a contact-force safety stop; with the press before its
-d^n feature 90/100, 4.69 s, 7 safety stops and a reflex in the press); from the demonstrated
-schedule it had been 100/100 (5.33 s) on the dial.
+final skill refined in its own chain, 12 × 16 episodes at ε 0.3 keeping the best search mean,
+:data:`pbhw.train_cli.REFINED_IN_CHAIN`) succeeds on the dial **96/100** (0.90–0.98), 4.07 ±
+0.55 s (4.17 s over the successes; 4 joint-2 collision reflexes 1.8 s in, in adjust) and on the
+breaker **93/100** (0.86–0.97), 3.38 ± 0.46 s (5 reflexes and 2 contact-force safety stops at
+35–37 N, 3.0–3.2 s in, all in the press). Its contact hands over before the touch, so these
+final skills start 1–5 cm above the object; refined with the search the other transfers use
+(16 × 8, ε 0.5), whose batches rose and fell by 2–3 successes in 8, they went 80/100 and 81/100.
+From the slower prior (shipped before) the transfers went dial 94/100 (4.78 s), breaker 95/100
+(4.72 s); from the demonstrated schedule the dial 100/100 (5.33 s).
 """
 
 from __future__ import annotations
@@ -195,41 +203,31 @@ class TimeBlendConfig:
             timed out 7/8 (reach ended short of the rocker, whatever the final skill); trained,
             0.9 (1.56 s) ran open_cap 79/79 in 4.59 s, but the breaker's final skill refined in
             that chain stayed at 2–6 of 8 per batch over 10 iterations (42 contact reflexes in
-            86 episodes). 0.95 (1.68 s), the default: open_cap 100/100 in 4.71 s, its breaker
-            refinement rising from 2/8 to 7–8/8 per batch after 7 iterations (module docstring).
+            86 episodes). 0.95 (1.68 s), shipped before: open_cap 100/100 in 4.71 s, its breaker
+            refinement rising from 2/8 to 7–8/8 per batch after 7 iterations. The default, 0.5
+            (1.06 s), goes with a shorter adjust and contact (``contact_scale``).
         adjust_scale: The prior's schedule holds adjust this multiple of its demonstrated
             duration (1: as demonstrated, 1.49 s on open_cap).
-        contact_scale: The same for contact (0.71 s on open_cap). A faster prior than the
-            default's beats both baselines on open_cap but not the transfers' 85 %: reach at 0.5
-            of its path with adjust 0.84 and contact 0.42 (1.06 / 1.25 / 0.30 s; baseline 2's
-            learnt switches are 0.95 / 1.36 / 0.62 s), trained 8 × 8 (batches 8, 7, then 8 six
-            times, 342 s), went **95/100** on open_cap's evaluation starts in 3.46 ± 0.97 s
-            (3.37 ± 0.05 s over the successes; baseline 2 96/100, 3.50 s, 3.58 s), peak |ÿ|
-            0.97/0.30/1.05 m/s² (baseline 2 1.07/0.35/1.12). Its failures: reflexes from starts
-            4 and 22 (the start cube's near, low corner, where baseline 2 fails too), timeouts
-            from 26 and 35 (their reach ends 10–11 cm short in x, and the adjust that is cut
-            short hands the cap's final skill a start 1.1 cm off in x, 0.9 cm in y and 3 cm
-            above the cap, by d^n; trial 27, a success, started it 0.4, 0.3 and 2.1 cm off) and
-            a contact-force safety stop. Transferred, its final skills refined in its chain
-            (16 × 8, keeping the best mean, as the state blend's do: the last batches had
-            fallen from 8/8 to 5–7/8), it went **80/100** on the dial (0.71–0.87; 16 timeouts
-            in the final turn, 4 reflexes about 1.8 s in) and **81/100** on the breaker
-            (0.72–0.87; 11 contact-force safety stops, 8 reflexes), where the default's
-            transfers went 94/100 and 95/100. Contact now hands over before the touch, and the
-            dial's final skill (features [1, p_g − p_c], a displacement from where it starts)
-            began, in the timeouts of the first 36 trials, 1.2–1.4 cm off the fin in x and
-            2.3–2.4 cm above it (by d^n; the successes from up to 1.3 cm off and 1.7–4.5 cm
-            above) and pushed into the dial without turning it (f_c up to 20 N). The breaker's
-            press, which ends at a depth below the sensed rocker (:data:`pbhw.dmp.TURN_BREAKER`),
-            began 1.0–1.2 cm above it in 11 of the 19 failures, as in many successes (not
-            analysed further). So this prior is not the default: a time blend this fast needs
-            final skills that succeed from wherever the schedule hands over, and every artifact
-            over them retrained.
-            Other fast schedules, trained the same way: reach at 0.45 (1.00 s), 61/67 on the
-            first 67 starts, 3.58 s (3 timeouts, 2 reflexes, a safety stop); adjust 0.92
-            (1.37 s) and 0.88 (1.31 s), reach at 0.5, went 4, 6, 4 and 8, 7, 8, 5 of 8 in
-            their first training batches and were stopped (a longer adjust was not safer here;
-            not investigated).
+        contact_scale: The same for contact (0.71 s on open_cap). The defaults (reach at 0.5 of
+            its path, adjust 0.84, contact 0.42: 1.06 / 1.25 / 0.30 s; baseline 2's learnt
+            switches are 0.95 / 1.36 / 0.62 s), trained 8 × 8 (batches 8, 7, then 8 six times,
+            342 s), beat both baselines on open_cap (**95/100**, 3.46 s, module docstring). Its
+            failures: reflexes from starts 4 and 22 (the start cube's near, low corner, where
+            baseline 2 fails too), timeouts from 26 and 35 (their reach ends 10–11 cm short in x,
+            and the adjust that is cut short hands the cap's final skill a start 1.1 cm off in x,
+            0.9 cm in y and 3 cm above the cap, by d^n; trial 27, a success, started it 0.4, 0.3
+            and 2.1 cm off) and a contact-force safety stop. Contact hands over before the
+            touch, so the transfers' final skills start 1–5 cm above the object and need their
+            own search in this chain (:data:`pbhw.train_cli.REFINED_IN_CHAIN`): with the state
+            blend's (16 × 8, ε 0.5) the dial went 80/100 (16 timeouts: its final skill, features
+            [1, p_g − p_c], a displacement from where it starts, began 1.2–1.4 cm off the fin and
+            2.3–2.4 cm above it and pushed into the dial without turning it) and the breaker
+            81/100 (11 contact-force safety stops, 8 reflexes); with 12 × 16 at ε 0.3, 96/100 and
+            93/100. Other fast schedules, trained the same way: reach at 0.45 (1.00 s), 61/67 on
+            the first 67 starts, 3.58 s (3 timeouts, 2 reflexes, a safety stop); adjust 0.92
+            (1.37 s) and 0.88 (1.31 s), reach at 0.5, went 4, 6, 4 and 8, 7, 8, 5 of 8 in their
+            first training batches and were stopped (a longer adjust was not safer here; not
+            investigated).
     """
 
     n_bases: int = 16

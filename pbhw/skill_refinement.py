@@ -39,7 +39,9 @@ press before it levelled off at 1.3–1.6), and over the same 25 starts baseline
 the same way (its final skill demonstrated from where the transferred chain touches the fin,
 see :data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
 blend-time 25/25 (5.32 s; 100/100 over 100 trials; with the shorter reach 94/100, 4.78 s); the
-search's mean return rose 1.58 → 2.30 in 16 updates.
+search's mean return rose 1.58 → 2.30 in 16 updates. (Those blend-time figures are its slower
+prior's; the shipped time blend hands over before the touch, and its transfers, refined with a
+steadier search, :data:`pbhw.train_cli.REFINED_IN_CHAIN`, went dial 96/100, breaker 93/100.)
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.

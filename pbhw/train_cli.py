@@ -314,7 +314,9 @@ the touch, so its final skills start 1-5 cm above the object; with the default s
 ε 0.5) their batches rose and fell by 2-3 successes in 8 (breaker 2, 6, 6, 7, 6, 6, 6, 8, 7, 7,
 7, 5, 6, 6, 6, 5; dial 8, 7, 8, 8, 8, 8, 6, 7, 7, 7, 8, 5, 6, 5, 5, 7) and the best mean went
 80/100 on the dial, 81/100 on the breaker. Smaller steps over batches twice the size (12 × 16,
-ε 0.3; about 13 min each on one core) rose steadily: TIME_BLEND_REFINE_FIGURES."""
+ε 0.3; 18–19 min each, the two side by side on this 2-core machine) rose steadily: breaker
+8, 8, 9, 11, 12, 12, 14, 14, 14, 11, 14, 14 of 16 (kept: the 8th batch's mean), **93/100**;
+dial 14, 15, 14, 14, 15, 15, 16, 14, 16, 16, 16, 15 (the 7th), **96/100**."""
 
 
 def _refine_final_in_chain(
