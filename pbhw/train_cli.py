@@ -38,10 +38,10 @@ its episodes one after the other: each depends on the updates before it. Measure
 blend-time 477 s and blend-state 731 s, each refining the final skill in its own chain, 16 × 8
 episodes; baseline 1 3 s, baseline 2 55 s, no-blend 48 s), and wrote the six shipped artifacts
 bit for bit. (Before the state blend's refinement it took 1117 s; in one process, about 2350
-s.) open_cap's, from nothing in a fresh clone of 47e8d6d (10 demonstrations recorded, then the
-shipped flags: ``no-blend --episodes 16``, ``--check-trials 0``, the rest default), took 673 s
-(skills 80 s, blend-time 119 s, blend-state 241 s, baseline 1 3 s, baseline 2 126 s, no-blend
-105 s); its skills, baseline 1, blend-time and blend-state came out bit for bit, while
+s.) open_cap's, from nothing in a fresh clone of 561ae94 (10 demonstrations recorded, then the
+shipped flags: ``no-blend --episodes 16``, ``--check-trials 0``, the rest default), took 628 s
+(skills 75 s, blend-time 166 s, blend-state 192 s, baseline 1 3 s, baseline 2 108 s, no-blend
+86 s); its skills, baseline 1, blend-time and blend-state came out bit for bit, while
 baseline 2 and no-blend, trained before the finger body was narrowed (d7c5715), differ: baseline
 2's switch times by up to 4 µs, no-blend's weights by up to 9e-5.
 
