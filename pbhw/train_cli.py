@@ -61,13 +61,16 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pbhw.errors import ConfigError
 from pbhw.rig_config import TASKS
 from pbhw.training_episode import TRAIN_SEED_OFFSET
+
+if TYPE_CHECKING:
+    from pbhw.skill_refinement import RefineConfig
 
 TRAIN_METHODS = ("blend-time", "blend-state", "no-blend", "baseline1", "baseline2")
 """Methods ``pbhw train`` trains, in the order ``--method all`` runs them."""
@@ -319,19 +322,29 @@ the touch, so its final skills start 1-5 cm above the object; with the default s
 dial 14, 15, 14, 14, 15, 15, 16, 14, 16, 16, 16, 15 (the 7th), **96/100**."""
 
 
+def in_chain_refine(method: str, task: str) -> RefineConfig | None:
+    """The :class:`pbhw.skill_refinement.RefineConfig` of ``method``'s transfer to ``task``
+    (:data:`REFINED_IN_CHAIN`), or None where its final skill is not refined in its chain."""
+    from pbhw.skill_refinement import TRANSFER_REFINE
+
+    cfg = TRANSFER_REFINE.get(task)
+    if method not in REFINED_IN_CHAIN or cfg is None:
+        return None
+    return replace(cfg, **REFINED_IN_CHAIN[method])
+
+
 def _refine_final_in_chain(
     method: str, task: str, skills: Any, source: Any, args: argparse.Namespace
 ) -> dict[str, Any]:
     """Refine ``skills``' final skill in place in ``method``'s transferred chain (see
     :data:`REFINED_IN_CHAIN`); returns its provenance entries (none if not refined)."""
     from pbhw.blend_policy import BlendPolicy
-    from pbhw.skill_refinement import TRANSFER_REFINE, refine_skill
+    from pbhw.skill_refinement import refine_skill
     from pbhw.skill_sequence import skill_demonstrations
 
-    cfg = TRANSFER_REFINE.get(task)
-    if method not in REFINED_IN_CHAIN or cfg is None:
+    cfg = in_chain_refine(method, task)
+    if cfg is None:
         return {}
-    cfg = replace(cfg, **REFINED_IN_CHAIN[method])
     final = skills.final_skill
     demos = skill_demonstrations(_demonstrations(task, args, method), final)
     with _progress_bar(f"{method} {task}: {final} (REPS in this chain)", args.quiet) as progress:

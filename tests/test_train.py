@@ -474,8 +474,7 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     with the search :data:`REFINED_IN_CHAIN` gives it."""
     from pbhw.handover_rule import HandoverRuleConfig
     from pbhw.policy import default_policies_dir
-    from pbhw.skill_refinement import TRANSFER_REFINE
-    from pbhw.train_cli import REFINED_IN_CHAIN
+    from pbhw.train_cli import in_chain_refine
 
     root = default_policies_dir()
     meta = json.loads((root / "blend-state" / f"{TASK}.json").read_text())
@@ -492,7 +491,7 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
         transfer = json.loads((root / "blend-state" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
         refined = transfer["final_skill_refined_in_chain"]
-        cfg = asdict(replace(TRANSFER_REFINE[task], **REFINED_IN_CHAIN["blend-state"]))
+        cfg = asdict(in_chain_refine("blend-state", task))
         assert refined["config"] == cfg and refined["episodes"] == cfg["iterations"] * cfg["samples"]
 
 
@@ -502,9 +501,8 @@ def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None
     scaled), and its dial and breaker transfers run its θ unchanged, their final skills refined
     in the time blend's own chain with the search :data:`REFINED_IN_CHAIN` gives it."""
     from pbhw.policy import default_policies_dir
-    from pbhw.skill_refinement import TRANSFER_REFINE
     from pbhw.task_skills import load_skills, shipped_skills_dir
-    from pbhw.train_cli import REFINED_IN_CHAIN
+    from pbhw.train_cli import in_chain_refine
 
     root, cfg = default_policies_dir(), asdict(TimeBlendConfig())
     meta = json.loads((root / "blend-time" / f"{TASK}.json").read_text())
@@ -522,7 +520,7 @@ def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None
         transfer = json.loads((root / "blend-time" / f"{task}.json").read_text())
         assert transfer["transferred_from"] == TASK
         refined = transfer["final_skill_refined_in_chain"]
-        refine_cfg = asdict(replace(TRANSFER_REFINE[task], **REFINED_IN_CHAIN["blend-time"]))
+        refine_cfg = asdict(in_chain_refine("blend-time", task))
         assert refined["config"] == refine_cfg
         assert refined["episodes"] == refine_cfg["iterations"] * refine_cfg["samples"]
         policy = load_policy("blend-time", task)
