@@ -3,9 +3,16 @@
 Frames are ``0x00 | COBS(version, type, seq u16, payload, CRC-16/CCITT-FALSE) | 0x00``, all
 fields little-endian, payload at most 64 bytes. :class:`StreamParser` turns an arbitrary byte
 stream into validated :class:`Frame` objects: it resynchronises at every ``0x00``, rejects
-(and counts) over-long, undecodable, short, bad-CRC, wrong-version and wrong-length frames,
-and counts gaps in the sender's sequence numbers. The message helpers pack and unpack the
-payload of every message type. This module mirrors ``firmware/protocol/pbproto.c``.
+(and counts) over-long, undecodable, short, bad-CRC, wrong-version, wrong-length and
+impossible-value frames, and counts gaps in the sender's sequence numbers. The message helpers
+pack and unpack the payload of every message type. This module mirrors
+``firmware/protocol/pbproto.c``.
+
+What the checks guarantee (``firmware/PROTOCOL.md``, "Error detection"): CRC-16/CCITT-FALSE
+detects every error burst of up to 16 bits within a decoded frame (and every odd number of
+flipped bits, and any 3 flipped bits); any other corruption that still decodes to a frame passes
+the CRC with probability about 2^-16. So a corrupted frame is occasionally accepted; the
+length-per-type and value checks (:func:`check_values`) then stop most of those, not all.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ CRC_LEN = 2
 MIN_RAW = HEADER_LEN + CRC_LEN
 MAX_RAW = HEADER_LEN + MAX_PAYLOAD + CRC_LEN  # 70
 MAX_ENCODED = MAX_RAW + MAX_RAW // 254 + 1  # 71
+ADC_COUNTS_MAX = 4092
+"""Largest 12-bit reading a SAMPLE can carry: 16 conversions of at most 1023 summed, ``(sum + 2) >> 2``."""
 
 
 class ProtocolError(DeviceError):
@@ -175,10 +184,24 @@ class Reject(IntEnum):
     CRC = 5
     VERSION = 6
     LENGTH = 7
+    VALUE = 8
+
+
+def check_values(msg_type: int, payload: bytes) -> bool:
+    """True if the fields of a board → host payload of the right length are possible values:
+    SAMPLE counts at most :data:`ADC_COUNTS_MAX` and flags only bit 0, LED_EDGE state 0 or 1.
+    Other types have no field the decoder can check and pass."""
+    if msg_type == MsgType.SAMPLE:
+        _counter, _t, flex, pot, breaker, flags = _LAYOUT[MsgType.SAMPLE].unpack(payload)
+        return max(flex, pot, breaker) <= ADC_COUNTS_MAX and flags & ~1 == 0
+    if msg_type == MsgType.LED_EDGE:
+        return payload[8] <= 1
+    return True
 
 
 def parse_chunk(chunk: bytes, version: int = PROTOCOL_VERSION) -> Frame | Reject:
-    """Validate the bytes between two delimiters (non-empty, no 0x00 inside)."""
+    """Validate the bytes between two delimiters (non-empty, no 0x00 inside): size, COBS, CRC,
+    version, the payload length of the type, then the field values (:func:`check_values`)."""
     if len(chunk) > MAX_ENCODED:
         return Reject.LONG
     try:
@@ -200,6 +223,8 @@ def parse_chunk(chunk: bytes, version: int = PROTOCOL_VERSION) -> Frame | Reject
             return Reject.LENGTH
     elif want is not None and len(frame.payload) != want:
         return Reject.LENGTH
+    if not check_values(frame.type, frame.payload):
+        return Reject.VALUE
     return frame
 
 
@@ -211,6 +236,7 @@ class ParserStats:
     crc_errors: int = 0
     framing_errors: int = 0  # COBS, short, over-long, wrong length
     version_errors: int = 0
+    value_errors: int = 0  # good CRC and length, impossible field values (check_values)
     seq_gaps: int = 0  # number of gap events
     lost_frames: int = 0  # frames missing according to the sequence numbers
     bytes: int = 0
@@ -250,6 +276,8 @@ class StreamParser:
             st.crc_errors += 1
         elif reason == Reject.VERSION:
             st.version_errors += 1
+        elif reason == Reject.VALUE:
+            st.value_errors += 1
         else:
             st.framing_errors += 1
         st.by_reason[reason.name] = st.by_reason.get(reason.name, 0) + 1

@@ -132,6 +132,7 @@ class SerialTransport(FrameTransport):
             "crc_errors": st.crc_errors,
             "framing_errors": st.framing_errors,
             "foreign_version_frames": st.version_errors,
+            "value_errors": st.value_errors,
             "seq_gaps": st.seq_gaps,
             "lost_frames": st.lost_frames,
             "rx_bytes": st.bytes,

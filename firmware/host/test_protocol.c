@@ -68,11 +68,18 @@ static void test_frames(void) {
             enum pb_parse r = pb_parse(wire + 1, n - 2, &f);
             CHECK(len == 0 ? r == PB_PARSE_LENGTH : r == PB_PARSE_OK);
             CHECK(f.type == PB_LOG && f.seq == seq && f.len == len && memcmp(f.payload, payload, len) == 0);
-            /* every single-bit flip is rejected */
+            /* a single-bit flip of a data byte (not a COBS code byte) is a 1-bit error of the
+             * decoded frame, which the CRC always detects; a flipped code byte moves the frame's
+             * zeros, an error the CRC misses with probability about 2^-16 (not checked here) */
+            size_t next_code = 1;
             for (size_t byte = 1; byte < n - 1; byte++) {
+                if (byte == next_code) {
+                    next_code += wire[byte];
+                    continue;
+                }
                 uint8_t save = wire[byte];
                 wire[byte] ^= (uint8_t)(1u << (rnd() % 8));
-                if (wire[byte] != 0) CHECK(pb_parse(wire + 1, n - 2, &f) != PB_PARSE_OK);
+                if (wire[byte] != 0) CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_CRC);
                 wire[byte] = save;
             }
         }
@@ -83,6 +90,27 @@ static void test_frames(void) {
     CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_LENGTH);
     n = pb_build_version(2, PB_INFO, 1, payload, 20, wire);
     CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_VERSION && f.version == 2);
+    /* impossible values with a good CRC: counts above 4092, unknown flags, LED state 2 */
+    memset(payload, 0, 15);
+    n = pb_build(PB_SAMPLE, 1, payload, 15, wire);
+    CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_OK);
+    for (int field = 8; field < 14; field += 2) {
+        memset(payload, 0, 15);
+        pb_put_u16(payload + field, PB_ADC_COUNTS_MAX);
+        n = pb_build(PB_SAMPLE, 1, payload, 15, wire);
+        CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_OK);
+        pb_put_u16(payload + field, PB_ADC_COUNTS_MAX + 1u);
+        n = pb_build(PB_SAMPLE, 1, payload, 15, wire);
+        CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_VALUE);
+    }
+    memset(payload, 0, 15);
+    payload[14] = 2;
+    n = pb_build(PB_SAMPLE, 1, payload, 15, wire);
+    CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_VALUE);
+    memset(payload, 0, 9);
+    payload[8] = 2;
+    n = pb_build(PB_LED_EDGE, 1, payload, 9, wire);
+    CHECK(pb_parse(wire + 1, n - 2, &f) == PB_PARSE_VALUE);
 }
 
 static void test_receiver(void) {
@@ -96,6 +124,9 @@ static void test_receiver(void) {
     for (int i = 0; i < 100; i++) stream[n++] = (uint8_t)(1 + rnd() % 255);
     for (int i = 0; i < 20; i++) {
         for (int k = 0; k < 15; k++) payload[k] = rnd();
+        for (int k = 9; k < 14; k += 2) payload[k] &= 0x0F; /* counts 0..4095: keep them <= 4092 */
+        for (int k = 8; k < 14; k += 2) if (pb_get_u16(payload + k) > PB_ADC_COUNTS_MAX) payload[k] = 0;
+        payload[14] &= 1u;
         size_t m = pb_build(PB_SAMPLE, (uint16_t)i, payload, 15, stream + n);
         if (i == 7) stream[n + 5] ^= 0x40;
         if (i != 7) sent++;

@@ -70,6 +70,16 @@ int pb_payload_len(uint8_t type) {
     }
 }
 
+int pb_values_ok(uint8_t type, const uint8_t *payload, uint8_t len) {
+    if (type == PB_SAMPLE && len == 15) {
+        for (uint8_t i = 8; i < 14; i += 2)
+            if (pb_get_u16(payload + i) > PB_ADC_COUNTS_MAX) return 0;
+        return payload[14] <= 1u;
+    }
+    if (type == PB_LED_EDGE && len == 9) return payload[8] <= 1u;
+    return 1;
+}
+
 size_t pb_build_version(uint8_t version, uint8_t type, uint16_t seq, const uint8_t *payload,
                         uint8_t len, uint8_t *out) {
     uint8_t raw[PB_MAX_RAW];
@@ -109,6 +119,7 @@ enum pb_parse pb_parse(const uint8_t *enc, size_t len, pb_frame_t *out) {
     if (raw[0] != PB_PROTOCOL_VERSION) return PB_PARSE_VERSION;
     int want = pb_payload_len(raw[1]);
     if (want == -1 ? (plen < 1) : (want >= 0 && plen != (uint8_t)want)) return PB_PARSE_LENGTH;
+    if (!pb_values_ok(raw[1], out->payload, plen)) return PB_PARSE_VALUE;
     return PB_PARSE_OK; /* unknown types pass: the application answers PB_UNKNOWN_TYPE */
 }
 

@@ -17,6 +17,7 @@
 #define PB_COBS_MAX(n) ((n) + ((n) / 254u) + 1u)
 #define PB_MAX_ENCODED PB_COBS_MAX(PB_MAX_RAW) /* 71 */
 #define PB_MAX_WIRE (PB_MAX_ENCODED + 2u)      /* with both delimiters */
+#define PB_ADC_COUNTS_MAX 4092u /* largest SAMPLE reading: (16 x 1023 + 2) >> 2 */
 
 enum pb_type {
     PB_HELLO = 0x01,
@@ -45,6 +46,7 @@ enum pb_parse {
     PB_PARSE_CRC = 5,      /* CRC mismatch */
     PB_PARSE_VERSION = 6,  /* good CRC, other protocol version */
     PB_PARSE_LENGTH = 7,   /* payload length does not match its type */
+    PB_PARSE_VALUE = 8,    /* impossible field value (SAMPLE counts > 4092 or flags > 1, LED_EDGE state > 1) */
 };
 
 typedef struct {
@@ -63,6 +65,10 @@ size_t pb_cobs_encode(const uint8_t *src, size_t len, uint8_t *dst);
 /* Returns decoded length, or -1 on malformed input (a zero byte, or a code past the end). */
 int pb_cobs_decode(const uint8_t *src, size_t len, uint8_t *dst, size_t dst_cap);
 
+/* 1 if a board -> host payload of its type's length holds possible values (SAMPLE counts at
+ * most PB_ADC_COUNTS_MAX and flags bit 0 only, LED_EDGE state 0 or 1); 1 for other types. */
+int pb_values_ok(uint8_t type, const uint8_t *payload, uint8_t len);
+
 /* Expected payload length of a type: >= 0 fixed, -1 variable (LOG: 1..64), -2 unknown type. */
 int pb_payload_len(uint8_t type);
 
@@ -72,7 +78,9 @@ size_t pb_build(uint8_t type, uint16_t seq, const uint8_t *payload, uint8_t len,
 size_t pb_build_version(uint8_t version, uint8_t type, uint16_t seq, const uint8_t *payload,
                         uint8_t len, uint8_t *out);
 
-/* Parse the bytes between two delimiters (no 0x00 inside). */
+/* Parse the bytes between two delimiters (no 0x00 inside). A 16-bit CRC detects every error
+ * burst up to 16 bits; other corruptions pass it with probability about 2^-16, so the length
+ * per type and the value checks (pb_values_ok) are the last line (PROTOCOL.md, "Error detection"). */
 enum pb_parse pb_parse(const uint8_t *enc, size_t len, pb_frame_t *out);
 
 /* Little-endian helpers. */
