@@ -238,6 +238,24 @@ def all_finite(x: FloatArray) -> bool:  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def state_finite(
+    q: FloatArray, dq: FloatArray, tau_J_d: FloatArray, tau_ext: FloatArray, O_T_EE: FloatArray
+) -> bool:  # pragma: no cover - compiled
+    """Whether every entry of the arm state the safety layer reads is finite: the joint
+    positions, velocities, previous command and external torques (7 each) and the pose (4, 4)."""
+    for i in range(q.shape[0]):
+        if not (
+            math.isfinite(q[i]) and math.isfinite(dq[i]) and math.isfinite(tau_J_d[i]) and math.isfinite(tau_ext[i])
+        ):
+            return False
+    for i in range(4):
+        for j in range(4):
+            if not math.isfinite(O_T_EE[i, j]):
+                return False
+    return True
+
+
+@njit(cache=True)
 def state_outside(
     q: FloatArray, O_T_EE: FloatArray, dq: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> bool:  # pragma: no cover - compiled

@@ -2,8 +2,12 @@
 
 Every torque command passes :meth:`SafetyLayer.filter` before ``Arm.write_torque``. In order:
 
+0. **non_finite_state**: a NaN/Inf anywhere in what the layer reads (the state's time, ``q``,
+   ``dq``, ``tau_J_d``, ``tau_ext_hat_filtered``, ``O_T_EE``, the command time, or the
+   contact-force estimate from the controller's model terms) latches a stop and brakes, whatever
+   the command: every limit check below is a comparison that NaN would pass;
 1. **invalid**: a wrong-length or NaN/Inf command raises InvalidCommandError and is not sent;
-2. **stop / watchdog**: after a latched stop (contact force), or when the command is older
+2. **stop / watchdog**: after a latched stop (contact force, non-finite input), or when the command is older
    than the watchdog timeout (or missing), the command is replaced by joint damping
    (braking) until ``reset()`` / a fresh command;
 3. **contact_force**: the contact force estimated from ``tau_ext_hat_filtered`` above its
@@ -23,6 +27,7 @@ and reported in the returned :class:`SafetyResult`, which carries the torque act
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -34,7 +39,7 @@ from pbhw.force_estimation import wrench_from_joint_torques
 from pbhw.franka_constants import DOF, DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
 from pbhw.kinematics import ArmDynamics, ArmKinematics
-from pbhw.osc_kernel import all_finite, consistent_force, limit_torque, state_outside
+from pbhw.osc_kernel import all_finite, consistent_force, limit_torque, state_finite, state_outside
 from pbhw.rig_config import SafetyConfig
 from pbhw.samples import FloatArray, RobotState
 
@@ -50,6 +55,7 @@ INTERVENTIONS = (
     "workspace",
     "torque_limit",
     "rate_limit",
+    "non_finite_state",  # last: the trial log's intervention bits keep their positions
 )
 
 
@@ -61,7 +67,8 @@ class SafetyResult(NamedTuple):
         tau_requested_Nm: The controller's command (7,) (zeros when there was none).
         interventions: Names of the interventions applied this tick (see INTERVENTIONS).
         stopped: Whether a stop is latched.
-        contact_force_N: The contact-force estimate used for the check (3,).
+        contact_force_N: The contact-force estimate used for the check (3,); NaN when the state
+            was not finite.
     """
 
     tau_Nm: FloatArray
@@ -99,6 +106,7 @@ class SafetyLayer:
         self.events: list[SafetyEvent] = []
         self.stop_cause = ""
         self._active: frozenset[str] = frozenset()
+        self._last_tau_Nm = np.zeros(DOF)  # the rate limit's reference when tau_J_d is not finite
 
     @property
     def stopped(self) -> bool:
@@ -128,9 +136,40 @@ class SafetyLayer:
         self._active = now
 
     def brake(self, state: RobotState) -> FloatArray:
-        """A braking command (joint damping), rate-limited from the previous command."""
-        tau = -self.config.stop_damping_Nm_s_per_rad * state.dq
-        return self._limit(tau, state.tau_J_d)[0]
+        """A braking command (joint damping), rate-limited from the previous command; finite
+        even for a non-finite state (a NaN velocity is not damped, a NaN ``tau_J_d`` is replaced
+        by the last command this layer returned)."""
+        if state_finite(state.q, state.dq, state.tau_J_d, state.tau_ext_hat_filtered, state.O_T_EE):
+            tau = -self.config.stop_damping_Nm_s_per_rad * state.dq
+            return self._limit(tau, state.tau_J_d)[0]
+        return self._finite_brake(state)[0]
+
+    def _finite_brake(self, state: RobotState) -> tuple[FloatArray, bool, bool]:
+        dq = np.asarray(state.dq, dtype=float)
+        tau = -self.config.stop_damping_Nm_s_per_rad * np.where(np.isfinite(dq), dq, 0.0)
+        tau_J_d = np.asarray(state.tau_J_d, dtype=float)
+        tau_prev = np.where(np.isfinite(tau_J_d), tau_J_d, self._last_tau_Nm)
+        return self._limit(tau, tau_prev)
+
+    def _non_finite_stop(self, state: RobotState, tau_Nm: ArrayLike | None, detail: str) -> SafetyResult:
+        """Latch a stop for a non-finite input and brake (finite, within the rate limit)."""
+        if not self.stopped:
+            self.stop_cause = f"non-finite input: {detail}"
+        kinds = ["non_finite_state", "stopped"]
+        tau, torque_hit, rate_hit = self._finite_brake(state)
+        if torque_hit:
+            kinds.append("torque_limit")
+        if rate_hit:
+            kinds.append("rate_limit")
+        self._record(state.time, kinds, {"non_finite_state": detail})
+        self._last_tau_Nm = tau
+        requested = np.zeros(DOF)
+        if tau_Nm is not None:
+            try:
+                requested = np.asarray(tau_Nm, dtype=float).reshape(DOF)
+            except (TypeError, ValueError):
+                requested = np.full(DOF, np.nan)
+        return SafetyResult(tau, requested, tuple(kinds), True, np.full(3, np.nan))
 
     def _limit(self, tau: FloatArray, tau_prev: FloatArray) -> tuple[FloatArray, bool, bool]:
         """Clamp to the torque limits, then to the rate limit from ``tau_prev``; which acted."""
@@ -194,6 +233,12 @@ class SafetyLayer:
                 call); otherwise the Jacobian is computed here.
         """
         cfg = self.config
+        if not (
+            math.isfinite(state.time)
+            and (command_time_s is None or math.isfinite(command_time_s))
+            and state_finite(state.q, state.dq, state.tau_J_d, state.tau_ext_hat_filtered, state.O_T_EE)
+        ):
+            return self._non_finite_stop(state, tau_Nm, _non_finite_detail(state, command_time_s))
         kinds: list[str] = []
         details: dict[str, str] = {}
         if tau_Nm is None:
@@ -221,6 +266,9 @@ class SafetyLayer:
             J = self.kin.jacobian(state.q)
             f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
         f_norm = float(np.sqrt(f_c @ f_c))
+        if not math.isfinite(f_norm):
+            detail = f"contact-force estimate {np.round(f_c, 3).tolist()} from the model terms and tau_ext_hat_filtered"
+            return self._non_finite_stop(state, tau_Nm, detail)
         if not self.stopped and f_norm > cfg.contact_force_limit_N:
             self.stop_cause = f"contact force {f_norm:.1f} N above the limit {cfg.contact_force_limit_N} N"
             kinds.append("contact_force")
@@ -247,6 +295,7 @@ class SafetyLayer:
             kinds.append("rate_limit")
         if kinds or self._active:
             self._record(state.time, kinds, details)
+        self._last_tau_Nm = tau
         return SafetyResult(
             tau_Nm=tau,
             tau_requested_Nm=requested,
@@ -254,3 +303,18 @@ class SafetyLayer:
             stopped=self.stopped,
             contact_force_N=f_c,
         )
+
+
+def _non_finite_detail(state: RobotState, command_time_s: float | None) -> str:
+    """Which inputs are not finite, e.g. ``q[4]=nan, O_T_EE[2,3]=inf`` (joints from 1)."""
+    parts = [
+        f"{name}={value}"
+        for name, value in (("time", state.time), ("command_time_s", command_time_s))
+        if value is not None and not math.isfinite(value)
+    ]
+    for name in ("q", "dq", "tau_J_d", "tau_ext_hat_filtered"):
+        arr = np.asarray(getattr(state, name), dtype=float)
+        parts += [f"{name}[{int(i) + 1}]={arr[i]}" for i in np.flatnonzero(~np.isfinite(arr))]
+    T = np.asarray(state.O_T_EE, dtype=float)
+    parts += [f"O_T_EE[{int(r)},{int(c)}]={T[r, c]}" for r, c in np.argwhere(~np.isfinite(T))]
+    return ", ".join(parts)

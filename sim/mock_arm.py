@@ -6,9 +6,11 @@ What it enforces, as the real robot does (see :mod:`pbhw.interfaces.arm`):
   returns the state; ``tau_J_d`` echoes the command the robot applied;
 * the robot adds gravity itself (MuJoCo's gravity compensation on the arm bodies);
 * a command change above 1 Nm per tick raises :class:`TorqueDiscontinuityError`, one beyond a
-  joint's torque limit :class:`TorqueLimitError`, a NaN/Inf or wrong-length command
-  :class:`InvalidCommandError` (never applied); a tick without a command reuses the previous
-  one and 20 in a row stop the arm (:class:`CommunicationError`);
+  joint's torque limit :class:`TorqueLimitError`, a NaN/Inf or wrong-shape command, or one of
+  anything but real numbers (strings, bools, complex), :class:`InvalidCommandError` (never
+  applied; the real driver's check, :func:`~pbhw.interfaces.arm.validate_torque`); a tick
+  without a command reuses the previous one and 20 in a row stop the arm
+  (:class:`CommunicationError`);
 * external forces beyond the collision thresholds (per-joint external torque, or the contact
   force norm) trigger a reflex: the brakes hold the arm and every ``write_torque`` raises
   :class:`ReflexError` until ``recover()``; joint position or velocity limit violations stop

@@ -189,3 +189,78 @@ def test_not_connected_is_a_clear_error(kinematics: ArmKinematics) -> None:
     b.arm.close()
     with pytest.raises(NotConnectedError, match="arm is not connected"):
         b.arm.read_state()
+
+
+_NOT_REAL_FLOATS = [
+    pytest.param(["0"] * 7, id="strings"),
+    pytest.param(np.array(["0.5"] * 7), id="string-array"),
+    pytest.param(np.zeros(7, dtype=complex), id="complex-array"),
+    pytest.param([0.0] * 6 + [1j], id="complex-in-list"),
+    pytest.param(np.zeros(7, dtype=bool), id="bool-array"),
+    pytest.param([False] * 7, id="bool-list"),
+    pytest.param([0.0] * 6 + [True], id="bool-in-float-list"),
+    pytest.param(np.array([0.0] * 7, dtype=object), id="object-array"),
+    pytest.param(np.zeros((7, 1)), id="column"),
+    pytest.param(0.0, id="scalar"),
+]
+
+
+@pytest.mark.parametrize("bad", _NOT_REAL_FLOATS)
+def test_arm_accepts_only_real_float_torques(bench: ArmBench, bad: object) -> None:
+    """Strings, complex numbers, bools, objects and wrong shapes are not torques: the mock arm
+    refuses them with InvalidCommandError (never applied) as the real driver does (the same
+    validation function), and the safety layer refuses them too."""
+    arm = bench.arm
+    safety = SafetyLayer(bench.config.safety, bench.kin)
+    state = arm.read_state()
+    good = np.full(7, 0.5)
+    arm.write_torque(good)
+    state = arm.read_state()
+    with pytest.raises(InvalidCommandError, match=r"real|shape"):
+        arm.write_torque(bad)  # type: ignore[arg-type]
+    with pytest.raises(InvalidCommandError, match=r"real|shape"):
+        safety.filter(state, bad)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(arm.read_state().tau_J_d, good)  # the previous command stays in force
+    assert arm.health().ok
+
+
+@pytest.mark.parametrize(
+    "good",
+    [
+        pytest.param([0.25] * 7, id="float-list"),
+        pytest.param(np.full(7, 0.25, dtype=np.float32), id="float32"),
+        pytest.param([0, 0, 0, 0, 0, 0, 1], id="int-list"),
+    ],
+)
+def test_arm_accepts_real_numbers(bench: ArmBench, good: object) -> None:
+    """Real numbers in any float or integer form are torques (converted to float64)."""
+    arm = bench.arm
+    arm.read_state()
+    arm.write_torque(good)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(arm.read_state().tau_J_d, np.asarray(good, dtype=float))
+
+
+def _franka_test_doubles():  # type: ignore[no-untyped-def]
+    """The real driver's vendor test doubles (tests/drivers/test_franka_arm.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parent / "drivers" / "test_franka_arm.py"
+    spec = importlib.util.spec_from_file_location("_franka_arm_doubles", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("bad", _NOT_REAL_FLOATS)
+def test_real_driver_refuses_the_same_torques(bad: object) -> None:
+    """The bench driver (against its pylibfranka test double) refuses the same commands
+    before anything is sent, and keeps running."""
+    doubles = _franka_test_doubles()
+    arm, fake = doubles.fr3_arm()
+    with arm:
+        arm.read_state()
+        with pytest.raises(InvalidCommandError, match=r"real|shape"):
+            arm.write_torque(bad)
+        assert fake.robot.sent == [] and arm.error is None

@@ -176,3 +176,98 @@ def test_small_acceleration_from_rest_is_tracked_despite_joint_friction(
         assert abs(moved - ideal) <= 0.15 * ideal, f"moved {moved * 1e3:.2f} mm, a t²/2 = {ideal * 1e3:.2f} mm"
     else:
         assert moved < 0.7 * ideal, f"without compensation moved {moved * 1e3:.2f} mm of {ideal * 1e3:.2f} mm"
+
+
+def _with(state: RobotState, field: str, index: int, value: float) -> RobotState:
+    """``state`` with one entry of one array field replaced (O_T_EE: a flat index)."""
+    import dataclasses
+
+    arr = np.array(getattr(state, field), dtype=float)
+    arr.flat[index] = value
+    return dataclasses.replace(state, **{field: arr})
+
+
+@pytest.mark.parametrize(
+    ("field", "index", "value"),
+    [
+        ("q", 3, np.nan),
+        ("dq", 1, np.nan),
+        ("dq", 5, np.inf),
+        ("tau_ext_hat_filtered", 2, np.nan),
+        ("tau_ext_hat_filtered", 0, -np.inf),
+        ("tau_J_d", 4, np.nan),
+        ("O_T_EE", 0, np.nan),  # the rotation block (the workspace check reads only the translation)
+        ("O_T_EE", 11, np.nan),  # z of the translation
+    ],
+)
+def test_non_finite_state_is_a_braking_stop(
+    kinematics: ArmKinematics, field: str, index: int, value: float, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A NaN/Inf anywhere in the state the layer reads latches a stop: a 0.5 Nm command does not
+    pass, the arm is braked from the previous command at no more than the rate limit per tick,
+    the torque sent is finite, and the stop is counted and logged (it used to pass the command
+    unchanged: ``NaN > limit`` is false)."""
+    from pbhw.franka_constants import Q_READY_RAD
+
+    b = make_bench(kinematics)
+    cfg = b.config.safety
+    safety = SafetyLayer(cfg, kinematics)
+    tau_prev = np.array([3.0, -2.0, 0.5, 0.0, 1.0, -0.5, 0.2])
+    dq = np.full(7, 0.05)
+    state = _with(_state_at(kinematics, Q_READY_RAD, dq=dq, tau_prev=tau_prev), field, index, value)
+    with caplog.at_level("WARNING", logger="pbhw.safety"):
+        res = safety.filter(state, np.full(7, 0.5))
+    assert res.stopped and safety.stopped
+    assert "non_finite_state" in res.interventions and "stopped" in res.interventions
+    assert safety.counts["non_finite_state"] == 1
+    assert [e.kind for e in safety.events if e.kind == "non_finite_state"] == ["non_finite_state"]
+    assert field in safety.stop_cause
+    assert any("non_finite_state" in r.getMessage() for r in caplog.records)
+    assert np.isfinite(res.tau_Nm).all()
+    # Braking (joint damping opposes the motion) from the previous command, rate-limited; where
+    # the previous command itself is unknown (NaN tau_J_d), from the layer's own last command (0).
+    ref = np.where(np.isfinite(state.tau_J_d), state.tau_J_d, 0.0)
+    assert np.abs(res.tau_Nm - ref).max() <= cfg.rate_limit_Nm_per_tick + 1e-12
+    brake = -cfg.stop_damping_Nm_s_per_rad * np.where(np.isfinite(state.dq), state.dq, 0.0)
+    rate = cfg.rate_limit_Nm_per_tick
+    np.testing.assert_allclose(res.tau_Nm, np.clip(brake, ref - rate, ref + rate))
+    assert not np.allclose(res.tau_Nm, 0.5)
+    # Latched: the next, finite state still brakes until reset().
+    calm = safety.filter(_state_at(kinematics, Q_READY_RAD, tau_prev=res.tau_Nm), np.full(7, 0.5))
+    assert calm.stopped and "stopped" in calm.interventions
+    safety.reset()
+    assert not safety.filter(_state_at(kinematics, Q_READY_RAD), np.full(7, 0.5)).stopped
+
+
+def test_non_finite_state_brakes_even_when_the_controller_command_is_nan(kinematics: ArmKinematics) -> None:
+    """With NaN joint positions the controller's torque and model terms are NaN too: the layer
+    brakes (finite, within the rate limit) instead of raising on the command."""
+    from pbhw.franka_constants import Q_READY_RAD
+
+    b = make_bench(kinematics)
+    cfg = b.config.safety
+    safety = SafetyLayer(cfg, kinematics)
+    state = _with(_state_at(kinematics, Q_READY_RAD, tau_prev=np.full(7, 2.0)), "q", 0, np.nan)
+    dyn = kinematics.compute(state.q, state.dq)
+    ctrl = CartesianAccelerationController(kinematics, b.config.control, Q_READY_RAD)
+    cmd = ctrl.compute(state, np.zeros(3), dyn)
+    res = safety.filter(state, cmd.tau_Nm, dynamics=dyn)
+    assert res.stopped and "non_finite_state" in res.interventions
+    np.testing.assert_allclose(res.tau_Nm, 2.0 - cfg.rate_limit_Nm_per_tick)
+    assert safety.counts["invalid"] == 0
+
+
+def test_non_finite_model_terms_are_a_stop(kinematics: ArmKinematics) -> None:
+    """A finite state with NaN model terms from the controller (the contact-force estimate is
+    NaN, so ``norm > limit`` is false) is a stop too."""
+    from pbhw.franka_constants import Q_READY_RAD
+
+    b = make_bench(kinematics)
+    safety = SafetyLayer(b.config.safety, kinematics)
+    state = _state_at(kinematics, Q_READY_RAD)
+    dyn = kinematics.compute(state.q, state.dq)
+    Lambda = dyn.Lambda.copy()
+    Lambda[0, 0] = np.nan
+    res = safety.filter(state, np.full(7, 0.5), dynamics=dyn._replace(Lambda=Lambda))
+    assert res.stopped and "non_finite_state" in res.interventions
+    np.testing.assert_allclose(res.tau_Nm, 0.0)

@@ -33,12 +33,24 @@ from pbhw.samples import FloatArray, RobotState
 
 
 def validate_torque(tau_Nm: ArrayLike) -> FloatArray:
-    """The command as a (7,) float array; InvalidCommandError (naming what is wrong) for a
-    wrong shape, a non-numeric value or NaN/Inf. A rejected command is never sent."""
-    try:
-        tau = np.asarray(tau_Nm, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InvalidCommandError(f"torque command is not numeric: {exc}; not sent") from exc
+    """The command as a (7,) float64 array [Nm]; InvalidCommandError (naming what is wrong) for
+    a wrong shape, anything but real numbers (floats or integers; strings, bools, complex
+    numbers and objects are refused rather than converted) or NaN/Inf. The one check of the
+    mock and the real arm and the safety layer: a rejected command is never sent."""
+    if isinstance(tau_Nm, np.ndarray):
+        kind = tau_Nm.dtype.kind
+    else:
+        try:
+            kind = np.asarray(tau_Nm).dtype.kind
+        except (TypeError, ValueError) as exc:
+            raise InvalidCommandError(f"torque command is not an array of real numbers: {exc}; not sent") from exc
+        if kind in "fiu" and isinstance(tau_Nm, list | tuple) and any(isinstance(x, bool | np.bool_) for x in tau_Nm):
+            kind = "b"  # NumPy converts a bool among numbers silently
+    if kind not in "fiu":
+        raise InvalidCommandError(
+            f"torque command must be real numbers (float or integer), got {np.asarray(tau_Nm).dtype} values; not sent"
+        )
+    tau = np.asarray(tau_Nm, dtype=np.float64)
     if tau.shape != (DOF,):
         raise InvalidCommandError(f"torque command must have shape ({DOF},), got {tau.shape}; not sent")
     if not np.isfinite(tau).all():
