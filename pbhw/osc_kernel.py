@@ -238,24 +238,6 @@ def all_finite(x: FloatArray) -> bool:  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def state_finite(
-    q: FloatArray, dq: FloatArray, tau_J_d: FloatArray, tau_ext: FloatArray, O_T_EE: FloatArray
-) -> bool:  # pragma: no cover - compiled
-    """Whether every entry of the arm state the safety layer reads is finite: the joint
-    positions, velocities, previous command and external torques (7 each) and the pose (4, 4)."""
-    for i in range(q.shape[0]):
-        if not (
-            math.isfinite(q[i]) and math.isfinite(dq[i]) and math.isfinite(tau_J_d[i]) and math.isfinite(tau_ext[i])
-        ):
-            return False
-    for i in range(4):
-        for j in range(4):
-            if not math.isfinite(O_T_EE[i, j]):
-                return False
-    return True
-
-
-@njit(cache=True)
 def state_outside(
     q: FloatArray, O_T_EE: FloatArray, dq: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> bool:  # pragma: no cover - compiled
@@ -270,6 +252,38 @@ def state_outside(
         if not (lo[n + i] <= O_T_EE[i, 3] <= hi[n + i]):
             return True
     return False
+
+
+STATE_NOMINAL, STATE_OUTSIDE, STATE_NON_FINITE = 0, 1, 2
+"""What :func:`state_check` finds."""
+
+
+@njit(cache=True)
+def state_check(
+    time_s: float,
+    q: FloatArray,
+    dq: FloatArray,
+    tau_J_d: FloatArray,
+    tau_ext: FloatArray,
+    O_T_EE: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+) -> int:  # pragma: no cover - compiled
+    """The safety layer's one test of the state per tick: STATE_NON_FINITE if any entry of
+    time, q, dq, tau_J_d, tau_ext (7 each) or O_T_EE (4, 4) is NaN/Inf; else STATE_OUTSIDE if
+    it leaves the nominal box (lo/hi as in :func:`state_outside`); else STATE_NOMINAL."""
+    if not math.isfinite(time_s):
+        return STATE_NON_FINITE
+    for i in range(q.shape[0]):
+        if not (
+            math.isfinite(q[i]) and math.isfinite(dq[i]) and math.isfinite(tau_J_d[i]) and math.isfinite(tau_ext[i])
+        ):
+            return STATE_NON_FINITE
+    for i in range(4):
+        for j in range(4):
+            if not math.isfinite(O_T_EE[i, j]):
+                return STATE_NON_FINITE
+    return STATE_OUTSIDE if state_outside(q, O_T_EE, dq, lo, hi) else STATE_NOMINAL
 
 
 @njit(cache=True)

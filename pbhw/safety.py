@@ -39,7 +39,7 @@ from pbhw.force_estimation import wrench_from_joint_torques
 from pbhw.franka_constants import DOF, DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
 from pbhw.kinematics import ArmDynamics, ArmKinematics
-from pbhw.osc_kernel import all_finite, consistent_force, limit_torque, state_finite, state_outside
+from pbhw.osc_kernel import STATE_NON_FINITE, STATE_OUTSIDE, all_finite, consistent_force, limit_torque, state_check
 from pbhw.rig_config import SafetyConfig
 from pbhw.samples import FloatArray, RobotState
 
@@ -139,10 +139,23 @@ class SafetyLayer:
         """A braking command (joint damping), rate-limited from the previous command; finite
         even for a non-finite state (a NaN velocity is not damped, a NaN ``tau_J_d`` is replaced
         by the last command this layer returned)."""
-        if state_finite(state.q, state.dq, state.tau_J_d, state.tau_ext_hat_filtered, state.O_T_EE):
+        if self._check(state) != STATE_NON_FINITE:
             tau = -self.config.stop_damping_Nm_s_per_rad * state.dq
             return self._limit(tau, state.tau_J_d)[0]
         return self._finite_brake(state)[0]
+
+    def _check(self, state: RobotState) -> int:
+        """:func:`~pbhw.osc_kernel.state_check` of ``state`` against the nominal box."""
+        return state_check(  # type: ignore[no-any-return]
+            state.time,
+            state.q,
+            state.dq,
+            state.tau_J_d,
+            state.tau_ext_hat_filtered,
+            state.O_T_EE,
+            self._nominal_lo,
+            self._nominal_hi,
+        )
 
     def _finite_brake(self, state: RobotState) -> tuple[FloatArray, bool, bool]:
         dq = np.asarray(state.dq, dtype=float)
@@ -233,11 +246,10 @@ class SafetyLayer:
                 call); otherwise the Jacobian is computed here.
         """
         cfg = self.config
-        if not (
-            math.isfinite(state.time)
-            and (command_time_s is None or math.isfinite(command_time_s))
-            and state_finite(state.q, state.dq, state.tau_J_d, state.tau_ext_hat_filtered, state.O_T_EE)
-        ):
+        # One compiled test of the whole state: finiteness first (every limit below is a
+        # comparison that NaN passes), then the nominal box for the push-back further down.
+        check = self._check(state)
+        if check == STATE_NON_FINITE or (command_time_s is not None and not math.isfinite(command_time_s)):
             return self._non_finite_stop(state, tau_Nm, _non_finite_detail(state, command_time_s))
         kinds: list[str] = []
         details: dict[str, str] = {}
@@ -286,7 +298,7 @@ class SafetyLayer:
         else:
             tau = requested  # not modified in place below (the push-back works on a copy)
 
-        if state_outside(state.q, state.O_T_EE, state.dq, self._nominal_lo, self._nominal_hi):
+        if check == STATE_OUTSIDE:
             tau = self._push_back(state, J, tau.copy(), kinds, details)
         tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
         if torque_hit:
