@@ -3,13 +3,31 @@
 Every error raised by pbhw code derives from :class:`PbhwError`, so a caller can catch the
 whole family in one place. The arm errors carry libfranka's names where libfranka has one
 (``controller_torque_discontinuity``, ``cartesian_reflex``, ...) in :attr:`ArmError.franka_error`.
+
+Every pbhw error pickles, whatever its constructor takes: an error raised in a worker process
+(``pbhw eval --workers N``) reaches the parent as itself, not as ``BrokenProcessPool``.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
+
+def _rebuild(cls: type[BaseException], args: tuple[Any, ...], state: dict[str, Any]) -> BaseException:
+    """Unpickle a pbhw error without calling its ``__init__`` (whose signature is its own)."""
+    exc = cls.__new__(cls, *args)
+    exc.args = args
+    exc.__dict__.update(state)
+    return exc
+
 
 class PbhwError(Exception):
     """Root of every pbhw error."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Exception's own reduce calls cls(*self.args), which fails for every subclass whose
+        # __init__ takes other arguments than its message (ConfigError, StaleDataError, ...).
+        return (_rebuild, (type(self), self.args, dict(self.__dict__)))
 
 
 class ConfigError(PbhwError, ValueError):
