@@ -106,6 +106,27 @@ def _builder(kind: str) -> RigBuilder:
         ) from None
 
 
+# Checks a rig kind makes of a config before building from it (the same ones its builder makes).
+_LAZY_CHECKS: dict[str, str] = {"sim": "pbhw.sim.sim_rig:check_sim_config"}
+
+
+def check_rig_config(config: RigConfig) -> None:
+    """Refuse, without building anything, a config its rig's builder would refuse: e.g. a fault
+    addressed to a device that has no such kind. Lets a parent process (``pbhw eval``) reject
+    what its workers would fail on.
+
+    Raises:
+        ConfigError: naming the field.
+    """
+    target = _LAZY_CHECKS.get(config.kind)
+    if target is None:
+        if config.faults:
+            raise ConfigError("faults", f"faults are injected into the sim rig's mocks only, not a {config.kind} rig")
+        return
+    module, attr = target.split(":")
+    getattr(importlib.import_module(module), attr)(config)
+
+
 def resolve_config(kind_or_path: str | Path = "sim", **overrides: Any) -> RigConfig:
     """The validated config for a rig kind's shipped default or a config file, with
     top-level fields (``task``, ``seed``, ...) overridden."""

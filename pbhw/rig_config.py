@@ -19,7 +19,7 @@ from pbhw.franka_constants import TAU_MAX_NM
 TASKS = ("open_cap", "turn_dial", "turn_breaker")
 RIG_KINDS = ("sim", "bench")
 FAULT_DEVICES = ("arm", "finger_camera", "fixed_camera", "board")
-FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex", "board_reset", "cable_pull")
+FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex", "board_reset", "cable_pull", "garbage")
 BOARD_TRANSPORTS = ("lockstep", "wire")
 """How the sim rig serves ``rig.board``: ``lockstep`` (the sample-level mock, stepped with the
 world, bit-reproducible) or ``wire`` (the real serial driver on a pty to the wire-level mock,
@@ -154,7 +154,9 @@ class FaultConfig:
     freeze (a camera repeats its last frame), disconnect (the device goes away), reflex (the
     arm's reflex fires); on the wire board only (``[board] transport = "wire"``): board_reset
     (the board is powered off for ``duration_s``, then boots: clock and counters restart) and
-    cable_pull (the pty and its link vanish for ``duration_s``, then a new one appears).
+    cable_pull (the pty and its link vanish for ``duration_s``, then a new one appears) and
+    garbage (noise on the serial line: each byte the board sends has one bit flipped with
+    ``probability``).
     """
 
     device: str = param(choices=FAULT_DEVICES)

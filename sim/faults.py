@@ -4,7 +4,7 @@ A :class:`FaultInjector` holds the faults of one device (``FaultConfig.device`` 
 name) and answers, for a simulation time ``t_s``, whether a fault of a given kind applies. It
 is generic: the cameras and the sensor board use ``drop``, ``late``, ``freeze`` and
 ``disconnect``; the arm uses ``reflex``; the wire-level board (``[board] transport = "wire"``,
-:mod:`pbhw.sim.wire_board_rig`) uses ``board_reset`` and ``cable_pull``.
+:mod:`pbhw.sim.wire_board_rig`) uses ``board_reset``, ``cable_pull`` and ``garbage``.
 
 Each fault is active in its window ``start_s <= t_s < start_s + duration_s`` (simulation time
 in [s]). What ``probability`` means depends on the kind:
@@ -14,7 +14,9 @@ in [s]). What ``probability`` means depends on the kind:
   call, i.e. per sample);
 * **episode kinds** (``freeze``, ``disconnect``, ``reflex``, ``board_reset``, ``cable_pull``):
   the whole window happens, or not, with ``probability``, drawn once per fault when the
-  injector is built.
+  injector is built;
+* ``garbage``: the window always happens; ``probability`` is the per-byte bit-flip rate the
+  wire board applies inside it.
 
 Randomness comes only from the ``numpy.random.Generator`` passed in (a device's own stream
 of :attr:`pbhw.sim.world.SimWorld.rngs`, or a child of it), and no draw is made when the

@@ -55,6 +55,8 @@ from pbhw.sim.world import SimWorld
 # Numerical slack on the contract checks (commands computed to exactly 1 Nm must pass).
 _RATE_EPS_NM = 1e-9
 _LIMIT_EPS_RAD = 2e-3
+ARM_FAULT_KINDS = ("reflex",)
+"""The fault kinds the mock arm takes (``RigConfig.faults`` addressed to ``arm``)."""
 
 
 class MockArm(Arm):
@@ -67,7 +69,7 @@ class MockArm(Arm):
         self.world = world
         self.config = config
         self._rng = world.rngs["arm"]
-        self._faults = FaultInjector(faults, name, world.rngs["faults"], allowed_kinds=("reflex",))
+        self._faults = FaultInjector(faults, name, world.rngs["faults"], allowed_kinds=ARM_FAULT_KINDS)
         self._connected = False
         self._tau_cmd = np.zeros(DOF)
         self._tau_ext_filtered = np.zeros(DOF)

@@ -75,7 +75,7 @@ from pbhw.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
 
-WIRE_FAULT_KINDS = ("board_reset", "cable_pull")
+WIRE_FAULT_KINDS = ("board_reset", "cable_pull", "garbage")
 """Fault kinds of the wire-level board (and only of it)."""
 
 
@@ -139,8 +139,10 @@ class RealTimePacer:
 
 
 class WireFaultSequencer:
-    """Applies the board's ``cable_pull`` and ``board_reset`` windows (simulation time) to the
-    mock: each edge of a window is applied at the first control tick at or after it."""
+    """Applies the board's ``cable_pull``, ``board_reset`` and ``garbage`` windows (simulation
+    time) to the mock: each edge of a window is applied at the first control tick at or after
+    it. Inside a ``garbage`` window each byte the board sends has a bit flipped with the fault's
+    ``probability`` (the mock's own ``corrupt_ppm`` outside it)."""
 
     def __init__(self, mock: WireBoardMock, faults: FaultInjector, clock: Clock) -> None:
         self.mock = mock
@@ -148,6 +150,8 @@ class WireFaultSequencer:
         self.clock = clock
         self._pulled = False
         self._off = False
+        self._base_corrupt_ppm = mock.corrupt_ppm
+        self._garbage: float | None = None
         self.applied: list[tuple[float, str]] = []
         """(simulation time [s], what) of every fault edge applied, in order."""
 
@@ -171,6 +175,12 @@ class WireFaultSequencer:
             else:
                 self.mock.power_on()
             self._note(t_s, "board powered off" if off else "board powered on (boots)")
+        fault = self.faults.active("garbage", t_s)
+        garbage = None if fault is None else fault.probability
+        if garbage != self._garbage:
+            self._garbage = garbage
+            self.mock.corrupt_ppm = self._base_corrupt_ppm if garbage is None else round(garbage * 1e6)
+            self._note(t_s, "line clean" if garbage is None else f"line noise: bit flips in {garbage:.0%} of bytes")
 
     def _note(self, t_s: float, what: str) -> None:
         self.applied.append((t_s, what))
