@@ -174,8 +174,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--policy-period", type=float, default=0.01, help="sensing + policy period [s] (default 0.01)")
     ev.add_argument("--policies", default=None, metavar="DIR", help="trained policy artifacts (default: shipped)")
     ev.add_argument("--calibration", default=None, metavar="DIR", help="camera calibrations (bench; sim: truth)")
-    ev.add_argument("--fault", action="append", default=None, metavar="TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]",
-                    help="sim drill: inject a mock fault into trial TRIAL (times from the trial start)")  # fmt: skip
+    ev.add_argument("--fault", action="append", default=None, metavar="TRIAL:DEVICE:KIND[:START_S[:DURATION_S]][:K=V]",
+                    help="sim drill: inject a mock fault into trial TRIAL of every group (times in s from the trial "
+                    "start; devices arm, finger_camera, fixed_camera, board; kinds drop, late, freeze, disconnect, "
+                    "reflex, and on the wire board board_reset, cable_pull and garbage (bit flips on the line); "
+                    "parameters probability=P (per sample for drop and late, per byte for garbage, per window "
+                    "otherwise) and delay_s=D (late, required); e.g. 0:finger_camera:late:2.0:1.0:delay_s=0.05); "
+                    "repeatable. "
+                    "Every injected fault is logged in its trial's log")  # fmt: skip
     ev.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     ev.set_defaults(func=_cmd_eval)
 

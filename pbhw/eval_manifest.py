@@ -7,13 +7,19 @@ A run directory holds::
     trials/<task>/<method>/<ablation>/trial_000.h5   one durable log per finished trial
     results.json, report.md, plots/*.png             written when the run completes
 
-A trial counts as done when its final ``.h5`` exists and reads back (the logs are renamed
-into place only after an fsync; see :mod:`pbhw.trial_log`); a leftover ``.h5.partial`` is the
-interrupted trial, deleted and redone on resume. The fingerprint is a hash of the config, so
-an output directory that holds a different run is refused. The config includes a digest of
-every policy artifact the run uses: retrained policies are a different run (a new default
-output folder), and resuming a run whose artifacts changed since it started is refused rather
-than mixing trials of two policies.
+    set_aside/...                                 trial logs found unreadable or inconsistent
+
+A trial counts as done when its final ``.h5`` exists, matches the SHA-256 digest the manifest
+recorded when the trial finished, reads back (every dataset carries HDF5's Fletcher-32
+checksum) and belongs to this run (its ``run_fingerprint`` attribute). A log that fails any of
+these is moved to ``set_aside/`` (never deleted), reported, and redone; a leftover
+``.h5.partial`` is the interrupted trial, deleted and redone.
+
+The fingerprint is a hash of everything that determines the results: the options, the rig
+config's *contents* (as resolved and validated, not its path), the calibration files' contents,
+every policy artifact's digest and the source code's digest. A new run in a folder that holds
+another is refused; resuming a run whose inputs changed since it started is refused, naming
+what differs, rather than mixing trials of two configurations.
 """
 
 from __future__ import annotations
@@ -31,11 +37,14 @@ from pbhw.errors import PbhwError
 from pbhw.eval_protocol import ProtocolConfig, TrialSpec, trial_key
 from pbhw.provenance import git_commit
 from pbhw.rig_config import FaultConfig
-from pbhw.trial_log import PARTIAL_SUFFIX, TrialLogError, read_trial
+from pbhw.trial_log import PARTIAL_SUFFIX, TrialLogError, file_digest, read_trial
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "pbhw-eval-run"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
+SET_ASIDE = "set_aside"
+MAX_TRIALS = 10_000
+"""Trials per group at most (a run plans every trial up front)."""
 
 
 class RunDirError(PbhwError):
@@ -69,6 +78,9 @@ class EvalConfig:
         policies_dir: Trained policies (None: the shipped ones).
         calibration_dir: Camera calibrations (None: sim ground truth).
         policy_digests: ``("method/task", sha256 prefix)`` of each policy artifact used.
+        rig_digest: SHA-256 prefix of the resolved, validated rig config (its contents).
+        calibration_digests: ``(file name, sha256 prefix)`` of each file in ``calibration_dir``.
+        code_digest: SHA-256 prefix of the pbhw source files (:func:`pbhw.provenance.source_digest`).
     """
 
     rig: str
@@ -82,6 +94,9 @@ class EvalConfig:
     policies_dir: str | None = None
     calibration_dir: str | None = None
     policy_digests: tuple[tuple[str, str], ...] = ()
+    rig_digest: str = ""
+    calibration_digests: tuple[tuple[str, str], ...] = ()
+    code_digest: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -101,6 +116,9 @@ class EvalConfig:
                 policies_dir=data.get("policies_dir"),
                 calibration_dir=data.get("calibration_dir"),
                 policy_digests=tuple((str(k), str(v)) for k, v in data.get("policy_digests", ())),
+                rig_digest=str(data["rig_digest"]),
+                calibration_digests=tuple((str(k), str(v)) for k, v in data["calibration_digests"]),
+                code_digest=str(data["code_digest"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RunDirError(f"malformed run config in the manifest ({exc})") from exc
@@ -117,6 +135,7 @@ class EvalConfig:
     def specs(self, run_dir: Path) -> list[TrialSpec]:
         """Every planned trial, in order."""
         out = []
+        fingerprint = self.fingerprint
         for task, method, ablation in self.groups():
             for i in range(self.trials):
                 out.append(
@@ -132,6 +151,7 @@ class EvalConfig:
                         faults=tuple(f.fault for f in self.faults if f.trial == i),
                         policies_dir=self.policies_dir,
                         calibration_dir=self.calibration_dir,
+                        run_fingerprint=fingerprint,
                     )
                 )
         return out
@@ -151,13 +171,45 @@ def write_json_atomic(path: Path, data: Any) -> None:
     write_text_durably(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
 
 
+REQUIRED_TRIAL_ATTRS: dict[str, type | tuple[type, ...]] = {
+    "task": str,
+    "method": str,
+    "ablation": str,
+    "trial": int,
+    "run_fingerprint": str,
+    "success": (bool, int),
+    "cause": str,
+    "duration_s": (float, int),
+    "max_accel_m_s2": list,
+}
+"""Attributes every finished trial log has, and their types (what the report reads)."""
+
+
+@dataclass(frozen=True)
+class SetAside:
+    """A trial log moved out of the way on resume: where it went and why."""
+
+    key: str
+    moved_to: Path
+    reason: str
+
+
 @dataclass
 class RunDir:
-    """A run directory and its manifest."""
+    """A run directory and its manifest.
+
+    Attributes:
+        digests: ``trial key -> SHA-256`` of each finished trial's log, as recorded when it
+            finished; verified on resume and before every report.
+        set_aside: The logs :meth:`completed` moved aside in this session.
+    """
 
     path: Path
     config: EvalConfig
     commit: str
+    digests: dict[str, str] = field(default_factory=dict)
+    set_aside: list[SetAside] = field(default_factory=list)
+    rig_config: dict[str, Any] = field(default_factory=dict)
 
     @property
     def manifest_path(self) -> Path:
@@ -174,13 +226,21 @@ class RunDir:
                 "commit": self.commit,
                 "status": status,
                 "config": self.config.to_json(),
+                "rig_config": self.rig_config,
                 "trials": {s.key: str(Path(s.log_path).relative_to(self.path)) for s in specs},
+                "digests": self.digests,
+                "set_aside": [
+                    {"key": a.key, "moved_to": str(a.moved_to.relative_to(self.path)), "reason": a.reason}
+                    for a in self.set_aside
+                ],
             },
         )
 
     @classmethod
-    def create(cls, path: Path, config: EvalConfig) -> RunDir:
+    def create(cls, path: Path, config: EvalConfig, rig_config: dict[str, Any] | None = None) -> RunDir:
         """A new run in ``path``; refuses a directory that already holds a run."""
+        if path.exists() and not path.is_dir():
+            raise RunDirError(f"{path} exists and is not a directory; choose another --out")
         if (path / MANIFEST).exists():
             other = read_manifest(path)
             if other.get("fingerprint") == config.fingerprint:
@@ -192,41 +252,123 @@ class RunDir:
         if path.exists() and any(path.iterdir()):
             raise RunDirError(f"{path} is not empty and holds no pbhw run manifest; choose another --out")
         path.mkdir(parents=True, exist_ok=True)
-        run = cls(path, config, git_commit())
+        run = cls(path, config, git_commit(), rig_config=dict(rig_config or {}))
         run.write_manifest("running")
         return run
 
     @classmethod
     def open(cls, path: Path) -> RunDir:
         """An existing run, to resume."""
+        if not path.is_dir():
+            raise RunDirError(f"{path} is not a directory holding a pbhw run")
         if not (path / MANIFEST).exists():
             raise RunDirError(f"{path} holds no pbhw run ({MANIFEST} not found)")
         data = read_manifest(path)
+        if data.get("format_version") != MANIFEST_VERSION:
+            raise RunDirError(
+                f"{path / MANIFEST}: format version {data.get('format_version')!r}, this pbhw reads "
+                f"{MANIFEST_VERSION} (the run was made by another pbhw version); start a new run"
+            )
         config = EvalConfig.from_json(data.get("config", {}))
         if data.get("fingerprint") != config.fingerprint:
             raise RunDirError(f"{path / MANIFEST}: fingerprint does not match its config (edited by hand?)")
-        return cls(path, config, str(data.get("commit", "unknown")))
+        digests = data.get("digests", {})
+        if not isinstance(digests, dict):
+            raise RunDirError(f"{path / MANIFEST}: 'digests' must be a table of trial key -> SHA-256")
+        rig_config = data.get("rig_config", {})
+        return cls(
+            path, config, str(data.get("commit", "unknown")), {str(k): str(v) for k, v in digests.items()},
+            rig_config=rig_config if isinstance(rig_config, dict) else {},
+        )  # fmt: skip
+
+    def record(self, key: str, log_path: str | Path) -> None:
+        """Note a finished trial's log digest in the manifest (durably)."""
+        self.digests[key] = file_digest(log_path)
+        self.write_manifest("running")
+
+    def check_log(self, spec: TrialSpec) -> str:
+        """Why the finished log of ``spec`` cannot be kept ('' when it can): digest, readability
+        (HDF5 checksums included), required attributes, and that it is this trial of this run."""
+        log = Path(spec.log_path)
+        expected = self.digests.get(spec.key)
+        if expected is not None and file_digest(log) != expected:
+            return "its SHA-256 differs from the one recorded when the trial finished (changed or corrupted since)"
+        try:
+            attrs = read_trial(log)["attrs"]
+        except TrialLogError as exc:
+            return f"unreadable: {exc}"
+        for name, kind in REQUIRED_TRIAL_ATTRS.items():
+            if name not in attrs:
+                return f"attribute {name!r} is missing"
+            if not isinstance(attrs[name], kind):
+                return f"attribute {name!r} is {type(attrs[name]).__name__} {attrs[name]!r}"
+        if attrs["run_fingerprint"] != self.config.fingerprint:
+            return f"it belongs to another run (fingerprint {attrs['run_fingerprint']})"
+        found = trial_key(attrs["task"], attrs["method"], attrs["ablation"], int(attrs["trial"]))
+        if found != spec.key:
+            return f"it holds trial {found}"
+        return ""
 
     def completed(self) -> set[str]:
-        """Keys of the trials whose final logs exist and read back; removes leftovers of an
-        interrupted trial (``.h5.partial``) and unreadable logs, which are then redone."""
+        """Keys of the trials whose final logs pass :meth:`check_log`. Leftovers of an
+        interrupted trial (``.h5.partial``) are deleted; every other log that fails the check
+        is moved to ``set_aside/`` (listed in :attr:`set_aside` and the manifest) and redone.
+        A valid log the manifest has no digest for (the run was killed between the trial's
+        rename and the manifest update) is kept and its digest recorded."""
         done: set[str] = set()
         for partial in self.path.glob(f"trials/**/*{PARTIAL_SUFFIX}"):
             partial.unlink()
+        changed = False
         for spec in self.config.specs(self.path):
             log = Path(spec.log_path)
             if not log.exists():
+                if self.digests.pop(spec.key, None) is not None:
+                    changed = True
                 continue
-            try:
-                attrs = read_trial(log)["attrs"]
-            except TrialLogError:
-                log.unlink()
+            reason = self.check_log(spec)
+            if reason:
+                self._move_aside(spec, reason)
+                self.digests.pop(spec.key, None)
+                changed = True
                 continue
-            if trial_key(attrs["task"], attrs["method"], attrs["ablation"], int(attrs["trial"])) == spec.key:
-                done.add(spec.key)
-            else:
-                log.unlink()
+            if spec.key not in self.digests:
+                self.digests[spec.key] = file_digest(log)
+                changed = True
+            done.add(spec.key)
+        if changed:
+            self.write_manifest("running")
         return done
+
+    def _move_aside(self, spec: TrialSpec, reason: str) -> None:
+        log = Path(spec.log_path)
+        target = self.path / SET_ASIDE / log.relative_to(self.path)
+        n = 1
+        while target.exists():
+            target = target.with_name(f"{log.stem}.{n}{log.suffix}")
+            n += 1
+        target.parent.mkdir(parents=True, exist_ok=True)
+        log.replace(target)
+        self.set_aside.append(SetAside(spec.key, target, reason))
+
+    def verify(self) -> None:
+        """Before a report: every planned trial's log exists and matches its recorded digest.
+
+        Raises:
+            RunDirError: naming the trials that do not, and how to redo them.
+        """
+        bad = []
+        for spec in self.config.specs(self.path):
+            expected = self.digests.get(spec.key)
+            log = Path(spec.log_path)
+            if expected is None or not log.exists():
+                bad.append(f"{spec.key} (no recorded log)")
+            elif file_digest(log) != expected:
+                bad.append(f"{spec.key} (log changed since it was recorded)")
+        if bad:
+            shown = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+            raise RunDirError(
+                f"{self.path}: {shown}; `pbhw eval --resume {self.path}` sets such logs aside and redoes them"
+            )
 
 
 def read_manifest(path: Path) -> dict[str, Any]:

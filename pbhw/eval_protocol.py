@@ -35,6 +35,7 @@ An interrupt (the stop flag, set by Ctrl-C) brakes the arm through the safety la
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tempfile
 import threading
@@ -46,8 +47,9 @@ from typing import Any
 import numpy as np
 
 from pbhw.blending_state import ENTRIES, SIZES, AblationMask, BlendingState, Entry
+from pbhw.config import check, param
 from pbhw.demo import min_jerk
-from pbhw.errors import ArmError, DeviceError, PbhwError, ReflexError
+from pbhw.errors import ArmError, ConfigError, DeviceError, PbhwError, ReflexError
 from pbhw.kinematics import ArmDynamics
 from pbhw.metrics import TrialOutcome, max_abs_acceleration
 from pbhw.osc import CartesianAccelerationController
@@ -82,7 +84,9 @@ class _TrialAbortError(Exception):
 
 @dataclass(frozen=True)
 class ProtocolConfig:
-    """Timing and motion parameters of the protocol (times in [s], lengths in [m]).
+    """Timing and motion parameters of the protocol (times in [s], lengths in [m]), validated on
+    construction: a value out of its range (NaN included) is a ConfigError naming the field
+    (``protocol.time_limit_s``) and the range.
 
     Attributes:
         policy_period_s: Period of sensing + policy steps (the torque loop runs every tick).
@@ -101,19 +105,26 @@ class ProtocolConfig:
         kp_per_s2, kd_per_s: Path-tracking gains of the move and retract phases.
     """
 
-    policy_period_s: float = 0.01
-    time_limit_s: float = 10.0
-    success_hold_s: float = 0.5
-    move_speed_m_s: float = 0.25
-    min_move_s: float = 1.0
-    settle_s: float = 0.2
-    retract_m: float = 0.05
-    retract_s: float = 0.5
-    reset_timeout_s: float = 120.0
-    stale_reward_s: float = 1.0
-    brake_s: float = 1.0
-    kp_per_s2: float = 100.0
-    kd_per_s: float = 20.0
+    policy_period_s: float = param(0.01, bounds=(0.001, 1.0))
+    time_limit_s: float = param(10.0, bounds=(0.01, 3600.0))
+    success_hold_s: float = param(0.5, bounds=(0.0, 60.0))
+    move_speed_m_s: float = param(0.25, bounds=(0.01, 1.0))
+    min_move_s: float = param(1.0, bounds=(0.1, 60.0))
+    settle_s: float = param(0.2, bounds=(0.0, 10.0))
+    retract_m: float = param(0.05, bounds=(0.0, 0.3))
+    retract_s: float = param(0.5, bounds=(0.05, 10.0))
+    reset_timeout_s: float = param(120.0, bounds=(1.0, 3600.0))
+    stale_reward_s: float = param(1.0, bounds=(0.01, 60.0))
+    brake_s: float = param(1.0, bounds=(0.01, 10.0))
+    kp_per_s2: float = param(100.0, bounds=(0.0, 1e4))
+    kd_per_s: float = param(20.0, bounds=(0.0, 1e3))
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"protocol.{f.name}", f"expected a number, got {value!r}")
+        check(self, "protocol")
 
 
 @dataclass(frozen=True)
@@ -130,6 +141,8 @@ class TrialSpec:
         faults: Mock faults injected into this trial only (sim; times from the trial start).
         policies_dir: Where trained policy artifacts live (None: the shipped ones).
         calibration_dir: Camera calibrations (None: sim writes ground-truth ones to a temp dir).
+        run_fingerprint: The fingerprint of the run the trial belongs to (written into its log,
+            so a resumed run recognises a log of another run).
     """
 
     task: str
@@ -143,6 +156,7 @@ class TrialSpec:
     faults: tuple[FaultConfig, ...] = ()
     policies_dir: str | None = None
     calibration_dir: str | None = None
+    run_fingerprint: str = ""
 
     @property
     def trial_seed(self) -> int:
@@ -288,6 +302,8 @@ class TrialRunner:
                 "seed": spec.run_seed,
                 "trial_seed": spec.trial_seed,
                 "rig": spec.rig,
+                "run_fingerprint": spec.run_fingerprint,
+                "config_json": asdict(rig.config),
                 "protocol": asdict(spec.protocol),
                 "primitives": list(policy.primitives),
                 "interventions": list(INTERVENTIONS),
@@ -302,6 +318,7 @@ class TrialRunner:
         self._last_reward: RewardSample | None = None
         self._q_posture = np.zeros(7)
         self._R_ref = np.eye(3)
+        self._sensing: Any = None
 
     # -- one control tick --------------------------------------------------------------------
     def _read(self) -> RobotState:
@@ -494,6 +511,7 @@ class TrialRunner:
         with tempfile.TemporaryDirectory(prefix="pbhw-calib-") as tmp:
             try:
                 sensing = SensingPipeline(self.rig, spec.calibration_dir or tmp)
+                self._sensing = sensing
             except DeviceError as exc:  # e.g. the board did not acknowledge its LED pattern (reset, cable out)
                 raise _TrialAbortError("sensor_fault", f"sensing set-up: {type(exc).__name__}: {exc}") from exc
         policy_every = max(1, round(cfg.policy_period_s / self.dt))
@@ -687,6 +705,9 @@ class TrialRunner:
             "safety_counts": dict(self.safety.counts),
             "sim_s": float(self._last_state.time - sim0),
             "board_counters": self._board_report(),
+            "faults": self._log_faults(sim0, self._last_state.time),
+            "device_counters": self._device_counters(),
+            "sensing_counters": {} if self._sensing is None else asdict(self._sensing.counters),
             "arm_recovered": not unrecovered,
         }
         path = self.log.close(**record_attrs)
@@ -694,6 +715,32 @@ class TrialRunner:
             spec.key, outcome, detail, str(path), time.perf_counter() - wall0, self._last_state.time - sim0,
             arm_recovered=not unrecovered,
         )  # fmt: skip
+
+    def _log_faults(self, t0_s: float, t1_s: float) -> list[dict[str, Any]]:
+        """Every injected fault's window within the trial [t0_s, t1_s] (rig time) as
+        ``fault:start`` / ``fault:end`` events; returns the faults' settings (for the attrs)."""
+        faults = self.rig.config.faults
+        for f in faults:
+            what = f"{f.device}:{f.kind} probability {f.probability}" + (
+                f" delay {f.delay_s} s" if f.kind == "late" else ""
+            )
+            end_s = f.start_s + f.duration_s
+            if f.start_s <= t1_s:
+                self.log.event(max(t0_s, f.start_s), "fault:start", what)
+            if end_s <= t1_s:
+                self.log.event(end_s, "fault:end", what)
+        return [asdict(f) for f in faults]
+
+    def _device_counters(self) -> dict[str, dict[str, int]]:
+        """Each camera's and the arm's counters now (frames, dropped, frozen, ...), by device."""
+        out: dict[str, dict[str, int]] = {}
+        for name in ("arm", "finger_camera", "fixed_camera"):
+            try:
+                counters = getattr(self.rig, name).health().counters
+            except DeviceError:
+                continue
+            out[name] = {k: int(v) for k, v in counters.items()}
+        return out
 
     def _board_report(self) -> dict[str, int]:
         """The board's counters now; a driver's link outages (``outages()``) go to the events."""

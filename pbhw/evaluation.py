@@ -11,14 +11,16 @@ For every task x method x ablation it runs ``trials`` trials of the protocol
 * **Parallelism**: sim trials run in ``workers`` processes (``spawn``; each opens its own
   rig per trial), or on a Ray cluster (``ray_address``) with the same trial function. The
   bench rig runs one trial at a time on one rig.
-* **Interrupts**: Ctrl-C sets a stop flag every running trial checks each tick; the arm is
+* **Interrupts**: Ctrl-C (or SIGTERM) sets a stop flag every running trial checks each tick; the arm is
   braked through the safety layer, the interrupted trial is not recorded, and
   :class:`EvalInterruptedError` is raised; ``--resume DIR`` continues the run.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import logging
 import multiprocessing
 import os
@@ -34,10 +36,12 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from pbhw.blending_state import AblationMask
+from pbhw.config import check
 from pbhw.errors import ConfigError, PbhwError
-from pbhw.eval_manifest import EvalConfig, InjectedFault, RunDir
+from pbhw.eval_manifest import MAX_TRIALS, EvalConfig, InjectedFault, RunDir
 from pbhw.eval_protocol import ProtocolConfig, TrialInterruptedError, TrialRecord, TrialSpec, run_sim_trial, run_trial
 from pbhw.policy import PAPER_METHODS, artifact_paths, check_method, default_policies_dir, load_policy
+from pbhw.provenance import source_digest
 from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, TASKS, FaultConfig
 
 __all__ = [
@@ -86,23 +90,55 @@ class StopFlag(Protocol):
     def set(self) -> None: ...
 
 
+FAULT_SYNTAX = "TRIAL:DEVICE:KIND[:START_S[:DURATION_S]][:probability=P][:delay_s=D]"
+
+
 def parse_fault(text: str) -> InjectedFault:
-    """``TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]`` (times in seconds from the trial's start),
-    e.g. ``1:arm:reflex:2.5`` or ``0:board:disconnect:2.0``."""
-    parts = text.split(":")
-    if not 3 <= len(parts) <= 5:
-        raise ConfigError("fault", f"{text!r}: expected TRIAL:DEVICE:KIND[:START_S[:DURATION_S]]")
+    """A ``--fault``: ``TRIAL:DEVICE:KIND[:START_S[:DURATION_S]][:probability=P][:delay_s=D]``
+    (times in seconds of rig time from the trial's start), e.g. ``1:arm:reflex:2.5``,
+    ``0:board:disconnect:2.0:0.5`` or ``0:finger_camera:late:2.0:1.0:delay_s=0.05``.
+
+    Every field is validated here (ranges, and ``late`` needs a ``delay_s`` > 0); whether the
+    kind applies to the device on the run's rig is checked by :func:`make_config`.
+    """
+    head, options = [], {}
+    for part in text.split(":"):
+        if "=" in part:
+            key, _, value = part.partition("=")
+            if key not in ("probability", "delay_s"):
+                raise ConfigError("fault", f"{text!r}: unknown parameter {key!r}; valid: probability, delay_s")
+            options[key] = value
+        elif options:
+            raise ConfigError("fault", f"{text!r}: positional fields come before key=value ones ({FAULT_SYNTAX})")
+        else:
+            head.append(part)
+    if not 3 <= len(head) <= 5:
+        raise ConfigError("fault", f"{text!r}: expected {FAULT_SYNTAX}")
     try:
-        trial = int(parts[0])
-        start = float(parts[3]) if len(parts) > 3 else 0.0
-        duration = float(parts[4]) if len(parts) > 4 else 1e9
+        trial = int(head[0])
+        numbers = {
+            "start_s": float(head[3]) if len(head) > 3 else 0.0,
+            "duration_s": float(head[4]) if len(head) > 4 else 1e9,
+            **{k: float(v) for k, v in options.items()},
+        }
     except ValueError:
-        raise ConfigError("fault", f"{text!r}: TRIAL must be an integer and times numbers") from None
-    if parts[1] not in FAULT_DEVICES:
+        raise ConfigError("fault", f"{text!r}: TRIAL must be an integer, times and parameters numbers") from None
+    if trial < 0:
+        raise ConfigError("fault", f"{text!r}: TRIAL must be >= 0, got {trial}")
+    if head[1] not in FAULT_DEVICES:
         raise ConfigError("fault", f"{text!r}: device must be one of {list(FAULT_DEVICES)}")
-    if parts[2] not in FAULT_KINDS:
+    if head[2] not in FAULT_KINDS:
         raise ConfigError("fault", f"{text!r}: kind must be one of {list(FAULT_KINDS)}")
-    return InjectedFault(trial, FaultConfig(device=parts[1], kind=parts[2], start_s=start, duration_s=duration))
+    fault = FaultConfig(device=head[1], kind=head[2], **numbers)
+    try:
+        check(fault)
+    except ConfigError as exc:
+        raise ConfigError(f"fault.{exc.field}", f"{text!r}: {str(exc).split(': ', 1)[1]}") from None
+    if fault.kind == "late" and fault.delay_s <= 0.0:
+        raise ConfigError("fault.delay_s", f"{text!r}: a late fault needs delay_s > 0 (e.g. ...:delay_s=0.05)")
+    if fault.kind != "late" and "delay_s" in options:
+        raise ConfigError("fault.delay_s", f"{text!r}: delay_s applies to late faults only")
+    return InjectedFault(trial, fault)
 
 
 def _expand(values: list[str] | tuple[str, ...], every: tuple[str, ...], what: str) -> tuple[str, ...]:
@@ -131,9 +167,12 @@ def make_config(
 ) -> EvalConfig:
     """A validated run config (``all`` expands tasks and methods; masks are canonicalised).
 
+    The rig config is resolved and validated here, with the faults applied, for every task:
+    whatever a trial would refuse is refused before the run folder is made.
+
     Raises:
-        ConfigError: unknown task, trial count < 1, bad mask, bad fault; PolicyError: unknown
-        method.
+        ConfigError: unknown task, trial count out of range, bad mask, bad fault, a rig config
+        or calibration folder that cannot be used; PolicyError: unknown method.
     """
     task_list = _expand(tasks, TASKS, "task")
     for t in task_list:
@@ -142,14 +181,15 @@ def make_config(
     method_list = _expand(methods, PAPER_METHODS, "method")
     for m in method_list:
         check_method(m)
-    if trials < 1:
-        raise ConfigError("trials", f"must be >= 1, got {trials}")
+    if not 1 <= trials <= MAX_TRIALS:
+        raise ConfigError("trials", f"must be in [1, {MAX_TRIALS}], got {trials}")
     if seed < 0:
         raise ConfigError("seed", f"must be >= 0, got {seed}")
     masks = tuple(dict.fromkeys(str(AblationMask.parse(a)) for a in ablations)) or ("all",)
     for f in faults:
         if not 0 <= f.trial < trials:
             raise ConfigError("fault", f"trial index {f.trial} is outside 0..{trials - 1}")
+    rig_json = resolved_rig_config(str(rig), task_list, faults)
     return EvalConfig(
         rig=str(rig),
         tasks=task_list,
@@ -162,7 +202,38 @@ def make_config(
         policies_dir=policies_dir,
         calibration_dir=calibration_dir,
         policy_digests=policy_digests(task_list, method_list, policies_dir),
+        rig_digest=_digest(json.dumps(rig_json, sort_keys=True).encode()),
+        calibration_digests=calibration_digests(calibration_dir),
+        code_digest=source_digest(),
     )
+
+
+def _digest(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def resolved_rig_config(rig: str, tasks: tuple[str, ...], faults: tuple[InjectedFault, ...] = ()) -> dict[str, Any]:
+    """The rig config a run's trials use (``rig`` resolved and validated, as a JSON-able dict),
+    after checking it for every task with the injected faults applied (what each trial does)."""
+    from pbhw.rig import check_rig_config, resolve_config
+
+    config = resolve_config(rig)
+    fault_configs = tuple(f.fault for f in faults)
+    for task in tasks:
+        trial_config = config.replace(task=task, faults=tuple(config.faults) + fault_configs)
+        check_rig_config(trial_config)
+    plain: dict[str, Any] = json.loads(json.dumps(dataclasses.asdict(config)))  # as the manifest holds it
+    return plain
+
+
+def calibration_digests(calibration_dir: str | None) -> tuple[tuple[str, str], ...]:
+    """``(file name, sha256 prefix)`` of every file in the calibration folder (sorted)."""
+    if calibration_dir is None:
+        return ()
+    folder = Path(calibration_dir)
+    if not folder.is_dir():
+        raise ConfigError("calibration", f"{folder} is not a folder of calibration files")
+    return tuple((p.name, _digest(p.read_bytes())) for p in sorted(folder.iterdir()) if p.is_file())
 
 
 def policy_digests(
@@ -180,16 +251,50 @@ def policy_digests(
     return tuple(out)
 
 
-def check_artifacts_unchanged(config: EvalConfig, where: str | Path) -> None:
-    """Refuse to resume a run whose policy artifacts changed since it started."""
-    now, then = dict(policy_digests(config.tasks, config.methods, config.policies_dir)), dict(config.policy_digests)
-    changed = sorted(k for k in now.keys() | then.keys() if now.get(k) != then.get(k))
-    if changed:
+def check_inputs_unchanged(run: RunDir, where: str | Path) -> None:
+    """Refuse to resume a run whose inputs changed since it started: the rig config's contents,
+    the calibration files, the policy artifacts or the source code. The error names each."""
+    config = run.config
+    now = dataclasses.replace(
+        config,
+        policy_digests=policy_digests(config.tasks, config.methods, config.policies_dir),
+        rig_digest=_digest(json.dumps(resolved_rig_config(config.rig, ()), sort_keys=True).encode()),
+        calibration_digests=calibration_digests(config.calibration_dir),
+        code_digest=source_digest(),
+    )
+    differences = []
+    if now.rig_digest != config.rig_digest:
+        keys = _changed_keys(run.rig_config, resolved_rig_config(config.rig, ()))
+        differences.append(f"the rig config {config.rig} ({', '.join(keys) or 'contents'})")
+    for what, old, new in (
+        ("calibration files", config.calibration_digests, now.calibration_digests),
+        ("policy artifacts", config.policy_digests, now.policy_digests),
+    ):
+        before, after = dict(old), dict(new)
+        changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+        if changed:
+            differences.append(f"the {what} ({', '.join(changed)})")
+    if now.code_digest != config.code_digest:
+        differences.append(f"the pbhw source code (the run started at commit {run.commit})")
+    if differences:
         raise ConfigError(
-            "policies",
-            f"the policy artifacts of {where} changed since the run started ({', '.join(changed)}); "
-            "its finished trials belong to the old policies: start a new run (another --out)",
+            "resume",
+            f"{where}: changed since the run started: {'; '.join(differences)}. Its finished trials belong to "
+            "the old inputs: start a new run (another --out), or restore them to resume",
         )
+
+
+def _changed_keys(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested dicts, with old -> new values."""
+    out = []
+    for key in sorted(old.keys() | new.keys()):
+        a, b = old.get(key), new.get(key)
+        path = f"{prefix}{key}"
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(_changed_keys(a, b, path + "."))
+        elif a != b:
+            out.append(f"{path} {a!r} -> {b!r}")
+    return out
 
 
 def check_policies(config: EvalConfig) -> None:
@@ -233,7 +338,8 @@ def _worker_init(stop: Any, parent_pid: int) -> None:
     """Worker process setup: the main process decides about Ctrl-C and sets ``stop``."""
     global _WORKER_STOP
     _die_with_parent(parent_pid)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
     _quiet_safety_log()
     _WORKER_STOP = stop
 
@@ -246,9 +352,13 @@ def _worker_trial(spec: TrialSpec) -> TrialRecord | None:
         return None
 
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""Signals that stop a run as Ctrl-C does: braking the arm, the interrupted trial not recorded."""
+
+
 @contextmanager
 def _sigint_sets(stop: StopFlag) -> Iterator[None]:
-    """While inside, Ctrl-C sets ``stop`` (a second Ctrl-C raises KeyboardInterrupt)."""
+    """While inside, Ctrl-C or SIGTERM sets ``stop`` (a second one raises KeyboardInterrupt)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -257,13 +367,15 @@ def _sigint_sets(stop: StopFlag) -> Iterator[None]:
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()
-        print("\npbhw eval: stopping (braking the arm); Ctrl-C again to force", file=sys.stderr)
+        name = signal.Signals(signum).name
+        print(f"\npbhw eval: {name}: stopping (braking the arm); Ctrl-C again to force", file=sys.stderr)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 ProgressFn = Callable[[TrialRecord], None]
@@ -387,6 +499,20 @@ class _Progress:
             self._bar.update(self._task, advance=1, status=self._status(last))
 
 
+def _close_failed_run(run: RunDir, created: bool, status: str) -> None:
+    """After an error: a run folder made by this call that holds no trial is removed (it only
+    held the manifest); otherwise the manifest says what happened."""
+    if created and not run.digests and not any(run.path.glob("trials/**/*.h5")):
+        run.manifest_path.unlink(missing_ok=True)
+        for folder in sorted((p for p in run.path.rglob("*") if p.is_dir()), reverse=True):
+            if not any(folder.iterdir()):
+                folder.rmdir()
+        if not any(run.path.iterdir()):
+            run.path.rmdir()
+        return
+    run.write_manifest(status)
+
+
 def default_workers() -> int:
     """Sim worker processes by default: one per CPU this process may run on."""
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
@@ -426,24 +552,29 @@ def run_evaluation(
         raise ConfigError("workers", f"must be >= 1, got {workers}")
     if not logging.getLogger().isEnabledFor(logging.DEBUG):
         _quiet_safety_log()
+    created = False
     if resume is not None:
         run = RunDir.open(Path(resume))
         if config is not None and config.fingerprint != run.config.fingerprint:
             raise RunDirError(f"{resume} holds a different run than the options given; resume it without them")
-        check_artifacts_unchanged(run.config, resume)
+        check_inputs_unchanged(run, resume)
+        config = run.config
     else:
         if config is None or out_dir is None:
             raise ConfigError("out", "a new run needs a config and an output directory")
-        check_policies(config)
-        run = RunDir.create(Path(out_dir), config)
-    config = run.config
     check_policies(config)
     bench = _rig_kind(config) != "sim"
     if workers is None:
         workers = 1 if bench else default_workers()
     if bench and (workers > 1 or ray_address):
         raise ConfigError("workers", "the bench rig runs one trial at a time (no --workers/--ray)")
+    if resume is None:
+        assert out_dir is not None
+        run = RunDir.create(Path(out_dir), config, rig_config=resolved_rig_config(config.rig, ()))
+        created = True
     done = run.completed()
+    for aside in run.set_aside:
+        print_fn(f"pbhw eval: {aside.key}: {aside.reason}; moved to {aside.moved_to}, to be redone")
     specs = config.specs(run.path)
     todo = [s for s in specs if s.key not in done]
     successes = sum(bool(read_trial(s.log_path)["attrs"]["success"]) for s in specs if s.key in done)
@@ -451,19 +582,30 @@ def run_evaluation(
         print_fn(f"pbhw eval: resuming {run.path}: {len(done)}/{len(specs)} trials kept, {len(todo)} to run")
     wall0 = time.perf_counter()
     progress = _Progress(len(specs), len(done), successes, quiet)
-    with progress:
-        if not todo:
-            completed = True
-        elif ray_address:
-            completed = _run_ray(todo, ray_address, progress.update)
-        elif workers > 1 and not bench:
-            completed = _run_pool(todo, min(workers, len(todo)), progress.update)
-        else:
-            stop = threading.Event()
-            with _sigint_sets(stop):
-                completed = _run_local(todo, stop, progress.update, bench, config)
+
+    def on_done(record: TrialRecord) -> None:
+        run.record(record.key, record.log_path)
+        progress.update(record)
+
+    try:
+        with progress:
+            if not todo:
+                completed = True
+            elif ray_address:
+                completed = _run_ray(todo, ray_address, on_done)
+            elif workers > 1 and not bench:
+                completed = _run_pool(todo, min(workers, len(todo)), on_done)
+            else:
+                stop = threading.Event()
+                with _sigint_sets(stop):
+                    completed = _run_local(todo, stop, on_done, bench, config)
+    except BaseException as exc:
+        _close_failed_run(run, created, f"failed: {type(exc).__name__}: {exc}")
+        raise
     if not completed:
+        run.write_manifest("interrupted")
         raise EvalInterruptedError(run.path, progress.done, len(specs))
+    run.verify()
     wall = time.perf_counter() - wall0
     files = write_all(run, plots=plots, wall_s=wall)
     run.write_manifest("complete")

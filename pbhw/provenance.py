@@ -10,6 +10,9 @@ command line.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.util
 import shlex
 import subprocess
 import sys
@@ -47,3 +50,32 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return sha + ("+dirty" if dirty else "")
+
+
+_SOURCE_PACKAGES = ("pbhw", "pbhw.sim", "pbhw.drivers", "pbhw.calibration")
+_SOURCE_SUFFIXES = (".py", ".toml", ".xml")
+
+
+@functools.cache
+def source_digest() -> str:
+    """SHA-256 prefix of the installed pbhw source (its ``.py``, ``.toml`` and ``.xml`` files,
+    by package-relative path and contents): the code version an evaluation run fingerprints.
+
+    Unlike the git commit it covers uncommitted edits, and it exists in an installed wheel. Policy
+    artifacts are not part of it (runs digest the ones they use).
+    """
+    h = hashlib.sha256()
+    for name in _SOURCE_PACKAGES:
+        spec = importlib.util.find_spec(name)
+        if spec is None or not spec.submodule_search_locations:
+            continue
+        for root in spec.submodule_search_locations:
+            base = Path(root)
+            for path in sorted(p for p in base.rglob("*") if p.suffix in _SOURCE_SUFFIXES and p.is_file()):
+                rel = path.relative_to(base)
+                if "__pycache__" in rel.parts or (name == "pbhw" and rel.parts[0] in ("sim", "drivers", "calibration")):
+                    continue
+                h.update(f"{name}/{rel.as_posix()}\0".encode())
+                h.update(path.read_bytes())
+                h.update(b"\0")
+    return h.hexdigest()[:16]

@@ -183,7 +183,7 @@ def test_retrained_policies_are_a_new_run_and_resuming_across_them_is_refused(tm
     artifact.write_bytes(artifact.read_bytes() + b"\0")  # "retrained"
     retrained = make_config(methods=["baseline1"], trials=1, policies_dir=str(policies))
     assert retrained.fingerprint != config.fingerprint
-    with pytest.raises(ConfigError, match=r"changed since the run started \(baseline1/open_cap\)"):
+    with pytest.raises(ConfigError, match=r"since the run started: the policy artifacts \(baseline1/open_cap\)"):
         run_evaluation(resume=tmp_path / "run", quiet=True)
 
 
