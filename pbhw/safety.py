@@ -146,7 +146,7 @@ class SafetyLayer:
 
     def _check(self, state: RobotState) -> int:
         """:func:`~pbhw.osc_kernel.state_check` of ``state`` against the nominal box."""
-        return state_check(  # type: ignore[no-any-return]
+        return state_check(
             state.time,
             state.q,
             state.dq,
