@@ -27,6 +27,8 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
+import os
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -95,8 +97,33 @@ def finite_array(value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
 
 
 def write_calibration(path: str | Path, calib: CalibrationFile) -> Path:
-    """Write ``calib`` to ``path`` atomically."""
+    """Write ``calib`` to ``path`` atomically (replacing a file there: a calibration command's
+    own output)."""
     return write_text_durably(path, json.dumps(calib.to_json(), indent=2, allow_nan=False) + "\n")
+
+
+def create_calibration(path: str | Path, calib: CalibrationFile) -> bool:
+    """Write ``calib`` to ``path`` only if no file is there; True if written, False if one was
+    (it is left as it was). Atomic and exclusive: the complete file is written under a private
+    name and hard-linked to ``path``, so of two processes filling the same folder one wins and
+    neither replaces the other's file, nor a calibrated one."""
+    path = Path(path)
+    if path.exists():
+        return False
+    private = path.with_name(f".{path.name}.{uuid.uuid4().hex}.new")
+    write_calibration(private, calib)
+    try:
+        os.link(private, path)
+    except FileExistsError:
+        return False
+    finally:
+        private.unlink(missing_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # the new name is durable too
+    finally:
+        os.close(fd)
+    return True
 
 
 def load_calibration(

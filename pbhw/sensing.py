@@ -20,6 +20,7 @@ invalid and is counted; it never raises out of ``update``.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -41,6 +42,8 @@ from pbhw.samples import FloatArray, ImageSample, RobotState
 from pbhw.triangulation import TriangulationResult, TwoViewTriangulator
 
 PLANES = ("far", "near")
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -78,8 +81,9 @@ class SensingPipeline:
     Args:
         rig: The connected rig.
         calibration_dir: Folder with ``finger_camera.json`` and ``fixed_camera.json``. On the
-            sim rig, missing files are written from the simulator's ground truth; on the
-            bench they must exist (``pbhw calibrate``).
+            sim rig, a missing one is written from the simulator's ground truth (logged and
+            named in :attr:`calibration_filled`); a file that is there is used as it is and
+            never replaced. On the bench both must exist (``pbhw calibrate``).
         proximity: Proximity parameters. When ``calibration_dir`` holds the LED calibration
             (``finger_camera_led.json``, ``pbhw calibrate led``), its threshold, gain and blur
             replace these, and the finger camera's exposure, gain and white balance are locked
@@ -102,10 +106,16 @@ class SensingPipeline:
             led = load_led_threshold(led_path, rig=cfg.kind, width_px=cam.width_px, height_px=cam.height_px)
             proximity = led.proximity_config(proximity)
             rig.finger_camera.lock_exposure(led.exposure)
-        if rig.world is not None and not (finger_path.exists() and fixed_path.exists()):
-            from pbhw.sim.ground_truth_calibration import write_ground_truth_calibrations
+        self.calibration_filled: tuple[str, ...] = ()
+        """The camera calibration files (names in ``calibration_dir``) this pipeline wrote from
+        the sim's ground truth because they were missing; empty when none (and on the bench)."""
+        if rig.world is not None:
+            from pbhw.sim.ground_truth_calibration import METHOD, fill_missing_ground_truth_calibrations
 
-            write_ground_truth_calibrations(calibration_dir, rig.world.model, cfg)
+            filled = fill_missing_ground_truth_calibrations(calibration_dir, rig.world.model, cfg)
+            self.calibration_filled = tuple(p.name for p in filled.values())
+            for path in filled.values():
+                log.info("%s was missing: wrote the simulator's ground truth (method %s)", path, METHOD)
         self.triangulator = TwoViewTriangulator.from_files(
             finger_path,
             fixed_path,

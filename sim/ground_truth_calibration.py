@@ -28,8 +28,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from pbhw.calibration.calibration_file import CalibrationFile, CameraCalibration, write_calibration
-from pbhw.errors import ConfigError
+from pbhw.calibration.calibration_file import CalibrationFile, CameraCalibration, create_calibration
+from pbhw.errors import CalibrationError, ConfigError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA, FLANGE_SITE
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray
@@ -154,8 +154,30 @@ def calibration_path(directory: str | Path, device: str) -> Path:
 
 def write_ground_truth_calibrations(directory: str | Path, model: mujoco.MjModel, config: RigConfig) -> dict[str, Path]:
     """Write the sim rig's ground-truth camera calibrations into ``directory`` (one file per
-    camera, :func:`calibration_path`), atomically; returns the paths by device name."""
-    return {
-        device: write_calibration(calibration_path(directory, device), calib)
-        for device, calib in ground_truth_calibration_files(model, config).items()
-    }
+    camera, :func:`calibration_path`), atomically; returns the paths by device name. A file
+    already there is never replaced: CalibrationError naming it, before anything is written."""
+    there = [p for p in (calibration_path(directory, s.device) for s in SIM_CAMERAS) if p.exists()]
+    if there:
+        raise CalibrationError(
+            f"{', '.join(map(str, there))}: a calibration file is already there; ground truth is written only "
+            "into a folder without one (fill_missing_ground_truth_calibrations fills in the missing ones)"
+        )
+    written = fill_missing_ground_truth_calibrations(directory, model, config)
+    missing = [s.device for s in SIM_CAMERAS if s.device not in written]
+    if missing:
+        raise CalibrationError(f"{directory}: {missing} written by another process meanwhile; not replaced")
+    return written
+
+
+def fill_missing_ground_truth_calibrations(
+    directory: str | Path, model: mujoco.MjModel, config: RigConfig
+) -> dict[str, Path]:
+    """Write the ground-truth calibration of each sim camera whose file is missing from
+    ``directory``; a file that is there (calibrated, or filled in earlier) is never replaced.
+    Returns the paths written, by device name, in :data:`SIM_CAMERAS` order (empty if none)."""
+    written: dict[str, Path] = {}
+    for device, calib in ground_truth_calibration_files(model, config).items():
+        path = calibration_path(directory, device)
+        if create_calibration(path, calib):
+            written[device] = path
+    return written

@@ -89,3 +89,19 @@ def test_loader_rejects_swapped_or_mismatched_files(paths: dict[str, Path], kine
         load_camera_calibration(paths["finger_camera"], "finger_camera", rig="bench")
     with pytest.raises(CalibrationError, match="no calibration file"):
         load_camera_calibration(paths["finger_camera"].with_name("missing.json"), "finger_camera")
+
+
+def test_ground_truth_never_replaces_a_file(world: SimWorld, tmp_path: Path) -> None:
+    """A calibration file already in the folder is never overwritten: writing all refuses
+    (naming it) before writing anything; filling in writes only the missing camera."""
+    from pbhw.sim.ground_truth_calibration import fill_missing_ground_truth_calibrations
+
+    finger = calibration_path(tmp_path, "finger_camera")
+    finger.write_text("calibrated elsewhere")
+    with pytest.raises(CalibrationError, match=r"finger_camera\.json.*already there"):
+        write_ground_truth_calibrations(tmp_path, world.model, world.config)
+    assert not calibration_path(tmp_path, "fixed_camera").exists()
+    written = fill_missing_ground_truth_calibrations(tmp_path, world.model, world.config)
+    assert list(written) == ["fixed_camera"]
+    assert finger.read_text() == "calibrated elsewhere"
+    assert fill_missing_ground_truth_calibrations(tmp_path, world.model, world.config) == {}
