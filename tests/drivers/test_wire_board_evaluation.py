@@ -101,6 +101,39 @@ def test_readings_stale_during_the_outages_and_fresh_after() -> None:
     assert "link failed" in outages[0].reason and "board reset" in outages[1].reason
 
 
+def test_serial_garbage_is_rejected_and_counted_and_the_line_recovers() -> None:
+    # Inside the garbage window a fifth of the bytes the board sends have a bit flipped: frames
+    # fail their CRC or framing (counted, dropped), no corrupted reading is delivered, and after
+    # the window the readings are fresh and right again.
+    noise = FaultConfig(device="board", kind="garbage", start_s=0.3, duration_s=0.3, probability=0.2)
+    fresh_after = 0
+    with open_rig(config=wire_config(noise)) as rig:
+        board, world = rig.board, rig.world
+        assert isinstance(board, SerialSensorBoard) and world is not None
+        (backend,) = rig.backends
+        assert isinstance(backend, WireBoardBackend)
+        tick = 0
+        while rig.clock.now() < 1.2:
+            state = rig.arm.read_state()
+            rig.arm.write_torque(state.tau_J_d)
+            tick += 1
+            if tick % 10:
+                continue
+            try:
+                s = board.read_reward()
+            except StaleDataError:
+                continue
+            assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
+            fresh_after += state.time > 0.8
+        counters = board.health().counters
+        applied = backend.faults.applied
+    assert [(round(t, 3), what.split(":")[0]) for t, what in applied] == [(0.3, "line noise"), (0.6, "line clean")]
+    # About 30 samples are sent in the window, and a 20 % byte error rate damages nearly all.
+    assert counters["crc_errors"] + counters["framing_errors"] >= 20, counters
+    assert counters["lost_frames"] >= 20 and counters["samples_lost"] >= 20, counters
+    assert fresh_after >= 30
+
+
 def test_led_pattern_set_while_the_board_is_off_is_applied_after_it_boots() -> None:
     with open_rig(config=wire_config()) as rig:
         board = rig.board
