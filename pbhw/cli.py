@@ -165,7 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--ablation", action="append", default=None, metavar="MASK",
                     help="s_t entries the policy sees: all, 'b^f,f_c,p_c' or '-p_c' (repeatable)")  # fmt: skip
     ev.add_argument("--out", type=Path, default=None, help="new run directory (default out/eval/<fingerprint>)")
-    ev.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the interrupted run in DIR")
+    ev.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                    help="continue the interrupted run in DIR (refused if its rig config, calibration files, "
+                    "policies or code changed; damaged or foreign trial logs are moved to DIR/set_aside and "
+                    "redone)")  # fmt: skip
     ev.add_argument("--workers", type=int, default=None,
                     help="sim worker processes (default: one per CPU; the bench runs one trial at a time)")  # fmt: skip
     ev.add_argument("--ray", default=None, metavar="ADDRESS", help="run the sim trials on this Ray cluster")
