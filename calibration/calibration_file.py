@@ -16,10 +16,12 @@ A file holds one calibration of one device::
       "values": {...}                          # the calibration itself (schema per kind)
     }
 
-Loading checks the schema, units (in the key names), finiteness, shapes and that the device,
-kind, rig and image size match what the caller expects; a stale file (older than
-``max_age_days``) or a mismatch is a :class:`~pbhw.errors.CalibrationError` that says what to
-do, never a silent fallback. Files are written atomically (temporary name, fsync, rename).
+Loading checks the schema (no key missing, none unknown), types, units (in the key names),
+finiteness (``quality`` and ``source`` too), shapes, physically plausible camera values and
+that the device, kind, rig and image size match what the caller expects; a stale file (older
+than ``max_age_days``) or a mismatch is a :class:`~pbhw.errors.CalibrationError` that names
+the key, the valid range and what to do, never a silent fallback. Files are written atomically
+(temporary name, fsync, rename).
 """
 
 from __future__ import annotations
@@ -42,6 +44,33 @@ from pbhw.samples import CameraIntrinsics, FloatArray
 FORMAT = "pbhw-calibration"
 FORMAT_VERSION = 1
 KINDS = ("camera", "led_threshold", "reward_sensors")
+FILE_KEYS = (
+    "format",
+    "format_version",
+    "kind",
+    "device",
+    "rig",
+    "created_utc",
+    "software_version",
+    "method",
+    "source",
+    "quality",
+    "values",
+)
+"""Every key of a calibration file (all required, no other allowed)."""
+
+CAMERA_INTRINSICS_KEYS = ("width_px", "height_px", "K_px", "dist")
+CAMERA_MOUNT_KEYS = ("mount", "T_mount_optical_m")
+IMAGE_SIZE_PX = (1, 65536)
+"""Valid image width and height [px]."""
+FOCAL_PER_IMAGE_SIZE = (0.5 / math.tan(math.radians(85.0)), 0.5 / math.tan(math.radians(0.5)))
+"""fx / width and fy / height: a field of view from 170 deg down to 1 deg."""
+RADIAL_DISTORTION_MAX = 100.0
+"""|k1|, |k2|, |k3| (OpenCV's model): real lenses fit well inside it; 1e30 is a broken fit."""
+TANGENTIAL_DISTORTION_MAX = 1.0
+"""|p1|, |p2|: a decentred lens has a few 1e-3."""
+MOUNT_DISTANCE_MAX_M = 10.0
+"""How far a camera can be from its mount frame (flange or robot base) in a lab cell [m]."""
 
 
 @dataclass(frozen=True)
@@ -74,26 +103,79 @@ class CalibrationFile:
         }
 
 
-def _require(data: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:
+_TYPE_NAMES = {str: "a string", dict: "an object", int: "an integer", list: "a list"}
+
+
+def _require(data: dict[str, Any], key: str, kind: type, where: str) -> Any:
+    """``data[key]``, which must be a ``kind`` (not a bool for an int); CalibrationError naming
+    the key if missing or of another type."""
     if key not in data:
         raise CalibrationError(f"{where}: missing key {key!r}")
     value = data[key]
-    if not isinstance(value, kind):
-        raise CalibrationError(f"{where}: {key!r} must be {kind}, got {type(value).__name__}")
+    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+        raise CalibrationError(f"{where}: {key!r} must be {_TYPE_NAMES.get(kind, kind.__name__)}, got {value!r}")
     return value
 
 
+def _require_int(data: dict[str, Any], key: str, where: str, lo: int, hi: int, unit: str) -> int:
+    """``data[key]``, an integer in [lo, hi] (not a bool, not a float such as NaN or 240.0)."""
+    if key not in data:
+        raise CalibrationError(f"{where}: missing key {key!r}")
+    value = data[key]
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise CalibrationError(f"{where}: {key!r} must be an integer in [{lo}, {hi}] {unit}, got {value!r}")
+    return value
+
+
+def _check_keys(data: dict[str, Any], allowed: tuple[str, ...], where: str, what: str = "") -> None:
+    unknown = [k for k in data if k not in allowed]
+    if unknown:
+        raise CalibrationError(
+            f"{where}: unknown key {unknown[0]!r}{' in ' + what if what else ''}; valid keys: {list(allowed)}"
+        )
+
+
+def _has_bool(value: Any) -> bool:
+    if isinstance(value, bool | np.bool_):
+        return True
+    return isinstance(value, list | tuple) and any(_has_bool(v) for v in value)
+
+
 def finite_array(value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
-    """``value`` as a float array of ``shape``; CalibrationError if wrong shape or not finite."""
+    """``value`` as a float array of ``shape``; CalibrationError if missing (None), not
+    numbers (strings, bools), of another shape, or not finite."""
+    if value is None:
+        raise CalibrationError(f"{where}: missing")
+    if _has_bool(value):
+        raise CalibrationError(f"{where}: must be numbers, got a bool in {value!r}")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise CalibrationError(f"{where}: not numeric: {exc}") from exc
+        raise CalibrationError(f"{where}: must be numbers: {exc}") from exc
     if arr.shape != shape:
         raise CalibrationError(f"{where}: expected shape {shape}, got {arr.shape}")
     if not np.isfinite(arr).all():
         raise CalibrationError(f"{where}: contains NaN or Inf; recalibrate (pbhw calibrate ...)")
     return arr
+
+
+def _require_array(data: dict[str, Any], key: str, shape: tuple[int, ...], where: str) -> FloatArray:
+    if key not in data:
+        raise CalibrationError(f"{where}: missing key {key!r}")
+    return finite_array(data[key], shape, f"{where}: {key}")
+
+
+def _check_finite_tree(value: Any, where: str) -> None:
+    """CalibrationError naming the first NaN/Inf number anywhere in ``value`` (nested objects
+    and lists), e.g. ``quality.hand_eye.consistency_mm``."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise CalibrationError(f"{where} is NaN or Inf; recalibrate (pbhw calibrate ...)")
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _check_finite_tree(v, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_finite_tree(v, f"{where}[{i}]")
 
 
 def write_calibration(path: str | Path, calib: CalibrationFile) -> Path:
@@ -146,6 +228,7 @@ def load_calibration(
         raise CalibrationError(f"{where}: not valid JSON: {exc}") from exc
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CalibrationError(f"{where}: not a {FORMAT} file")
+    _check_keys(data, FILE_KEYS, where)
     version = _require(data, "format_version", int, where)
     if version != FORMAT_VERSION:
         raise CalibrationError(f"{where}: format version {version}, this pbhw reads {FORMAT_VERSION}")
@@ -173,6 +256,10 @@ def load_calibration(
             raise CalibrationError(
                 f"{where}: calibration is {age:.1f} days old (limit {max_age_days}); recalibrate {device}"
             )
+    source = _require(data, "source", dict, where)
+    quality = _require(data, "quality", dict, where)
+    _check_finite_tree(source, f"{where}: source")
+    _check_finite_tree(quality, f"{where}: quality")
     return CalibrationFile(
         kind=file_kind,
         device=file_device,
@@ -181,8 +268,8 @@ def load_calibration(
         method=_require(data, "method", str, where),
         created_utc=created,
         software_version=_require(data, "software_version", str, where),
-        source=_require(data, "source", dict, where),
-        quality=_require(data, "quality", dict, where),
+        source=source,
+        quality=quality,
     )
 
 
@@ -214,30 +301,75 @@ class CameraCalibration:
         }
 
 
-def camera_from_file(
-    calib: CalibrationFile, *, width_px: int | None = None, height_px: int | None = None
-) -> CameraCalibration:
-    """The camera calibration in ``calib``, checked (shapes, finiteness, a proper rotation,
-    and the image size the rig's camera is configured for)."""
-    if calib.kind != "camera":
-        raise CalibrationError(f"{calib.device}: a {calib.kind!r} file is not a camera calibration")
-    v, where = calib.values, f"{calib.device} calibration"
-    w = _require(v, "width_px", int, where)
-    h = _require(v, "height_px", int, where)
+def camera_intrinsics_from_values(
+    v: dict[str, Any],
+    where: str,
+    *,
+    width_px: int | None = None,
+    height_px: int | None = None,
+    allowed_keys: tuple[str, ...] = CAMERA_INTRINSICS_KEYS + CAMERA_MOUNT_KEYS,
+) -> CameraIntrinsics:
+    """The intrinsics in a camera file's ``values``, checked: no unknown key, the image size
+    (an integer in :data:`IMAGE_SIZE_PX`, equal to ``width_px`` x ``height_px`` when given), K_px
+    a camera matrix with fx, fy for a field of view of 1 to 170 deg and the principal point in
+    the image, ``dist`` the 5 coefficients (k1, k2, p1, p2, k3) within the distortion bounds."""
+    _check_keys(v, allowed_keys, where, "values")
+    w = _require_int(v, "width_px", where, *IMAGE_SIZE_PX, "px")
+    h = _require_int(v, "height_px", where, *IMAGE_SIZE_PX, "px")
     if (width_px is not None and w != width_px) or (height_px is not None and h != height_px):
         raise CalibrationError(
             f"{where}: calibrated at {w}x{h} px but the camera is configured for {width_px}x{height_px} px; "
             "recalibrate at this size or configure the camera to match"
         )
-    K = finite_array(v.get("K_px"), (3, 3), f"{where}: K_px")
-    if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1.0 and K[1, 0] == K[2, 0] == K[2, 1] == 0.0):
-        raise CalibrationError(f"{where}: K_px is not a camera matrix (fx, fy > 0, last row 0 0 1)")
-    dist = finite_array(v.get("dist"), (5,), f"{where}: dist")
+    K = _require_array(v, "K_px", (3, 3), where)
+    if not (K[2, 2] == 1.0 and K[1, 0] == K[2, 0] == K[2, 1] == 0.0):
+        raise CalibrationError(f"{where}: K_px: not a camera matrix (last row 0 0 1, K[1][0] = 0)")
+    lo, hi = FOCAL_PER_IMAGE_SIZE
+    for name, f, size in (("fx", K[0, 0], w), ("fy", K[1, 1], h)):
+        if not lo * size <= f <= hi * size:
+            raise CalibrationError(
+                f"{where}: K_px: {name} = {f:g} px outside [{lo * size:.0f}, {hi * size:.0f}] px "
+                f"(a field of view of 1 to 170 deg at {w}x{h} px)"
+            )
+    for name, c, size in (("cx", K[0, 2], w), ("cy", K[1, 2], h)):
+        if not 0.0 <= c <= size:
+            raise CalibrationError(f"{where}: K_px: {name} = {c:g} px outside the image [0, {size}] px")
+    if abs(K[0, 1]) > K[0, 0]:
+        raise CalibrationError(f"{where}: K_px: skew {K[0, 1]:g} px beyond fx = {K[0, 0]:g} px")
+    if "dist" not in v:
+        raise CalibrationError(f"{where}: missing key 'dist'")
+    dist = np.asarray(v["dist"], dtype=object)
+    if dist.shape != (5,):
+        raise CalibrationError(f"{where}: dist: expected 5 values (k1, k2, p1, p2, k3), got shape {dist.shape}")
+    dist = finite_array(v["dist"], (5,), f"{where}: dist")
+    for i, name in enumerate(("k1", "k2", "p1", "p2", "k3")):
+        bound = TANGENTIAL_DISTORTION_MAX if name.startswith("p") else RADIAL_DISTORTION_MAX
+        if abs(dist[i]) > bound:
+            raise CalibrationError(f"{where}: dist: {name} = {dist[i]:g} outside [{-bound:g}, {bound:g}]")
+    return CameraIntrinsics(w, h, K, dist)
+
+
+def camera_from_file(
+    calib: CalibrationFile, *, width_px: int | None = None, height_px: int | None = None
+) -> CameraCalibration:
+    """The camera calibration in ``calib``, checked (:func:`camera_intrinsics_from_values`, a
+    proper rigid mount pose within :data:`MOUNT_DISTANCE_MAX_M`, and the image size the rig's
+    camera is configured for)."""
+    if calib.kind != "camera":
+        raise CalibrationError(f"{calib.device}: a {calib.kind!r} file is not a camera calibration")
+    v, where = calib.values, f"{calib.device} calibration"
+    intrinsics = camera_intrinsics_from_values(v, where, width_px=width_px, height_px=height_px)
     mount = _require(v, "mount", str, where)
     if mount not in ("flange", "base"):
         raise CalibrationError(f"{where}: mount {mount!r} must be 'flange' or 'base'")
-    T = finite_array(v.get("T_mount_optical_m"), (4, 4), f"{where}: T_mount_optical_m")
+    T = _require_array(v, "T_mount_optical_m", (4, 4), where)
     R = T[:3, :3]
     if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1.0) > 1e-6 or np.any(T[3] != [0, 0, 0, 1]):
         raise CalibrationError(f"{where}: T_mount_optical_m is not a rigid transform")
-    return CameraCalibration(CameraIntrinsics(w, h, K, dist), mount, T)
+    distance_m = float(np.linalg.norm(T[:3, 3]))
+    if distance_m > MOUNT_DISTANCE_MAX_M:
+        raise CalibrationError(
+            f"{where}: T_mount_optical_m: the camera is {distance_m:.1f} m from its mount; "
+            f"at most {MOUNT_DISTANCE_MAX_M:g} m"
+        )
+    return CameraCalibration(intrinsics, mount, T)

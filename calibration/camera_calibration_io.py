@@ -23,7 +23,7 @@ import numpy as np
 from pbhw.calibration.calibration_file import (
     CalibrationFile,
     CameraCalibration,
-    finite_array,
+    camera_intrinsics_from_values,
     load_calibration,
     write_calibration,
 )
@@ -96,14 +96,12 @@ def load_intrinsics_file(
     calib = load_calibration(path, kind="camera", device=device, rig=rig)
     v, where = calib.values, f"{path}"
     w, h = v.get("width_px"), v.get("height_px")
-    if (w, h) != (width_px, height_px):
+    if (w, h) != (width_px, height_px) and isinstance(w, int) and isinstance(h, int):
         raise CalibrationError(
             f"{where}: intrinsics for {w}x{h} px but {device} is configured for {width_px}x{height_px} px; "
             "recalibrate at this size (pbhw calibrate intrinsics) or configure the camera to match"
         )
-    K = finite_array(v.get("K_px"), (3, 3), f"{where}: K_px")
-    dist = finite_array(v.get("dist"), (5,), f"{where}: dist")
-    return CameraIntrinsics(width_px, height_px, K, dist)
+    return camera_intrinsics_from_values(v, where, width_px=width_px, height_px=height_px)
 
 
 def write_camera_file(
