@@ -232,6 +232,9 @@ def _source(setup: CameraSetup, options: ProcedureOptions, views_path: Path, n_v
 
 
 def _intrinsics_figures(result: CameraViewsCalibration) -> dict[str, Any]:
+    """The intrinsics' figures of a run, as its report's summary and an intrinsics file's
+    ``quality`` both give them (``views_rejected`` a count: the per-view errors are
+    ``rejected_rms_px`` in the file and a table in the report)."""
     k = result.intrinsics
     figures: dict[str, Any] = {
         "fx_px": float(k.K[0, 0]),
@@ -245,14 +248,35 @@ def _intrinsics_figures(result: CameraViewsCalibration) -> dict[str, Any]:
     if result.intrinsics_fit is not None:
         fit = result.intrinsics_fit
         figures["calibrateCamera_rms_px"] = fit.rms_px
-        figures["views_used"] = len(fit.per_view_rms_px)
-        figures["views_rejected"] = len(fit.rejected_rms_px)
+        fit_quality = fit.quality()
+        figures["views_used"] = fit_quality["views_used"]
+        figures["views_rejected"] = fit_quality["views_rejected"]
     return figures
 
 
-def _report(
+def calibration_quality(result: CameraViewsCalibration, *, intrinsics_only: bool) -> dict[str, Any]:
+    """The ``quality`` a run writes into its calibration file: an intrinsics file's is the
+    report's figures plus the fit's per-view errors; a full file's holds the hand-eye figures
+    and the intrinsics fit's under ``intrinsics``."""
+    he = result.hand_eye
+    fit = result.intrinsics_fit
+    if intrinsics_only:
+        quality = _intrinsics_figures(result)
+        if fit is not None:
+            quality.update(fit.quality())
+        quality["rms_reprojection_px"] = he.rms_reprojection_px
+        return quality
+    quality = {"rms_reprojection_px": he.rms_reprojection_px, "hand_eye": he.quality()}
+    if fit is not None:
+        quality["intrinsics"] = fit.quality()
+    return quality
+
+
+def write_procedure_report(
     options: ProcedureOptions, setup: CameraSetup, name: str, result: CameraViewsCalibration, extra: dict[str, Any]
 ) -> Path:
+    """Write ``<device>_<name>_report.md`` (summary, per-view table and plot, hand-eye methods)
+    into ``options.out``; ``extra`` adds summary figures."""
     out = Path(options.out)
     plots: list[Path] = []
     tables: list[Table] = []
@@ -358,19 +382,13 @@ def run_camera_procedure(
     views_path = save_views(out / f"{setup.device}_{name}_views.npz", views)
     source = _source(setup, options, views_path, len(views))
     he = result.hand_eye
+    quality = calibration_quality(result, intrinsics_only=intrinsics_only)
     if intrinsics_only:
-        quality = _intrinsics_figures(result)
-        if result.intrinsics_fit is not None:
-            quality.update(result.intrinsics_fit.quality())
-        quality["rms_reprojection_px"] = he.rms_reprojection_px
         path = write_intrinsics_file(
             intrinsics_file_path(out, setup.device), setup.device, kind, result.intrinsics, source, quality
         )
         extra: dict[str, Any] = {"method": f"calibrateCamera + robot-constrained bundle ({he.method})"}
     else:
-        quality = {"rms_reprojection_px": he.rms_reprojection_px, "hand_eye": he.quality()}
-        if result.intrinsics_fit is not None:
-            quality["intrinsics"] = result.intrinsics_fit.quality()
         source["intrinsics"] = "fitted to these views" if initial is None else "from the intrinsics file, refined"
         camera_calibration = CameraCalibration(result.intrinsics, setup.mount, he.T)
         path = write_camera_file(
@@ -378,7 +396,7 @@ def run_camera_procedure(
         )
         extra = {"method": he.method, "consistency_mm": he.spread_mm, "consistency_deg": he.spread_deg}
     extra.update({f"sim_truth_{key}": value for key, value in truth_errors.items()})
-    report = _report(options, setup, name, result, extra)
+    report = write_procedure_report(options, setup, name, result, extra)
     if truth_errors:
         console.print(
             "against the simulator's truth: " + ", ".join(f"{k} {v:.3f}" for k, v in truth_errors.items()),

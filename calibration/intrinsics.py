@@ -52,7 +52,8 @@ class IntrinsicsResult:
         return {
             "rms_reprojection_px": self.rms_px,
             "views_used": len(self.per_view_rms_px),
-            "views_rejected": {str(k): v for k, v in self.rejected_rms_px.items()},
+            "views_rejected": len(self.rejected_rms_px),
+            "rejected_rms_px": {str(k): v for k, v in self.rejected_rms_px.items()},
             "per_view_rms_px": {str(k): v for k, v in self.per_view_rms_px.items()},
             "std_fx_fy_cx_cy_px": list(self.std_fx_fy_cx_cy_px),
         }
