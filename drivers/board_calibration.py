@@ -5,7 +5,7 @@ holds, in ``values``::
 
     {
       "schema": "pbhw-reward-sensors/1",
-      "adc_counts_full_scale": 4092,          # counts at the ADC reference (16 x 10 bit / 4)
+      "adc_counts_full_scale": 4096,          # counts per ADC reference (16 x 10 bit / 4)
       "adc_vref_V": 5.0,
       "cap":  {"poly_rad_of_counts": [c0, c1, ...], "counts_range": [lo, hi]},
       "dial": {"poly_rad_of_counts": [c0, c1, ...], "counts_range": [lo, hi]},
@@ -15,8 +15,9 @@ holds, in ``values``::
 ``poly_rad_of_counts`` are the coefficients, lowest power first, of the angle in [rad] as a
 polynomial of the raw counts; ``counts_range`` is the range the fit was made over (a reading
 outside it is still converted, and counted by the driver as out of range). The breaker volts
-are ``counts * adc_vref_V / adc_counts_full_scale``; its state comes from a Schmitt trigger
-(on above ``on_threshold_V``, off below ``off_threshold_V``) with a debounce of
+are ``counts * adc_vref_V / adc_counts_full_scale``, the datasheet's transfer (ADC = Vin * 1024 /
+Vref per conversion, so 4096 counts per Vref; the largest reading is 4092, 4.995 V); its state
+comes from a Schmitt trigger (on above ``on_threshold_V``, off below ``off_threshold_V``) with a debounce of
 ``debounce_samples`` consecutive samples, the same rule the firmware applies to its own flag.
 
 :func:`default_sim_calibration` is the calibration of the sim rig's sensor models (below), which
@@ -35,12 +36,17 @@ import numpy as np
 from numpy.polynomial import Polynomial
 
 from pbhw.calibration.calibration_file import CalibrationFile, load_calibration
+from pbhw.drivers import board_protocol as _bp
 from pbhw.errors import CalibrationError
 
 SCHEMA = "pbhw-reward-sensors/1"
 KIND = "reward_sensors"
-ADC_COUNTS_FULL_SCALE = 4092
-"""12-bit counts at the reference voltage: 16 conversions of 10 bits summed, ``(sum + 2) >> 2``."""
+ADC_COUNTS_FULL_SCALE = 4096
+"""12-bit counts per reference voltage: the datasheet's ADC = Vin * 1024 / Vref, 16 conversions
+summed, ``(sum + 2) >> 2`` (``firmware/src/config.h``, ADC_COUNTS_PER_VREF). The largest reading
+is :data:`ADC_COUNTS_MAX`."""
+ADC_COUNTS_MAX = _bp.ADC_COUNTS_MAX
+"""Largest reading, ``(16 * 1023 + 2) >> 2`` (Vin at or above 1022.5 / 1024 of Vref)."""
 ADC_VREF_V = 5.0
 
 # ---------------------------------------------------------------- sim rig's sensor models
@@ -78,7 +84,7 @@ def pot_volts(angle_rad: float, vcc_V: float = ADC_VREF_V) -> float:
 
 
 def volts_to_counts(volts: float) -> float:
-    """Ideal 12-bit reading [counts] of ``volts`` (not rounded)."""
+    """Ideal 12-bit reading [counts] of ``volts`` (not rounded, not clipped to :data:`ADC_COUNTS_MAX`)."""
     return volts * ADC_COUNTS_FULL_SCALE / ADC_VREF_V
 
 

@@ -24,6 +24,8 @@ from enum import IntEnum
 from pbhw.errors import DeviceError
 
 PROTOCOL_VERSION = 1
+BAUD_RATE = 250_000
+"""UART line rate [baud], 8N1: exact at the board's 16 MHz (U2X, UBRR 7; firmware/src/config.h)."""
 MAX_PAYLOAD = 64
 HEADER_LEN = 4
 CRC_LEN = 2

@@ -134,7 +134,8 @@ def frame_to_can(msg_type: int, seq: int, payload: bytes, node_offset: int = 0) 
 
 def can_to_frame(msg: can.Message, node_offset: int = 0) -> bp.Frame | None:
     """The protocol frame of a CAN message of the mapping; None if it is not one (other id,
-    wrong length, extended id)."""
+    wrong length, extended id) or holds impossible values (:func:`~pbhw.drivers.board_protocol.check_values`,
+    as on serial)."""
     if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame:
         return None
     t = msg.arbitration_id - node_offset
@@ -148,7 +149,7 @@ def can_to_frame(msg: can.Message, node_offset: int = 0) -> bp.Frame | None:
         return bp.Frame(type=t, seq=int.from_bytes(data[:2], "little"), payload=data[2:3] + data[4 : 4 + data[3]])
     n = bp.payload_len(t)
     assert n is not None
-    if len(data) < 2 + n:
+    if len(data) < 2 + n or not bp.check_values(t, data[2 : 2 + n]):
         return None
     return bp.Frame(type=t, seq=int.from_bytes(data[:2], "little"), payload=data[2 : 2 + n])
 
@@ -291,7 +292,7 @@ class SerialCanGateway:
     def __init__(self, port: str, bus: can.BusABC, node_offset: int = 0) -> None:
         import serial
 
-        self._ser = serial.serial_for_url(port, baudrate=115200, timeout=0.005)
+        self._ser = serial.serial_for_url(port, baudrate=bp.BAUD_RATE, timeout=0.005)
         self._bus = bus
         self._node_offset = node_offset
         self._parser = bp.StreamParser()

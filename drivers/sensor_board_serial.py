@@ -30,7 +30,7 @@ from pbhw.drivers.sensor_board_link import FrameTransport, LinkedSensorBoard
 from pbhw.errors import DeviceDisconnectedError
 from pbhw.interfaces import LedPattern
 
-BAUDRATE = 115200
+BAUDRATE = bp.BAUD_RATE
 
 
 class SerialTransport(FrameTransport):
@@ -149,7 +149,7 @@ class SerialSensorBoard(LinkedSensorBoard):
         port: Serial device (prefer a stable name) or pyserial URL.
         calibration: A :class:`RewardCalibration`, a path to a ``reward_sensors`` calibration
             file (checked for ``name`` as its device), or None for the sim models' default.
-        baudrate: Line rate [baud] (the firmware uses 115200).
+        baudrate: Line rate [baud] (the firmware uses :data:`~pbhw.drivers.board_protocol.BAUD_RATE`).
         **kwargs: Passed to :class:`LinkedSensorBoard` (name, sample_rate_Hz, led_pattern,
             clock, missed_heartbeats, timeouts, ...).
     """

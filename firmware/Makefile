@@ -58,8 +58,8 @@ host-test: $(BUILD)/host/test_protocol host
 	$(BUILD)/host/test_protocol
 
 simavr: $(BUILD)/simavr/pbsim
-$(BUILD)/simavr/pbsim: simavr/pbsim.c | $(BUILD)/simavr
-	$(CC) -std=gnu99 -O2 -g -Wall -Wextra -I/usr/include/simavr simavr/pbsim.c -o $@ -lsimavr -lsimavrparts -lutil
+$(BUILD)/simavr/pbsim: simavr/pbsim.c src/config.h | $(BUILD)/simavr
+	$(CC) -std=gnu99 -O2 -g -Wall -Wextra -Isrc -I/usr/include/simavr simavr/pbsim.c -o $@ -lsimavr -lsimavrparts -lutil -lm
 
 all-host: host host-test simavr
 

@@ -9,7 +9,8 @@ Pipeline, once per sample instant (board time, ``1 / rate`` apart):
 * dial: a linear 300° potentiometer as a divider (5 % of the track at 0 rad);
 * breaker: 4.5 V while the rocker is past centre, 0 V otherwise, with contact bounce: for
   ``bounce_s`` after each change the contact chatters pseudo-randomly (seeded) between both;
-* ADC: ``round(V * 4092 / 5)`` clipped to 0..4092, as the firmware's 16× oversampling gives;
+* ADC: ``round(V * 4096 / 5)`` clipped to 0..4092, the datasheet's transfer as the firmware's
+  16× oversampling gives it (4096 counts per 5 V, largest reading 4092);
   the breaker flag uses the firmware's thresholds (3.0 V / 2.0 V) and 3-sample debounce.
 
 (sensor constants: :mod:`pbhw.drivers.board_calibration`, whose default calibration inverts them.)
@@ -59,6 +60,7 @@ from pathlib import Path
 from pbhw.drivers import board_protocol as bp
 from pbhw.drivers.board_calibration import (
     ADC_COUNTS_FULL_SCALE,
+    ADC_COUNTS_MAX,
     BREAKER_ON_V,
     BreakerCalibration,
     BreakerState,
@@ -391,7 +393,7 @@ class WireBoardMock:
     @staticmethod
     def counts(volts: float) -> int:
         """12-bit ADC reading [counts] of ``volts``."""
-        return min(ADC_COUNTS_FULL_SCALE, max(0, round(volts_to_counts(volts))))
+        return min(ADC_COUNTS_MAX, max(0, round(volts_to_counts(volts))))
 
     # ---------------------------------------------------------------- the board's loop
     def _wait_s(self) -> float:

@@ -5,9 +5,12 @@
  * Runs the ELF on an ATmega328P at 16 MHz, bridges UART0 to a pty (prints "PTY <path>" on
  * stdout once ready), feeds scripted ADC millivolts and logs every edge of the LED pin (PB1)
  * as "LED <sim_ns> <0|1>" to ledlog. Script lines: "<t_ms> <channel> <millivolts>": from
- * simulated time t_ms on, channel reads that voltage. Each conversion adds a cyclic dither of
- * 0..5 mV (about one 10-bit LSB; any 16 consecutive conversions sum the whole cycle), the
- * input noise that makes 16x oversampling yield 12 bits. -c corrupts that many bytes per
+ * simulated time t_ms on, channel reads that voltage. The ADC follows the datasheet's transfer,
+ * code = Vin * 1024 / Vref rounded (code k centred on k * Vref / 1024), clipped to 1023; simavr's
+ * own is floor(mV * 1023 / Vref), so the harness hands simavr the millivolts that give that code.
+ * Each conversion adds a cyclic dither spread evenly over one 10-bit LSB around 0 (16 steps; any
+ * 16 consecutive conversions sum the whole cycle, so their codes sum to round(16 Vin 1024 / Vref)),
+ * the input noise that makes 16x oversampling yield 12 bits. -c corrupts that many bytes per
  * million of the board's output (fault injection); -r paces simulated time to wall time.
  * -L keeps a symlink at that path pointing to the current pty (a stable port name, like a udev
  * rule). SIGUSR1 pulls the cable: the pty is closed (the host's reads fail), the board's output
@@ -16,6 +19,7 @@
  * Ends after the duration, on SIGTERM/SIGINT, or when the firmware sleeps with interrupts off. */
 #define _GNU_SOURCE
 #include <errno.h>
+#include <math.h>
 #include <fcntl.h>
 #include <signal.h>
 #include <stdio.h>
@@ -25,6 +29,8 @@
 #include <termios.h>
 #include <time.h>
 #include <unistd.h>
+
+#include "config.h" /* UART_BAUD, ADC_VREF_MV: the firmware's */
 
 #include "avr_adc.h"
 #include "avr_ioport.h"
@@ -47,7 +53,7 @@ static const char *link_path;
 static int xon = 1;
 static uint64_t last_feed_ns;
 static unsigned dither_k[8];
-static const uint8_t dither[16] = {0, 3, 1, 4, 2, 0, 3, 1, 5, 2, 4, 1, 3, 2, 4, 2}; /* sum 37 ≈ 16 * 5000/1023/2 */
+static const uint8_t dither_step[16] = {0, 8, 4, 12, 2, 10, 6, 14, 1, 9, 5, 13, 3, 11, 7, 15}; /* each once */
 static unsigned long tx_bytes, tx_lost, rx_bytes, led_edges, corrupted;
 
 static uint64_t sim_ns(void) { return avr_cycles_to_nsec(avr, avr->cycle); }
@@ -72,7 +78,14 @@ static void adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
     union { avr_adc_mux_t mux; uint32_t v; } m = {.v = value};
     if (m.mux.kind != ADC_MUX_SINGLE || m.mux.src > 7) return;
     int ch = m.mux.src;
-    uint32_t mv = voltage(ch, sim_ns()) + dither[dither_k[ch]++ % 16];
+    /* dither (i + 0.5) / 16 - 0.5 LSB, then the datasheet's rounding quantizer */
+    double lsb = (double)dither_step[dither_k[ch]++ % 16];
+    double x = voltage(ch, sim_ns()) * 1024.0 / ADC_VREF_MV + (lsb + 0.5) / 16.0 - 0.5;
+    long code = (long)floor(x + 0.5);
+    if (code < 0) code = 0;
+    if (code > 1023) code = 1023;
+    /* simavr reads floor(mv * 1023 / vref): the least mv with that floor equal to code */
+    uint32_t mv = (uint32_t)((code * ADC_VREF_MV + 1022) / 1023);
     avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + ch), mv);
 }
 
@@ -225,7 +238,7 @@ int main(int argc, char **argv) {
     signal(SIGPIPE, SIG_IGN);
     signal(SIGUSR1, on_pull);
 
-    const uint64_t byte_ns = 10ull * 1000000000ull / 115200ull;
+    const uint64_t byte_ns = 10ull * 1000000000ull / UART_BAUD; /* host -> board at the firmware's line rate */
     uint64_t end_ns = duration_s > 0 ? (uint64_t)(duration_s * 1e9) : UINT64_MAX;
     struct timespec t0;
     clock_gettime(CLOCK_MONOTONIC, &t0);

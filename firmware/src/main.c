@@ -1,9 +1,11 @@
 /* Sensor-board firmware for the ATmega328P: reward-sensor ADC sampling, finger-LED pattern
  * with hardware-timed edges, µs clock, time sync, heartbeat. Protocol: ../PROTOCOL.md.
  *
- * Timer1 runs free at 2 MHz (0.5 µs ticks) and is the board clock. Compare A times the LED
- * edges (the ISR toggles the pin first thing), compare B schedules sample instants. Both schedule in µs with 32-bit wrap-around arithmetic; waits longer than one
- * timer period (32.768 ms) are split into 16.384 ms hops. */
+ * Timer1 runs free at 2 MHz (0.5 µs ticks) and is the board clock, started by the first code
+ * after the reset vector (clock_start, in .init3). Compare A times the LED edges (the ISR
+ * toggles the pin first thing), compare B schedules sample instants. Both schedule in µs with
+ * 32-bit wrap-around arithmetic; waits longer than one timer period (32.768 ms) are split into
+ * 16.384 ms hops. */
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/sleep.h>
@@ -19,6 +21,18 @@ AVR_MCU_VOLTAGES(5000, 5000, 5000);
 
 /* ------------------------------------------------------------------ clock */
 static volatile uint32_t t1_overflows;
+
+/* Start the board clock before the C runtime's start-up (.init4 clears .bss and copies .data,
+ * about 290 us on this firmware, which main() used to wait for): board time 0 is then 14
+ * cycles (under 1 us) after reset: the reset jump, .init2's stack set-up and these two stores.
+ * A bootloader's time before the application is not counted. t1_overflows is cleared with .bss
+ * meanwhile, well before the first overflow (32.768 ms). Naked, in .init3: no prologue, no
+ * return, falls through to .init4. */
+void clock_start(void) __attribute__((naked, used, section(".init3")));
+void clock_start(void) {
+    TCCR1A = 0;
+    TCCR1B = (1 << CS11); /* normal mode, clk/8 = 2 MHz */
+}
 
 ISR(TIMER1_OVF_vect) { t1_overflows++; }
 
@@ -76,9 +90,15 @@ ISR(USART_UDRE_vect) {
     tx_tail++;
 }
 
+#define UART_UBRR ((F_CPU + 4UL * UART_BAUD) / (8UL * UART_BAUD) - 1UL) /* U2X: baud = F_CPU / (8 (UBRR + 1)) */
+#define UART_BAUD_REAL (F_CPU / (8UL * (UART_UBRR + 1UL)))
+#if (UART_BAUD_REAL > UART_BAUD ? UART_BAUD_REAL - UART_BAUD : UART_BAUD - UART_BAUD_REAL) * 200UL > UART_BAUD
+#error "UART_BAUD is more than 0.5 % off at this F_CPU: choose a rate that F_CPU / 8 divides (nearly)"
+#endif
+
 static void uart_init(void) {
     UCSR0A = (1 << U2X0);
-    uint16_t ubrr = (uint16_t)((F_CPU + 4UL * UART_BAUD) / (8UL * UART_BAUD) - 1UL);
+    uint16_t ubrr = (uint16_t)UART_UBRR;
     UBRR0H = (uint8_t)(ubrr >> 8);
     UBRR0L = (uint8_t)ubrr;
     UCSR0C = (1 << UCSZ01) | (1 << UCSZ00);
@@ -224,6 +244,7 @@ static volatile uint32_t adc_stamp, ready_stamp;
 static volatile uint16_t ready_result[3];
 static volatile uint8_t ready;
 static volatile uint16_t adc_overruns;
+static volatile uint8_t adc_discard; /* the conversion in flight belongs to an aborted run */
 static const uint8_t adc_channels[3] = {ADC_CH_FLEX, ADC_CH_POT, ADC_CH_BREAKER};
 
 static void adc_select(uint8_t i) {
@@ -253,6 +274,10 @@ ISR(TIMER1_COMPB_vect) {
 
 ISR(ADC_vect) {
     uint16_t v = ADC;
+    if (adc_discard) { /* sampling was stopped or restarted while this conversion ran */
+        adc_discard = 0;
+        return;
+    }
     if (adc_count++ == 0) { /* first conversion after the mux switch: discard */
         ADCSRA |= (1 << ADSC);
         return;
@@ -274,9 +299,25 @@ ISR(ADC_vect) {
     adc_busy = 0;
 }
 
+/* End the running sampling (main loop): no further instants, and a sample whose conversion is
+ * under way is abandoned: the conversion in flight (ADSC set, or done with ADIF pending) is
+ * discarded by the ADC ISR and nothing more is started. A sample already converted (ready)
+ * stays, for the caller to send with its run's counter. */
+static void sampling_abort(void) {
+    cli();
+    smp.active = 0;
+    streaming = 0;
+    TIMSK1 &= (uint8_t)~(1 << OCIE1B);
+    if (adc_busy && (ADCSRA & ((1 << ADSC) | (1 << ADIF)))) adc_discard = 1;
+    adc_busy = 0;
+    sei();
+}
+
 static void sampling_start(uint16_t rate_hz) {
     cli();
     smp.active = 0;
+    uint8_t adcsra = (uint8_t)(ADCSRA & ~((1 << ADPS2) | (1 << ADPS1) | (1 << ADPS0) | (1 << ADSC) | (1 << ADIF)));
+    ADCSRA = adcsra | (rate_hz > ADC_SLOW_MAX_RATE_HZ ? ADC_PRESCALER_BITS_FAST : ADC_PRESCALER_BITS_SLOW);
     smp_period_us = (1000000UL + rate_hz / 2) / rate_hz;
     uint32_t now = now_us();
     smp.target_us = now + START_DELAY_US;
@@ -285,14 +326,6 @@ static void sampling_start(uint16_t rate_hz) {
     streaming = 1;
     TIFR1 = (1 << OCF1B);
     TIMSK1 |= (1 << OCIE1B);
-    sei();
-}
-
-static void sampling_stop(void) {
-    cli();
-    smp.active = 0;
-    streaming = 0;
-    TIMSK1 &= (uint8_t)~(1 << OCIE1B);
     sei();
 }
 
@@ -343,6 +376,15 @@ static void send_status(uint32_t t) {
     send(PB_STATUS, p, sizeof p);
 }
 
+static void publish_sample(void);
+
+/* START and STOP end the running sampling first; a sample it had finished converting is sent
+ * (with that run's counter) before the ACK, one under way is abandoned. */
+static void end_run(void) {
+    sampling_abort();
+    if (ready) publish_sample();
+}
+
 static void handle(const pb_frame_t *f, uint32_t rx_us) {
     const uint8_t *p = f->payload;
     switch (f->type) {
@@ -355,6 +397,7 @@ static void handle(const pb_frame_t *f, uint32_t rx_us) {
             send_ack(f, PB_BAD_VALUE);
             break;
         }
+        end_run();
         rate_hz = r;
         sample_counter = 0;
         breaker_restart(&breaker);
@@ -363,7 +406,7 @@ static void handle(const pb_frame_t *f, uint32_t rx_us) {
         break;
     }
     case PB_STOP:
-        sampling_stop();
+        end_run();
         send_ack(f, PB_OK);
         break;
     case PB_LED_CONFIG: {
@@ -417,11 +460,9 @@ int main(void) {
     MCUSR = 0;
     LED_DDR |= (1 << LED_BIT);
     LED_PORT &= (uint8_t)~(1 << LED_BIT);
-    TCCR1A = 0;
-    TCCR1B = (1 << CS11); /* normal mode, clk/8 = 2 MHz */
-    TIMSK1 = (1 << TOIE1);
+    TIMSK1 = (1 << TOIE1); /* Timer1 runs since clock_start */
     DIDR0 = 0x07;
-    ADCSRA = (1 << ADEN) | (1 << ADIE) | (1 << ADPS2) | (1 << ADPS1) | (1 << ADPS0); /* 125 kHz */
+    ADCSRA = (1 << ADEN) | (1 << ADIE) | ADC_PRESCALER_BITS_SLOW;
     uart_init();
     pb_rx_init(&rx);
     sei();

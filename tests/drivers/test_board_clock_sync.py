@@ -79,7 +79,8 @@ def test_default_calibration_inverts_the_sim_models() -> None:
         assert cal.cap(volts_to_counts(flex_volts(a))) == pytest.approx(a, abs=1e-3)
     for a in (0.0, 1.0, 4.7):
         assert cal.dial(volts_to_counts(pot_volts(a))) == pytest.approx(a, abs=1e-9)
-    assert cal.volts(4092) == pytest.approx(5.0)
+    # the datasheet's transfer: 4096 counts per Vref, the largest reading 4092 is 4.995 V
+    assert cal.volts(4096) == pytest.approx(5.0) and cal.volts(4092) == pytest.approx(4.9951171875)
 
 
 def test_calibration_file_round_trip_and_checks(tmp_path: Path) -> None:

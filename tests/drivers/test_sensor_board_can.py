@@ -44,6 +44,11 @@ def _random_fields(rng: random.Random, msg_type: int) -> dict[str, int]:
     fields = {"seq": rng.randrange(1 << 16)}
     for name, size in sbc.FIELDS[msg_type]:
         fields[name] = rng.randrange(1 << (8 * size))
+    if msg_type == bp.MsgType.SAMPLE:  # possible values only (the decoders reject others)
+        fields.update(flex=fields["flex"] % 4093, pot=fields["pot"] % 4093, breaker=fields["breaker"] % 4093)
+        fields["flags"] &= 1
+    if msg_type == bp.MsgType.LED_EDGE:
+        fields["on"] &= 1
     if msg_type == bp.MsgType.LOG:
         text = bytes(rng.randrange(32, 127) for _ in range(rng.randrange(1, sbc.LOG_TEXT_MAX + 1)))
         padded = text.ljust(sbc.LOG_TEXT_MAX, b"\0")
@@ -123,3 +128,11 @@ def test_can_board_version_mismatch(buses: tuple[can.BusABC, can.BusABC]) -> Non
         board.connect()
     t.join(3)
     assert not board.is_connected
+
+
+def test_impossible_values_are_dropped_as_on_serial() -> None:
+    good = bp.pack(bp.MsgType.SAMPLE, 1, 2, 4092, 0, 0, 1)
+    bad = bp.pack(bp.MsgType.SAMPLE, 1, 2, 48031, 0, 0, 0)  # flex above 12 bits
+    assert sbc.can_to_frame(sbc.frame_to_can(bp.MsgType.SAMPLE, 3, good)) == bp.Frame(bp.MsgType.SAMPLE, 3, good)
+    assert sbc.can_to_frame(sbc.frame_to_can(bp.MsgType.SAMPLE, 3, bad)) is None
+    assert sbc.can_to_frame(sbc.frame_to_can(bp.MsgType.LED_EDGE, 3, bp.pack(bp.MsgType.LED_EDGE, 1, 2, 2))) is None

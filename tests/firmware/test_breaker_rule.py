@@ -46,7 +46,7 @@ def threshold_counts() -> tuple[int, int]:
 
 def test_every_count_switches_the_state_as_on_the_host(breaker_rule: Path) -> None:
     on, off = threshold_counts()
-    assert (on, off) == (2456, 1636)  # 3.0 V and 2.0 V at 4092 counts per 5 V
+    assert (on, off) == (2458, 1638)  # 3.0 V and 2.0 V at 4096 counts per 5 V (the datasheet's transfer)
     # From off, hold each count for 3 samples, then return to 0; from on, the same, then 4092.
     readings: list[int] = []
     for c in range(4093):

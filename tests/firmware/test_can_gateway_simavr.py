@@ -38,7 +38,7 @@ def test_can_board_through_gateway(firmware_build: FirmwareBuild, tmp_path: Path
     lag_s = h.stop_lag_s()
     c = health.counters
     assert health.ok and c["samples"] >= 150 and c["lost_frames"] == 0 and c["samples_lost"] == 0, c
-    assert all(abs(r.flex - 1000 * 4092 / 5000) <= 1 and abs(r.pot - 3000 * 4092 / 5000) <= 1 for r in raw)
+    assert all(abs(r.flex - 1000 * 4096 / 5000) <= 1 and abs(r.pot - 3000 * 4096 / 5000) <= 1 for r in raw)
     assert len(edges) >= 20
     # the harness paces simulated time to the host clock from clock0_s, to within its lag
     assert est is not None and abs(est.offset_s + h.clock0_s) < 0.01 + lag_s, (est, lag_s)

@@ -1,14 +1,19 @@
 """Firmware in the loop: the real AVR ELF in simavr (firmware/simavr/pbsim.c), driven over its
-pty with the host protocol codec. Checks the sample rate, ADC accuracy, breaker debounce and
-LED edge timing against simulated time."""
+pty with the host protocol codec. Checks the sample rate (also at the maximum and across a START
+or STOP that arrives mid-conversion), ADC accuracy, breaker debounce, the clock's origin and LED
+edge timing against simulated time. Timing is judged by the board's own timestamps (simulated
+time), never by the host's clock: the harness is paced to wall time on a shared machine."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
+import random
 import statistics
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -29,7 +34,7 @@ class Board:
     def __init__(self, port: str) -> None:
         import serial
 
-        self.ser = serial.Serial(port, 115200, timeout=0.05)
+        self.ser = serial.Serial(port, bp.BAUD_RATE, timeout=0.05)
         self.parser = bp.StreamParser()
         self.session_start = bp.ParserStats()
         self.seq = 0
@@ -48,6 +53,18 @@ class Board:
         self.messages += new
         return new
 
+    def next_of(self, kind: type, start: int, timeout: float = 5.0) -> int:
+        """Index in ``messages`` of the first ``kind`` at or after ``start`` (polling for it)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for i in range(start, len(self.messages)):
+                if isinstance(self.messages[i], kind):
+                    return i
+            start = len(self.messages)
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {kind.__name__} within {timeout} s")
+            self.poll()
+
     def wait_for(self, kind: type, timeout: float = 5.0) -> bp.Message:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -57,7 +74,10 @@ class Board:
         raise AssertionError(f"no {kind.__name__} within {timeout} s")
 
 
-def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, led: bytes):
+@contextlib.contextmanager
+def _session(built: tuple[Path, Path], tmp_path: Path, script: str) -> Iterator[tuple[bp.Info, Board, list[str]]]:
+    """A running harness and a board session after the handshake; yields (info, board, the
+    harness's stderr lines once it has stopped: read them after the with block)."""
     elf, pbsim = built
     (tmp_path / "script.txt").write_text(script)
     ledlog = tmp_path / "led.log"
@@ -65,6 +85,7 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
         [pbsim, "-r", "-s", tmp_path / "script.txt", "-l", ledlog, elf],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    err: list[str] = []
     try:
         line = ""
         for _ in range(20):  # simavr prints "Loaded ..." lines first
@@ -87,6 +108,20 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
         # The session starts at the handshake: the board's boot log may have been cut when
         # the host opened the pty (as after an Arduino's DTR reset), so count from here.
         board.session_start = dataclasses.replace(board.parser.stats, by_reason=dict(board.parser.stats.by_reason))
+        yield info, board, err
+        board.ser.close()
+    finally:
+        proc.terminate()
+        try:
+            _, e = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, e = proc.communicate()
+        err.append(e)
+
+
+def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, led: bytes):
+    with _session(built, tmp_path, script) as (info, board, err):
         board.send(bp.MsgType.LED_CONFIG, led)
         assert board.wait_for(bp.Ack).result == 0
         board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, 100))
@@ -98,15 +133,29 @@ def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, l
                 break
         else:
             raise AssertionError("simulation did not reach the end time")
-        board.ser.close()
-    finally:
-        proc.terminate()
-        try:
-            _, err = proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            _, err = proc.communicate()
-    return info, board, ledlog.read_text().split("\n"), err
+    return info, board, (tmp_path / "led.log").read_text().split("\n"), "".join(err)
+
+
+def _stream_until(board: Board, until_us: int, timeout_s: float = 60.0) -> None:
+    """Poll until a SAMPLE stamped at or after board time ``until_us`` has arrived."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for m in board.poll():
+            if isinstance(m, bp.Sample) and m.board_us >= until_us:
+                return
+    raise AssertionError(f"no sample reached board time {until_us} us within {timeout_s} s")
+
+
+def _last_status(board: Board, timeout_s: float = 5.0) -> bp.Status:
+    """The next STATUS heartbeat (1 Hz)."""
+    n = sum(isinstance(m, bp.Status) for m in board.messages)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        board.poll()
+        st = [m for m in board.messages if isinstance(m, bp.Status)]
+        if len(st) > n:
+            return st[-1]
+    raise AssertionError("no STATUS heartbeat")
 
 
 def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
@@ -128,15 +177,16 @@ def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
     assert abs(rate - 100.0) <= 1.0, rate
     assert max(b - a for a, b in itertools.pairwise(t)) == min(b - a for a, b in itertools.pairwise(t)) == 10000
 
-    # simavr's ADC: ADC10 = mV * 1023 / 5000, so the 12-bit ideal is mV * 4092 / 5000
+    # the harness's ADC follows the datasheet (code = Vin * 1024 / Vref, rounded) with a dither
+    # of one LSB, so 16 conversions give round(Vin * 4096 / Vref) to within 5/8 count
     def ideal(mv: float) -> float:
-        return mv * 4092 / 5000
+        return mv * 4096 / 5000
 
     for s in samples:
-        assert abs(s.flex - ideal(v_flex)) <= 1.0, s
-        assert abs(s.pot - ideal(v_pot)) <= 1.0, s
+        assert abs(s.flex - ideal(v_flex)) <= 0.75, s
+        assert abs(s.pot - ideal(v_pot)) <= 0.75, s
     steady = [s for s in samples if 1_100_000 <= s.board_us < 1_450_000]
-    assert steady and all(abs(s.breaker - ideal(4000)) <= 1.0 for s in steady)
+    assert steady and all(abs(s.breaker - ideal(4000)) <= 0.75 for s in steady)
 
     flips = [(a.board_us, b.breaker_on) for a, b in itertools.pairwise(samples) if a.breaker_on != b.breaker_on]
     # steps at 1.0 s (on), 1.5 s (off), 2.0 s (on); 2.5 s to 2.5 V stays inside the hysteresis band
@@ -150,22 +200,9 @@ def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
     for a, b in itertools.pairwise(edges):
         assert b.on != a.on
         assert b.board_us - a.board_us == (on_us if a.on else off_us)
-    pin = {}
-    for line in led_lines:
-        if line.startswith("LED "):
-            _, ns, v = line.split()
-            pin.setdefault(int(v), []).append(int(ns) / 1000.0)
-    sim_on = pin.get(1, [])
-    # match each reported edge with the pin edge in simulated time
-    sim_edges = sorted([(x, True) for x in pin.get(1, [])] + [(x, False) for x in pin.get(0, [])])
-    while sim_edges and not sim_edges[0][1]:  # the pin's initial low level is not an edge
-        sim_edges.pop(0)
-    assert sim_on and len(sim_edges) >= len(edges)
-    offsets = [se[0] - e.board_us for se, e in zip(sim_edges, edges, strict=False)]
-    assert all(se[1] == e.on for se, e in zip(sim_edges, edges, strict=False))
+    offsets = _led_offsets_us(edges, led_lines)
     off0 = statistics.median(offsets)
-    # the board clock starts when main() starts Timer1, after the C runtime's start-up
-    assert 0 <= off0 < 1000, off0
+    assert 0 <= off0 < 10, off0  # see test_board_clock_counts_from_reset
     # The reported time is the compare time; the pin toggles when the compare ISR runs, which
     # is late only when another ISR holds the CPU. So no edge is early, most are within 2 µs,
     # and none waits longer than the longest other ISR: ADC_vect, 149 instruction words
@@ -177,3 +214,153 @@ def test_firmware_in_simavr(built: tuple[Path, Path], tmp_path: Path) -> None:
     assert min(late) >= -0.5, min(late)
     assert sum(d <= 2.0 for d in late) >= 0.5 * len(late), sorted(late)[-20:]
     assert max(late) <= 20.0, max(late)
+
+
+def _led_offsets_us(edges: list[bp.LedEdgeMsg], led_lines: list[str]) -> list[float]:
+    """Simulated time of each LED pin edge (the harness's log) minus the board time reported for
+    it [us], edge for edge."""
+    pin: dict[int, list[float]] = {}
+    for line in led_lines:
+        if line.startswith("LED "):
+            _, ns, v = line.split()
+            pin.setdefault(int(v), []).append(int(ns) / 1000.0)
+    # match each reported edge with the pin edge in simulated time
+    sim_edges = sorted([(x, True) for x in pin.get(1, [])] + [(x, False) for x in pin.get(0, [])])
+    while sim_edges and not sim_edges[0][1]:  # the pin's initial low level is not an edge
+        sim_edges.pop(0)
+    assert pin.get(1) and len(sim_edges) >= len(edges)
+    assert all(se[1] == e.on for se, e in zip(sim_edges, edges, strict=False))
+    return [se[0] - e.board_us for se, e in zip(sim_edges, edges, strict=False)]
+
+
+def test_board_clock_counts_from_reset(built: tuple[Path, Path], tmp_path: Path) -> None:
+    """Board time is us since reset (PROTOCOL.md): Timer1 starts 14 cycles after it (.init3),
+    before the C runtime's start-up, which took about 290 us when main() started the timer. The
+    pin toggles about 3 us after the compare (the ISR's entry), so the median offset of the pin's
+    simulated time (the harness counts from reset) from the reported time is that latency plus
+    under 1 us."""
+    led = bp.pack(bp.MsgType.LED_CONFIG, bp.LED_FIXED, 5000, 7000, 0, 1)
+    _info, board, led_lines, _err = _run(built, tmp_path, "0 0 1000\n", 600_000, led)
+    edges = [m for m in board.messages if isinstance(m, bp.LedEdgeMsg)]
+    assert len(edges) > 20
+    off0 = statistics.median(_led_offsets_us(edges, led_lines))
+    print(f"board clock origin: LED pin edges {off0:.2f} us after their reported board time (median)")
+    assert 0 <= off0 < 10, off0
+
+
+def _rate_run(built: tuple[Path, Path], tmp_path: Path, rate_hz: int, run_us: int) -> tuple[list[bp.Sample], bp.Status]:
+    """START at ``rate_hz`` and stream for ``run_us`` of board time; the samples of the run and
+    a STATUS heartbeat sent after it."""
+    script = "0 0 1000\n0 1 2500\n0 2 4000\n"
+    with _session(built, tmp_path, script) as (_info, board, _err):
+        i0 = len(board.messages)
+        board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, rate_hz))
+        i0 = board.next_of(bp.Ack, i0)
+        ack = board.messages[i0]
+        assert isinstance(ack, bp.Ack) and (ack.acked_type, ack.result) == (bp.MsgType.START, 0)
+        first = board.messages[board.next_of(bp.Sample, i0)]
+        assert isinstance(first, bp.Sample)
+        _stream_until(board, first.board_us + run_us)
+        status = _last_status(board)
+        samples = [m for m in board.messages[i0:] if isinstance(m, bp.Sample)]
+        st, st0 = board.parser.stats, board.session_start
+        assert (st.crc_errors, st.lost_frames) == (st0.crc_errors, st0.lost_frames)
+    return samples, status
+
+
+@pytest.mark.parametrize("rate_hz", [200, 150])
+def test_sample_rate_at_the_maximum(built: tuple[Path, Path], tmp_path: Path, rate_hz: int) -> None:
+    """The documented maximum (200 Hz) and the fastest rate on the slow ADC clock (150 Hz) are
+    met by the board's own timestamps: every instant converted, no ADC overrun."""
+    samples, status = _rate_run(built, tmp_path, rate_hz, 2_000_000)
+    period = round(1e6 / rate_hz)
+    t = [s.board_us for s in samples]
+    assert [s.counter for s in samples] == list(range(len(samples)))
+    assert {b - a for a, b in itertools.pairwise(t)} == {period}, sorted({b - a for a, b in itertools.pairwise(t)})
+    rate = (len(t) - 1) / ((t[-1] - t[0]) * 1e-6)
+    assert rate == pytest.approx(1e6 / period, rel=1e-9), rate  # 150 Hz: 6667 us, 149.9925 Hz
+    assert status.adc_overruns == 0, status
+    assert all(abs(s.flex - 1000 * 4096 / 5000) <= 0.75 and abs(s.pot - 2500 * 4096 / 5000) <= 0.75 for s in samples)
+    print(f"START {rate_hz} Hz: {len(t)} samples over {(t[-1] - t[0]) * 1e-6:.3f} s of board time = {rate:.3f} Hz, "
+          f"period {period} us, ADC overruns {status.adc_overruns}")
+
+
+def test_start_above_the_maximum_is_refused(built: tuple[Path, Path], tmp_path: Path) -> None:
+    with _session(built, tmp_path, "0 0 1000\n") as (_info, board, _err):
+        board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, 201))
+        assert board.wait_for(bp.Ack).result == 2  # bad value
+
+
+def test_start_and_stop_mid_conversion(built: tuple[Path, Path], tmp_path: Path) -> None:
+    """START (and STOP) abandon a sample under conversion: after START's ACK the first SAMPLE is
+    counter 0 at START + 2 ms, then every period, and no sample of the old run follows the ACK;
+    after STOP's ACK no sample follows at all. At 100 Hz a sample converts for about 5.5 ms of
+    the 10 ms period, so about half the restarts land mid-conversion; the test asks for some.
+
+    When the board handled START is read from a TIME_REQ sent just before it in one write: the
+    TIME_RESP's rx time is the TIME_REQ's closing delimiter, and START's own closing delimiter
+    follows len(START frame) bytes later (at the line rate, plus the harness's feeding)."""
+    rate, period, conv_us = 100, 10_000, 5_500
+    rng = random.Random()
+    byte_us = 10e6 / bp.BAUD_RATE
+    with _session(built, tmp_path, "0 0 1000\n0 1 2500\n0 2 4000\n") as (_info, board, _err):
+        board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, rate))
+        board.wait_for(bp.Ack)
+        board.wait_for(bp.Sample)
+        runs = []  # (index of START's ACK in messages, handled-at estimate [board us])
+        stops = []  # (index of STOP's ACK, index of the next START's ACK)
+        cursor = len(board.messages)
+        for k in range(24):
+            time.sleep(rng.uniform(0.03, 0.06))
+            if k % 4 == 3:  # STOP, then START again a while later
+                board.send(bp.MsgType.STOP)
+                cursor = board.next_of(bp.Ack, cursor)
+                ack = board.messages[cursor]
+                assert isinstance(ack, bp.Ack) and (ack.acked_type, ack.result) == (bp.MsgType.STOP, 0)
+                stops.append(cursor)
+                time.sleep(0.05)
+            token = 1000 + k
+            req = bp.encode_frame(bp.MsgType.TIME_REQ, board.seq, bp.pack(bp.MsgType.TIME_REQ, token))
+            start = bp.encode_frame(bp.MsgType.START, (board.seq + 1) & 0xFFFF, bp.pack(bp.MsgType.START, rate))
+            board.ser.write(req + start)
+            board.seq = (board.seq + 2) & 0xFFFF
+            i_resp = board.next_of(bp.TimeResp, cursor)
+            resp = board.messages[i_resp]
+            assert isinstance(resp, bp.TimeResp) and resp.token == token
+            cursor = board.next_of(bp.Ack, i_resp)
+            ack = board.messages[cursor]
+            assert isinstance(ack, bp.Ack) and (ack.acked_type, ack.result) == (bp.MsgType.START, 0)
+            runs.append((cursor, resp.rx_us + len(start) * byte_us))
+            cursor += 1
+        time.sleep(0.1)
+        board.poll()
+        status = _last_status(board)
+    msgs = board.messages
+    mid, firsts, phases = 0, [], []
+    for n, (i_ack, handled_us) in enumerate(runs):
+        end = runs[n + 1][0] if n + 1 < len(runs) else len(msgs)
+        after = [m for m in msgs[i_ack:end] if isinstance(m, bp.Sample)]
+        before = [m for m in msgs[: i_ack] if isinstance(m, bp.Sample)]
+        assert after, f"restart {n}: no sample"
+        s0 = after[0]
+        # counter 0 at START + 2 ms (a skipped instant would be 10 ms later, an old sample earlier)
+        assert s0.counter == 0, (n, s0)
+        assert 2000 <= s0.board_us - handled_us <= 2000 + 1000, (n, s0.board_us - handled_us)
+        firsts.append(s0.board_us - handled_us)
+        assert [m.counter for m in after] == list(range(len(after))), n
+        assert all(m.board_us == s0.board_us + period * m.counter for m in after), n
+        # was the old run converting when START came? (its instants were every period from its
+        # first; not after a STOP)
+        if any(i_stop < i_ack and all(not i_stop < i < i_ack for i, _ in runs) for i_stop in stops):
+            continue
+        old_first = next(m for m in reversed(before) if m.counter == 0)
+        phase = (handled_us - old_first.board_us) % period
+        phases.append(round(phase))
+        mid += phase < conv_us
+    for i_stop in stops:
+        i_start = min(i for i, _ in runs if i > i_stop)
+        assert not any(isinstance(m, bp.Sample) for m in msgs[i_stop:i_start]), "a sample after STOP's ACK"
+    assert mid >= 2, f"only {mid} of {len(runs)} restarts came mid-conversion"
+    assert status.adc_overruns == 0, status
+    print(f"{len(runs)} restarts, {mid} mid-conversion: first sample counter 0 at START + "
+          f"{min(firsts):.0f}..{max(firsts):.0f} us (incl. the START frame's bytes), then exactly every {period} us")

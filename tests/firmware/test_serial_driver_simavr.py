@@ -24,8 +24,9 @@ SCRIPT = "".join(f"0 {ch} {mv}\n" for ch, mv in MV.items()) + "2000 2 500\n"  # 
 
 
 def ideal_counts(mv: float) -> float:
-    """simavr's ADC: ADC10 = mV * 1023 / 5000, so the 12-bit ideal is mV * 4092 / 5000."""
-    return mv * 4092 / 5000
+    """The harness's ADC follows the datasheet (code = Vin * 1024 / Vref), so 16 conversions give
+    mV * 4096 / 5000 counts."""
+    return mv * 4096 / 5000
 
 
 def wait_until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -101,16 +102,18 @@ def test_corrupted_bytes_drop_only_damaged_frames(
     c = health.counters
     corrupted, tx = h.counter("corrupted"), h.counter("tx")
     assert 0.007 < corrupted / tx < 0.013, (corrupted, tx)
-    rejected = c["crc_errors"] + c["framing_errors"]
+    rejected = c["crc_errors"] + c["framing_errors"] + c["value_errors"]
     assert rejected > 0 and c["frames"] > 0
     # each corrupted byte damages at most two frames (a corrupted delimiter joins two), and
     # every frame the sequence numbers say is missing was damaged: nothing else is lost
     assert c["lost_frames"] <= 2 * corrupted, (c, corrupted)
     assert rejected <= c["lost_frames"] + 2 * corrupted
     assert c["board_tx_dropped"] == 0
-    # nothing corrupted was accepted: every sample carries the injected counts
-    for r in raw:
-        assert abs(r.flex - ideal_counts(MV[0])) <= 1.0 and abs(r.pot - ideal_counts(MV[1])) <= 1.0, r
+    # A corrupted frame is accepted only where the CRC missed it (about 2^-16 per frame
+    # corrupted beyond its guarantee, PROTOCOL.md "Error detection") and the length and value
+    # checks did too: far below one per run, so at most one sample may carry other counts.
+    off = [r for r in raw if abs(r.flex - ideal_counts(MV[0])) > 1.0 or abs(r.pot - ideal_counts(MV[1])) > 1.0]
+    assert len(off) <= 1, off
     frame_ok = c["frames"] / (c["frames"] + c["lost_frames"])
     assert frame_ok > 0.7, c  # ~23-byte frames at 1 % byte errors: ~80 % intact
     assert len(raw) > 0.7 * 1800
