@@ -6,10 +6,11 @@ Every torque command passes :meth:`SafetyLayer.filter` before ``Arm.write_torque
    ``dq``, ``tau_J_d``, ``tau_ext_hat_filtered``, ``O_T_EE``, the command time, or the
    contact-force estimate from the controller's model terms) latches a stop and brakes, whatever
    the command: every limit check below is a comparison that NaN would pass;
-1. **invalid**: a wrong-length or NaN/Inf command raises InvalidCommandError and is not sent;
-2. **stop / watchdog**: after a latched stop (contact force, non-finite input), or when the command is older
-   than the watchdog timeout (or missing), the command is replaced by joint damping
-   (braking) until ``reset()`` / a fresh command;
+1. **invalid**: a wrong-shape, non-real or NaN/Inf command raises InvalidCommandError and is
+   not sent;
+2. **stop / watchdog**: after a latched stop (contact force, non-finite input), or when the
+   command is older than the watchdog timeout (or missing), the command is replaced by joint
+   damping (braking) until ``reset()`` / a fresh command;
 3. **contact_force**: the contact force estimated from ``tau_ext_hat_filtered`` above its
    limit latches a stop (the motion stops; the arm is held by braking);
 4. **joint_limit**: inside the soft zone near a joint limit a spring-damper pushes back;
