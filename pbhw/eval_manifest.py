@@ -201,7 +201,8 @@ class RunDir:
     Attributes:
         digests: ``trial key -> SHA-256`` of each finished trial's log, as recorded when it
             finished; verified on resume and before every report.
-        set_aside: The logs :meth:`completed` moved aside in this session.
+        set_aside: The logs moved aside (by :meth:`completed`, now or when the run was resumed
+            before).
     """
 
     path: Path
@@ -276,9 +277,15 @@ class RunDir:
         if not isinstance(digests, dict):
             raise RunDirError(f"{path / MANIFEST}: 'digests' must be a table of trial key -> SHA-256")
         rig_config = data.get("rig_config", {})
+        try:
+            set_aside = [
+                SetAside(str(a["key"]), path / a["moved_to"], str(a["reason"])) for a in data.get("set_aside", [])
+            ]
+        except (KeyError, TypeError) as exc:
+            raise RunDirError(f"{path / MANIFEST}: malformed 'set_aside' list ({exc})") from exc
         return cls(
             path, config, str(data.get("commit", "unknown")), {str(k): str(v) for k, v in digests.items()},
-            rig_config=rig_config if isinstance(rig_config, dict) else {},
+            set_aside, rig_config=rig_config if isinstance(rig_config, dict) else {},
         )  # fmt: skip
 
     def record(self, key: str, log_path: str | Path) -> None:

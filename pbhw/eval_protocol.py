@@ -514,6 +514,9 @@ class TrialRunner:
                 self._sensing = sensing
             except DeviceError as exc:  # e.g. the board did not acknowledge its LED pattern (reset, cable out)
                 raise _TrialAbortError("sensor_fault", f"sensing set-up: {type(exc).__name__}: {exc}") from exc
+        for name in sensing.calibration_filled:
+            where = spec.calibration_dir or "the trial's own folder (no --calibration)"
+            self.log.event(self._last_state.time, "calibration:filled", f"{name}: simulator ground truth, in {where}")
         policy_every = max(1, round(cfg.policy_period_s / self.dt))
         reward_every = max(1, round(self.rig.board.sample_period_s / self.dt))
         self.policy.reset(
@@ -708,6 +711,7 @@ class TrialRunner:
             "faults": self._log_faults(sim0, self._last_state.time),
             "device_counters": self._device_counters(),
             "sensing_counters": {} if self._sensing is None else asdict(self._sensing.counters),
+            "calibration_filled": [] if self._sensing is None else list(self._sensing.calibration_filled),
             "arm_recovered": not unrecovered,
         }
         path = self.log.close(**record_attrs)

@@ -99,6 +99,20 @@ def _vec(v: list[float]) -> str:
     return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
 
 
+def _calibration_line(run: RunDir) -> str:
+    """Where the cameras' calibrations came from, naming the files filled in from the sim's
+    ground truth because the folder lacked them."""
+    filled = sorted({name for spec in run.config.specs(run.path)
+                     for name in read_trial(spec.log_path)["attrs"].get("calibration_filled", [])})  # fmt: skip
+    folder = run.config.calibration_dir
+    if folder is None:
+        return "the simulator's ground truth (no --calibration)" if filled else "none used"
+    if not filled:
+        return f"`{folder}`"
+    names = ", ".join(f"`{n}`" for n in filled)
+    return f"`{folder}`, with {names} missing there: filled from the simulator's ground truth"
+
+
 def write_report(run: RunDir, rows: list[dict[str, Any]], plots: list[Path], wall_s: float | None = None) -> Path:
     """Write ``report.md`` from the rows of results.json; returns its path."""
     cfg = run.config
@@ -110,6 +124,9 @@ def write_report(run: RunDir, rows: list[dict[str, Any]], plots: list[Path], wal
         f"- protocol: time limit {cfg.protocol.time_limit_s} s, success held {cfg.protocol.success_hold_s} s, "
         f"policy period {cfg.protocol.policy_period_s * 1e3:.0f} ms",
     ]
+    lines.append(f"- camera calibration: {_calibration_line(run)}")
+    if run.set_aside:
+        lines.append(f"- trial logs set aside on resume and redone: {len(run.set_aside)} (see the manifest)")
     if "scripted" in cfg.methods:
         lines.append(
             "- `scripted` is a scripted expert reference (press the contact part), not one of the paper's methods"

@@ -572,8 +572,9 @@ def run_evaluation(
         assert out_dir is not None
         run = RunDir.create(Path(out_dir), config, rig_config=resolved_rig_config(config.rig, ()))
         created = True
+    before = len(run.set_aside)
     done = run.completed()
-    for aside in run.set_aside:
+    for aside in run.set_aside[before:]:
         print_fn(f"pbhw eval: {aside.key}: {aside.reason}; moved to {aside.moved_to}, to be redone")
     specs = config.specs(run.path)
     todo = [s for s in specs if s.key not in done]
