@@ -233,6 +233,20 @@ class ColorCueParams:
         require_min_px: Pixels of ``require`` needed in the frame, in [px].
         require_margin_px: Largest distance from the component to ``require`` pixels, in
             [px] (Chebyshev; 0: they must overlap, which colour masks never do).
+        require_margin_fraction: Adds this fraction of the marker's smaller side (the
+            ``require`` pixels' extent without specks narrower than 3 px; the larger side is
+            cut by the frame at close range) to ``require_margin_px``: the gap between the
+            object and its marker (the breaker's black rocker between the housing and the red
+            mark) grows with the object's scale in the image, which the marker's own size
+            measures (4 px from the fixed camera, 100 px at the touch).
+        require_join: Every component next to ``require`` joins the chosen one (no size or
+            gap limit): they are all pieces of the object, cut apart by the part that carries
+            the marker (at the touch the rocker splits the breaker housing into two strips at
+            the image's corners).
+        reconstruct: Opening by reconstruction: the box is that of the cue pixels before the
+            opening that are 8-connected to the chosen (opened) component, so the opening
+            removes specks without eroding the object's own thin parts (the strip of the
+            breaker housing's top seen past the rocker from the fixed camera).
         open_px: Square kernel side of the morphological opening that removes specks, in
             [px] (0 or 1: none).
         close_px: Square kernel side of the closing that fills gaps, in [px] (0 or 1: none).
@@ -255,6 +269,9 @@ class ColorCueParams:
     require: HsvRange | None = None
     require_min_px: int = param(3, bounds=(1, 1_000_000), doc="px")
     require_margin_px: int = param(4, bounds=(0, 100), doc="px")
+    require_margin_fraction: float = param(0.0, bounds=(0.0, 2.0), doc="of the marker's smaller side")
+    require_join: bool = param(False)
+    reconstruct: bool = param(False)
     open_px: int = param(3, bounds=(0, 31), doc="px")
     close_px: int = param(0, bounds=(0, 31), doc="px")
     min_area_px: int = param(12, bounds=(1, 1_000_000), doc="px")
@@ -267,6 +284,7 @@ class ColorCueParams:
 
 
 _MAX_COMPONENTS = 32  # components considered per frame, largest first
+_SPECK_KERNEL = np.ones((3, 3), np.uint8)  # specks narrower than this do not size a marker
 
 
 def _kernel(size_px: int) -> NDArray[np.uint8] | None:
@@ -326,7 +344,8 @@ class ColorCueDetector(Detector):
     def _detect(self, rgb: NDArray[np.uint8]) -> BoundingBox | None:
         p = self.params
         hsv = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2HSV)
-        full = self._clean(self._mask(hsv, self._cue_bounds))
+        raw = self._mask(hsv, self._cue_bounds)
+        full = self._clean(raw)
         # Label only the region that holds cue pixels (most of the frame is background).
         ox, oy, rw, rh = cv2.boundingRect(full)
         if rw == 0 or rh == 0:
@@ -341,20 +360,9 @@ class ColorCueDetector(Detector):
         max_area = p.max_area_fraction * rgb.shape[0] * rgb.shape[1]
         touching: set[int] | None = None  # labels of the components next to the required colour
         if self._require_bounds is not None:
-            # Only the cue region grown by the margin can hold required pixels that touch a
-            # component: threshold and dilate that window, not the whole frame.
-            m = p.require_margin_px
-            H, W = hsv.shape[:2]
-            wx0, wy0 = max(0, ox - m), max(0, oy - m)
-            wx1, wy1 = min(W, ox + rw + m), min(H, oy + rh + m)
-            required = self._mask(hsv[wy0:wy1, wx0:wx1], self._require_bounds)
-            if cv2.countNonZero(required) < p.require_min_px:
+            touching = self._touching_required(hsv, labels, n, (ox, oy, rw, rh))
+            if touching is None:
                 return None
-            if self._require_grow is not None:
-                required = cv2.dilate(required, self._require_grow)
-            inner = required[oy - wy0 : oy - wy0 + rh, ox - wx0 : ox - wx0 + rw]
-            hit = np.bincount(labels[inner > 0].ravel(), minlength=n)
-            touching = {int(v) for v in np.flatnonzero(hit)}
         for idx in order:
             area = int(areas[idx])
             if area < p.min_area_px:
@@ -365,11 +373,24 @@ class ColorCueDetector(Detector):
             x1, y1 = x0 + w, y0 + h  # exclusive, in the labelled region
             if touching is not None and int(idx) + 1 not in touching:
                 continue
+            chosen = [int(idx) + 1]
             gap = p.merge_gap_px + p.merge_gap_fraction * max(w, h)
             if gap > 0.0:
-                x0, y0, x1, y1, area = self._merge(labels, stats, int(idx), (x0, y0, x1, y1), area, gap)
-                if area > max_area:
-                    continue
+                x0, y0, x1, y1, area, merged = self._merge(labels, stats, int(idx), (x0, y0, x1, y1), area, gap)
+                chosen += merged
+            if p.require_join and touching is not None:
+                for label in sorted(touching - set(chosen)):
+                    piece = stats[label - 1]
+                    if int(piece[cv2.CC_STAT_AREA]) < p.min_area_px:
+                        continue
+                    bx0, by0, bw, bh = (int(v) for v in piece[:4])
+                    x0, y0, x1, y1 = min(x0, bx0), min(y0, by0), max(x1, bx0 + bw), max(y1, by0 + bh)
+                    area += int(piece[cv2.CC_STAT_AREA])
+                    chosen.append(label)
+            if area > max_area:
+                continue
+            if p.reconstruct and self._open is not None:
+                return self._reconstructed_box(raw, labels, stats, chosen, (ox, oy))
             score = area / cv2.countNonZero(mask[y0:y1, x0:x1])
             if score < p.min_score:
                 return None
@@ -379,6 +400,87 @@ class ColorCueDetector(Detector):
             )
         return None
 
+    def _touching_required(
+        self, hsv: NDArray[Any], labels: NDArray[Any], n: int, region: tuple[int, int, int, int]
+    ) -> set[int] | None:
+        """Labels of the components (in ``labels`` of the cue ``region`` (x, y, w, h)) within the
+        require margin of ``require`` pixels; None when the frame holds too few of them."""
+        p = self.params
+        assert self._require_bounds is not None
+        ox, oy, rw, rh = region
+        H, W = hsv.shape[:2]
+        if p.require_margin_fraction > 0.0:
+            # The margin follows the marker's width (its extent without specks narrower than
+            # 3 px, such as LED glints on the rocker); the dilation needs only the marker's
+            # box grown by the margin.
+            required = self._mask(hsv, self._require_bounds)
+            if cv2.countNonZero(required) < p.require_min_px:
+                return None
+            qx, qy, qw, qh = cv2.boundingRect(required)
+            marker = cv2.morphologyEx(required[qy : qy + qh, qx : qx + qw], cv2.MORPH_OPEN, _SPECK_KERNEL)
+            _, _, mw, mh = cv2.boundingRect(marker)
+            m = p.require_margin_px + math.floor(p.require_margin_fraction * min(mw, mh))
+            wx0, wy0 = max(0, qx - m), max(0, qy - m)
+            wx1, wy1 = min(W, qx + qw + m), min(H, qy + qh + m)
+            required = required[wy0:wy1, wx0:wx1]
+            if m > 0:
+                required = cv2.dilate(required, np.ones((2 * m + 1, 2 * m + 1), np.uint8))
+            near = np.zeros((rh, rw), dtype=bool)
+            ix0, iy0 = max(ox, wx0), max(oy, wy0)
+            ix1, iy1 = min(ox + rw, wx1), min(oy + rh, wy1)
+            if ix1 > ix0 and iy1 > iy0:
+                grown = required[iy0 - wy0 : iy1 - wy0, ix0 - wx0 : ix1 - wx0]
+                near[iy0 - oy : iy1 - oy, ix0 - ox : ix1 - ox] = grown > 0
+        else:
+            # Only the cue region grown by the margin can hold required pixels that touch a
+            # component: threshold and dilate that window, not the whole frame.
+            m = p.require_margin_px
+            wx0, wy0 = max(0, ox - m), max(0, oy - m)
+            wx1, wy1 = min(W, ox + rw + m), min(H, oy + rh + m)
+            required = self._mask(hsv[wy0:wy1, wx0:wx1], self._require_bounds)
+            if cv2.countNonZero(required) < p.require_min_px:
+                return None
+            if self._require_grow is not None:
+                required = cv2.dilate(required, self._require_grow)
+            near = required[oy - wy0 : oy - wy0 + rh, ox - wx0 : ox - wx0 + rw] > 0
+        hit = np.bincount(labels[near].ravel(), minlength=n)
+        return {int(v) for v in np.flatnonzero(hit) if v > 0}
+
+    def _reconstructed_box(
+        self,
+        raw: NDArray[Any],
+        labels: NDArray[Any],
+        stats: NDArray[Any],
+        chosen: list[int],
+        origin: tuple[int, int],
+    ) -> BoundingBox | None:
+        """The box of the pixels of the unopened cue mask ``raw`` (H, W) that are 8-connected
+        to the components ``chosen`` of ``labels`` (the opened cue region at ``origin``; ``stats``
+        without the background row): a
+        flood fill of ``raw`` from one pixel of each (the opening only removes pixels, so each
+        opened component lies inside one component of ``raw``)."""
+        p = self.params
+        if self._close is not None:
+            raw = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, self._close)
+        ox, oy = origin
+        filled = np.zeros((raw.shape[0] + 2, raw.shape[1] + 2), np.uint8)
+        flags = 8 | cv2.FLOODFILL_MASK_ONLY | cv2.FLOODFILL_FIXED_RANGE | (1 << 8)
+        area, x0, y0, x1, y1 = 0, raw.shape[1], raw.shape[0], 0, 0
+        for label in chosen:
+            bx, by, bw, bh = (int(c) for c in stats[label - 1, :4])
+            k = int(np.argmax(labels[by : by + bh, bx : bx + bw] == label))  # a pixel of it
+            u, v = ox + bx + k % bw, oy + by + k // bw
+            if filled[v + 1, u + 1]:
+                continue  # already reached from another piece
+            n, _, _, (fx, fy, fw, fh) = cv2.floodFill(raw, filled, (u, v), 0, 0, 0, flags)
+            area += int(n)
+            x0, y0, x1, y1 = min(x0, fx), min(y0, fy), max(x1, fx + fw), max(y1, fy + fh)
+        score = area / cv2.countNonZero(raw[y0:y1, x0:x1])
+        if score < p.min_score:
+            return None
+        w, h = x1 - x0, y1 - y0
+        return BoundingBox(x0 + (w - 1) / 2.0, y0 + (h - 1) / 2.0, float(w), float(h), score)
+
     def _merge(
         self,
         labels: NDArray[Any],
@@ -387,12 +489,13 @@ class ColorCueDetector(Detector):
         box: tuple[int, int, int, int],
         area: int,
         gap: float,
-    ) -> tuple[int, int, int, int, int]:
+    ) -> tuple[int, int, int, int, int, list[int]]:
         """Grow ``box`` (x0, y0, x1, y1 exclusive) of component ``seed`` (index into
         ``stats``, label ``seed + 1``) by every component of ``merge_min_area_px`` up to the
         seed's own area that has a pixel within ``gap`` [px] (Chebyshev) of the seed's pixels:
         the pieces of one object split by an occluder. Larger blobs (a look-alike floor or
-        arm) and chains of blobs do not join."""
+        arm) and chains of blobs do not join. Returns the grown box, its area and the labels
+        that joined."""
         p = self.params
         g = math.ceil(gap)
         height, width = labels.shape
@@ -401,6 +504,7 @@ class ColorCueDetector(Detector):
         roi = labels[ry0:ry1, rx0:rx1]
         grown = cv2.dilate((roi == seed + 1).astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8))
         near = np.bincount(roi[(grown > 0) & (roi > 0)].ravel(), minlength=len(stats) + 1)
+        joined: list[int] = []
         for label in np.flatnonzero(near):
             i = int(label) - 1
             piece = int(stats[i, cv2.CC_STAT_AREA])
@@ -409,7 +513,8 @@ class ColorCueDetector(Detector):
             bx0, by0, bw, bh = (int(v) for v in stats[i, :4])
             x0, y0, x1, y1 = min(x0, bx0), min(y0, by0), max(x1, bx0 + bw), max(y1, by0 + bh)
             area += piece
-        return x0, y0, x1, y1, area
+            joined.append(int(label))
+        return x0, y0, x1, y1, area, joined
 
 
 # -- per-task defaults ----------------------------------------------------------------------
@@ -451,12 +556,20 @@ DEFAULT_CUES: dict[str, TaskCues] = {
             require=HsvRange(340.0, 20.0, 150, 255, 60, 255),
             require_min_px=2,
             require_margin_px=8,  # the black rocker lies between the housing's top and the mark
+            # ... and grows with the breaker's scale in the image: at the touch the rocker
+            # fills the finger camera's view and the housing shows as two corner strips up to
+            # 85 px from the mark (0.8 of the mark's 106 px width), both pieces of the housing.
+            require_margin_fraction=1.0,
+            require_join=True,
             open_px=3,
+            reconstruct=True,  # the fixed camera sees the housing's top past the rocker as a 3 px strip
             min_area_px=20,
             merge_gap_fraction=0.6,  # the rocker cuts the housing's top apart
         ),
-        # breaker_mark rgba (0.9, 0.1, 0.1): red, hue 0 deg.
-        near=ColorCueParams(cue=HsvRange(340.0, 20.0, 150, 255, 60, 255), open_px=0, min_area_px=12),
+        # breaker_mark rgba (0.9, 0.1, 0.1): red, hue 0 deg. The smallest part of the three
+        # tasks (1 x 2.4 cm, 6 x 4 px from the fixed camera): as the finger covers it, a 2 x 2 px
+        # corner must still count.
+        near=ColorCueParams(cue=HsvRange(340.0, 20.0, 150, 255, 60, 255), open_px=0, min_area_px=4),
     ),
 }
 

@@ -365,3 +365,43 @@ def test_learned_checkpoint_errors(tmp_path: Path) -> None:
     torch.save({"format": "something.else"}, other)
     with pytest.raises(ConfigError, match=r"not a pbhw\.box_net"):
         LearnedDetector.load(other, task="open_cap", plane="far", image_size_px=(W_PX, H_PX))
+
+
+def test_breaker_parts_on_both_cameras_down_to_the_touch(kinematics: ArmKinematics) -> None:
+    """The breaker is the smallest object: its red mark shows 5-10 px to the fixed camera (a
+    2 px corner once the finger covers it), its housing's top a 3 px strip past the rocker,
+    and at the touch the rocker fills the finger camera's view with the housing left as two
+    corner strips. Every part is found on both cameras from 6 cm down to 3 mm above the touch,
+    its box centre within 1.5 px of the truth (2 px at the fixed camera is 8 mm of
+    triangulation error), its IoU >= 0.7 where it shows at least 40 px."""
+    world = SimWorld(_config("turn_breaker"))
+    cams = [SegmentationRenderer(world, c, W_PX, H_PX) for c in CAMERAS]
+    rng = np.random.default_rng(11)
+    contact = site_position_m(world, world.task.contact_site)
+    failures = []
+    try:
+        for dz in (0.06, 0.012, 0.008, 0.003):
+            place_fingertip(world, kinematics, contact + np.array([0.0, 0.0, dz]))
+            for cam in cams:
+                view = cam.capture(NOISE_STD, rng)
+                dets = color_detectors("turn_breaker")
+                for plane in PLANES:
+                    gt, box = view.boxes[plane], getattr(dets, plane).detect(view.rgb)
+                    assert gt is not None and view.visible_px[plane] >= 4
+                    # (IoU means little for a sliver of a few pixels, partly seen through the skin.)
+                    small = view.visible_px[plane] < VISIBLE_MIN_PX
+                    if box is None or box.centre_error_px(gt) > 1.5 or (box.iou(gt) < IOU_MIN and not small):
+                        failures.append(f"{dz * 1e3:.0f} mm {view.camera} {plane}: {box} vs truth {gt}")
+    finally:
+        for cam in cams:
+            cam.close()
+    assert not failures, "\n".join(failures)
+
+
+def test_breaker_cue_scale_fields_are_checked() -> None:
+    with pytest.raises(ConfigError, match="require_margin_fraction"):
+        cue_params_from_dict("turn_breaker", "far", {"require_margin_fraction": -0.1})
+    with pytest.raises(ConfigError, match="reconstruct"):
+        cue_params_from_dict("turn_breaker", "far", {"reconstruct": "yes"})
+    p = cue_params_from_dict("turn_breaker", "far", {"require_margin_fraction": 0.5})
+    assert p.require_margin_fraction == 0.5 and p.require_join and p.reconstruct
