@@ -38,6 +38,17 @@ colour's share (65 % for the orange fin, 100 % for white). A pixel whose smoothe
 plus ``green_noise_counts`` leaves the near field. A red part moving that fast still passes
 (its green share is as small as the LED's).
 
+Colour-guided neighbour (``select_by_colour``, on for the breaker): where the off frames
+disagree (the scene moved), the smaller difference loses the LED's light at an edge that moved
+from a brighter surface onto a darker one: the breaker's black rocker end, pressed first,
+passes over the grey housing and the table as the finger closes in, and the centre of pressure
+of the first touching frame moved 3.5 px. Each off frame predicts the on frame's green and
+blue from its own plus the LED's share (``led_colour_fraction`` of the red rise it implies);
+the one that predicts them better by ``select_margin_counts`` (3x3 mean of the absolute
+residuals) is the one that shows the same surface, and its difference is taken; without a
+clear winner the smaller difference stays. Off by default: the policies shipped for the cap
+and the dial were trained on s_t without it.
+
 Default threshold 0.05: in the sim LED model (``pbhw.sim.mock_camera``: the light at the skin
 ``gain_counts``, e-folding 3.5 mm, nothing beyond 15 mm) a surface 9.6 mm from the skin scores
 0.05, so "above threshold" is "within about 1 cm". The noise of the score is the camera noise
@@ -80,6 +91,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -127,6 +139,12 @@ class ProximityConfig:
             gate.
         green_noise_counts: Allowance [8-bit counts] for the noise of the smoothed green
             difference in the colour gate (about 4 sigma at 2 counts of pixel noise).
+        select_by_colour: Colour-guided neighbour where the off frames disagree (module doc).
+        led_colour_fraction: The LED's green and blue rise as a fraction of its red rise (the
+            sim model's 12 %; calibration on the bench).
+        select_margin_counts: How much better [8-bit counts] one off frame must predict the
+            on frame's green and blue to be taken (about 2 sigma of the 3x3 mean residual at 2
+            counts of pixel noise).
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).
@@ -146,6 +164,9 @@ class ProximityConfig:
     motion_tolerance_counts: float = 3.0
     green_fraction_max: float = 0.35
     green_noise_counts: float = 3.0
+    select_by_colour: bool = False
+    led_colour_fraction: float = 0.12
+    select_margin_counts: float = 8.0
     max_neighbour_gap_s: float = 0.1
     require_both_neighbours: bool = True
     max_age_s: float = 0.2
@@ -168,9 +189,25 @@ class ProximityConfig:
             raise ValueError(f"green_fraction_max must be finite and >= 0, got {self.green_fraction_max}")
         if not (np.isfinite(self.green_noise_counts) and self.green_noise_counts >= 0.0):
             raise ValueError(f"green_noise_counts must be finite and >= 0 [counts], got {self.green_noise_counts}")
+        if not (np.isfinite(self.led_colour_fraction) and 0.0 <= self.led_colour_fraction < 1.0):
+            raise ValueError(f"led_colour_fraction must be in [0, 1), got {self.led_colour_fraction}")
+        if not (np.isfinite(self.select_margin_counts) and self.select_margin_counts >= 0.0):
+            raise ValueError(f"select_margin_counts must be finite and >= 0 [counts], got {self.select_margin_counts}")
         tau = self.motion_tolerance_counts
         if not (np.isfinite(tau) and 0.0 <= tau <= 60.0):
             raise ValueError(f"motion_tolerance_counts must be in [0, 60] counts, got {tau}")
+
+
+TASK_PROXIMITY: dict[str, ProximityConfig] = {
+    # The rocker's end, pressed first, is an edge moving over brighter surfaces (module doc).
+    "turn_breaker": ProximityConfig(select_by_colour=True),
+}
+"""Per-task proximity defaults where they differ from :class:`ProximityConfig`'s."""
+
+
+def proximity_config_for_task(task: str) -> ProximityConfig:
+    """The proximity defaults of ``task`` (:data:`TASK_PROXIMITY`, else the plain defaults)."""
+    return TASK_PROXIMITY.get(task, ProximityConfig())
 
 
 @dataclass(frozen=True)
@@ -224,13 +261,37 @@ def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
 _WHITE = np.array([255, 255, 255], dtype=np.uint8)
 
 
+class ColourSelect(NamedTuple):
+    """What :func:`raw_score` needs for the colour-guided neighbour (module doc).
+
+    Attributes:
+        on_rgb: The on frame (H, W, 3) uint8.
+        offs_rgb: Its two off neighbours (H, W, 3) uint8, before and after.
+        led_colour_fraction: The LED's green and blue rise per unit of its red rise.
+        margin_counts: Residual margin [8-bit counts] a neighbour must win by.
+        min_rise_counts: Pixels whose larger red rise is at most this [8-bit counts] are left
+            as they are (no choice lifts them to the near field; the threshold in counts).
+    """
+
+    on_rgb: NDArray[np.uint8]
+    offs_rgb: Sequence[NDArray[np.uint8]]
+    led_colour_fraction: float
+    margin_counts: float
+    min_rise_counts: float
+
+
 def raw_score(
-    on: NDArray[np.uint8], offs: Sequence[NDArray[np.uint8]], gain_counts: float, tolerance_counts: float = 3.0
+    on: NDArray[np.uint8],
+    offs: Sequence[NDArray[np.uint8]],
+    gain_counts: float,
+    tolerance_counts: float = 3.0,
+    select: ColourSelect | None = None,
 ) -> NDArray[np.float32]:
     """Unsmoothed score image (H, W) float32: how much redder the on frame is than its off
     neighbours, over ``gain_counts`` (module doc: the mean of the two differences where the
-    off frames agree within ``tolerance_counts``, their minimum where the scene moved). Inputs
-    are (H, W) uint8 red channels; one neighbour gives its plain difference."""
+    off frames agree within ``tolerance_counts``, their minimum where the scene moved, or with
+    ``select`` the difference to the neighbour that shows the same surface). Inputs are (H, W)
+    uint8 red channels; one neighbour gives its plain difference."""
     scale = 1.0 / gain_counts
     if len(offs) == 1:
         return np.asarray(cv2.subtract(on, offs[0], dtype=cv2.CV_32F), dtype=np.float32) * np.float32(scale)
@@ -240,9 +301,45 @@ def raw_score(
     # In doubled counts (uint8, saturating): 2x = |after - before|, 2 tent(x) = min(2x, 4 tau - 2x)+.
     two_x = cv2.absdiff(before, after, dst=scratch)
     four_tau = min(255, round(4.0 * tolerance_counts))
+    moving = np.asarray(two_x) > four_tau if select is not None else None
     two_tent = cv2.min(two_x, cv2.subtract(np.full_like(two_x, four_tau), two_x), dst=two_x)
-    raw = cv2.addWeighted(smaller, scale, two_tent, 0.5 * scale, 0.0, dtype=cv2.CV_32F)
-    return np.asarray(raw, dtype=np.float32)
+    raw = np.asarray(cv2.addWeighted(smaller, scale, two_tent, 0.5 * scale, 0.0, dtype=cv2.CV_32F), dtype=np.float32)
+    if moving is not None and select is not None:
+        _select_by_colour(raw, moving, on, (before, after), scale, select)
+    return raw
+
+
+def _select_by_colour(
+    raw: NDArray[np.float32],
+    moving: NDArray[np.bool_],
+    on: NDArray[np.uint8],
+    offs: tuple[NDArray[np.uint8], NDArray[np.uint8]],
+    scale: float,
+    select: ColourSelect,
+) -> None:
+    """Overwrite ``raw`` in the ``moving`` pixels where one off frame predicts the on frame's
+    green and blue clearly better (module doc); only in the box of the moving pixels whose
+    larger red rise exceeds ``select.min_rise_counts``."""
+    lift = np.asarray(cv2.subtract(on, cv2.min(offs[0], offs[1]))) > select.min_rise_counts
+    x0, y0, w, h = cv2.boundingRect((moving & lift).view(np.uint8))
+    if w == 0 or h == 0:
+        return
+    box = (slice(y0, y0 + h), slice(x0, x0 + w))
+    on_f = select.on_rgb[box].astype(np.float32)
+    c = np.float32(select.led_colour_fraction)
+    rise, residual = [], []
+    for off_rgb in select.offs_rgb:
+        d = on_f - off_rgb[box].astype(np.float32)  # (h, w, 3): the rise of each channel
+        led = d[..., 0]
+        rise.append(led)
+        residual.append(cv2.blur(np.abs(d[..., 1] - c * led) + np.abs(d[..., 2] - c * led), (3, 3)))
+    m = np.float32(select.margin_counts)
+    sel = moving[box]
+    take_before = sel & (residual[0] + m < residual[1])
+    take_after = sel & (residual[1] + m < residual[0])
+    out = raw[box]
+    out[take_before] = rise[0][take_before] * np.float32(scale)
+    out[take_after] = rise[1][take_after] * np.float32(scale)
 
 
 def smooth_score(raw: NDArray[np.float32], blur_px: int) -> NDArray[np.float32]:
@@ -389,9 +486,16 @@ def contact_position(
             return bad("frames of different sizes")
         if cfg.require_both_neighbours and len(offs) < 2:
             return bad("needs LED-off frames on both sides (a single difference reads motion as proximity)")
-        raw = raw_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.motion_tolerance_counts)
-        score = smooth_score(raw, cfg.blur_px)
         colour = (np.asarray(on.rgb), [np.asarray(f.rgb) for f in offs])
+        select = (
+            ColourSelect(
+                colour[0], colour[1], cfg.led_colour_fraction, cfg.select_margin_counts, cfg.threshold * cfg.gain_counts
+            )
+            if cfg.select_by_colour
+            else None
+        )
+        raw = raw_score(_red(on), [_red(f) for f in offs], cfg.gain_counts, cfg.motion_tolerance_counts, select)
+        score = smooth_score(raw, cfg.blur_px)
         p_c, area = contact_from_score(score, cfg, raw, colour)
         peak = float(score.max())
     except Exception as exc:  # never raise in the loop
@@ -420,7 +524,8 @@ class ProximityTracker:
         self._last_off: ImageSample | None = None
         self._pending_on: list[ImageSample] = []
         self._latest: ProximityResult = ProximityResult(None, ProximityStatus.BAD_INPUT, "no frame yet")
-        self.process_s: list[float] = []  # host processing time [s] of each evaluation
+        self.process_s: list[float] = []  # host processing time [s] of each evaluation (wall)
+        self.process_cpu_s: list[float] = []  # the same in the process's CPU time [s]
 
     @property
     def latest(self) -> ProximityResult:
@@ -461,10 +566,12 @@ class ProximityTracker:
         return out
 
     def _evaluate(self, on: ImageSample, off_after: ImageSample | None) -> ProximityResult:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         result = contact_position(on, self._last_off, off_after, self.config)
+        self.process_cpu_s.append(time.process_time() - cpu0)
         self.process_s.append(time.perf_counter() - t0)
         if len(self.process_s) > 10000:
             del self.process_s[:5000]
+            del self.process_cpu_s[:5000]
         self._latest = result
         return result

@@ -21,6 +21,7 @@ invalid and is counted; it never raises out of ``update``.
 from __future__ import annotations
 
 import logging
+import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -36,7 +37,13 @@ from pbhw.force_estimation import ContactForceEstimator
 from pbhw.interfaces import LedPattern
 from pbhw.led_sync import LabelledFrame, LedSync
 from pbhw.object_tracker import ObjectTracker, PlaneTrackers, TrackEstimate
-from pbhw.proximity import ProximityConfig, ProximityResult, ProximityStatus, ProximityTracker
+from pbhw.proximity import (
+    ProximityConfig,
+    ProximityResult,
+    ProximityStatus,
+    ProximityTracker,
+    proximity_config_for_task,
+)
 from pbhw.rig import Rig
 from pbhw.samples import FloatArray, ImageSample, RobotState
 from pbhw.triangulation import TriangulationResult, TwoViewTriangulator
@@ -81,10 +88,11 @@ class SensingPipeline:
     Args:
         rig: The connected rig.
         calibration_dir: Folder with ``finger_camera.json`` and ``fixed_camera.json``. On the
-            sim rig, a missing one is written from the simulator's ground truth (logged and
-            named in :attr:`calibration_filled`); a file that is there is used as it is and
-            never replaced. On the bench both must exist (``pbhw calibrate``).
-        proximity: Proximity parameters. When ``calibration_dir`` holds the LED calibration
+            sim rig, a missing one is taken from the simulator's ground truth (logged and named
+            in :attr:`calibration_filled`); the folder itself is only read, never written. On
+            the bench both must exist (``pbhw calibrate``).
+        proximity: Proximity parameters (default: the task's, ``proximity_config_for_task``).
+            When ``calibration_dir`` holds the LED calibration
             (``finger_camera_led.json``, ``pbhw calibrate led``), its threshold, gain and blur
             replace these, and the finger camera's exposure, gain and white balance are locked
             to the ones it was measured with; without it the sim defaults stay.
@@ -100,6 +108,7 @@ class SensingPipeline:
         # p_c is renewed once per LED period (an on frame needs off frames on both sides).
         self._p_c_limit_s = self.rates.stale_after_periods * max(self._image_period_s, 0.5 * cfg.board.led_period_s)
         finger_path, fixed_path = calibration_paths(calibration_dir)
+        proximity = proximity if proximity is not None else proximity_config_for_task(cfg.task)
         led_path = led_threshold_path(calibration_dir)
         if led_path.exists():
             cam = cfg.finger_camera
@@ -107,23 +116,28 @@ class SensingPipeline:
             proximity = led.proximity_config(proximity)
             rig.finger_camera.lock_exposure(led.exposure)
         self.calibration_filled: tuple[str, ...] = ()
-        """The camera calibration files (names in ``calibration_dir``) this pipeline wrote from
-        the sim's ground truth because they were missing; empty when none (and on the bench)."""
-        if rig.world is not None:
-            from pbhw.sim.ground_truth_calibration import METHOD, fill_missing_ground_truth_calibrations
+        """The camera calibration files missing from ``calibration_dir`` that this pipeline took
+        from the sim's ground truth instead; empty when none (and on the bench)."""
+        with tempfile.TemporaryDirectory(prefix="pbhw-truth-") as truth_dir:
+            if rig.world is not None and not (finger_path.exists() and fixed_path.exists()):
+                # The folder is the user's: it is read, never written (a run fingerprints its files).
+                from pbhw.sim.ground_truth_calibration import METHOD, write_ground_truth_calibrations
 
-            filled = fill_missing_ground_truth_calibrations(calibration_dir, rig.world.model, cfg)
-            self.calibration_filled = tuple(p.name for p in filled.values())
-            for path in filled.values():
-                log.info("%s was missing: wrote the simulator's ground truth (method %s)", path, METHOD)
-        self.triangulator = TwoViewTriangulator.from_files(
-            finger_path,
-            fixed_path,
-            rig.kinematics,
-            rig=cfg.kind,
-            finger_size_px=(cfg.finger_camera.width_px, cfg.finger_camera.height_px),
-            fixed_size_px=(cfg.fixed_camera.width_px, cfg.fixed_camera.height_px),
-        )
+                truth = write_ground_truth_calibrations(truth_dir, rig.world.model, cfg)
+                filled = [p for p in (finger_path, fixed_path) if not p.exists()]
+                finger_path = finger_path if finger_path.exists() else truth["finger_camera"]
+                fixed_path = fixed_path if fixed_path.exists() else truth["fixed_camera"]
+                self.calibration_filled = tuple(p.name for p in filled)
+                for path in filled:
+                    log.info("%s is missing: using the simulator's ground truth (method %s)", path, METHOD)
+            self.triangulator = TwoViewTriangulator.from_files(
+                finger_path,
+                fixed_path,
+                rig.kinematics,
+                rig=cfg.kind,
+                finger_size_px=(cfg.finger_camera.width_px, cfg.finger_camera.height_px),
+                fixed_size_px=(cfg.fixed_camera.width_px, cfg.fixed_camera.height_px),
+            )
         self.detectors: dict[str, DetectorPair] = {
             "finger": color_detectors(cfg.task),
             "fixed": color_detectors(cfg.task),

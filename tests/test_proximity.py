@@ -374,3 +374,63 @@ def test_colour_gate_rejects_a_part_swept_through_the_view() -> None:
     r = contact_position(sample(1, lit), sample(0, scene), sample(2, scene))
     assert r.p_c is not None
     np.testing.assert_allclose(r.p_c, (154.5, 119.5), atol=0.1)
+
+
+def _edge_frames(edges_px: tuple[int, int, int], gap_on_m: np.ndarray | None, seed: int) -> list[ImageSample]:
+    """Off, on, off frames of a black bar (rows 60..179, from column ``edges_px[k]`` on) over
+    a brown table, its end moving left between the exposures as the camera closes in; the on
+    frame carries the LED light of ``gap_on_m`` (H, W) (sim gain, falloff and 12 % green and
+    blue) on the bar, or none; 2-count pixel noise."""
+    from pbhw.sim.mock_camera import LED_GREEN_BLUE_FRACTION
+
+    rng = np.random.default_rng(seed)
+    config = ProximityConfig()
+    frames = []
+    for k, edge in enumerate(edges_px):
+        rgb = np.empty((240, 320, 3))
+        rgb[:] = (104.0, 84.0, 65.0)  # the table as the finger camera renders it
+        rgb[60:180, edge:] = (30.0, 30.0, 30.0)  # the breaker's black rocker
+        if k == 1 and gap_on_m is not None:
+            light = config.gain_counts * np.exp(-np.maximum(gap_on_m, 0.0) / config.falloff_m)
+            light[np.isinf(gap_on_m)] = 0.0
+            rgb += light[..., None] * np.array([1.0, LED_GREEN_BLUE_FRACTION, LED_GREEN_BLUE_FRACTION])
+        rgb += rng.normal(0.0, 2.0, rgb.shape)
+        frames.append(ImageSample(0.03 * k, 0.03 * k, k, np.clip(rgb + 0.5, 0, 255).astype(np.uint8), 0.005))
+    return frames
+
+
+def test_colour_guided_neighbour_keeps_the_led_on_a_moving_edge() -> None:
+    """The breaker's first touch: the rocker's end touches the skin while it still moves over
+    the table in the image (12 px between the off frame before and the on frame, 4 px after).
+    Where the off frame before shows the brighter table, the smaller difference loses the
+    LED's light on the heaviest end of the wedge and p_c moves off the centre of pressure; the
+    off frame whose green and blue predict the on frame's (the one after) keeps it. A moving
+    edge without LED light stays nothing near with the choice on."""
+    from pbhw.proximity import proximity_config_for_task
+    from pbhw.sim.ground_truth import skin_centre_of_pressure
+
+    v, u = np.indices((240, 320), dtype=float)
+    slope_m_px = 0.00002  # the tilted rocker: 0.02 mm per px, the 1 mm band 50 px wide
+    gap = np.where((v >= 60) & (v < 180) & (u >= 100), slope_m_px * (u - 100), np.inf)
+    truth, _ = skin_centre_of_pressure(gap)
+    assert truth is not None
+    before, on, after = _edge_frames((112, 100, 96), gap, seed=4)
+    breaker = proximity_config_for_task("turn_breaker")
+    assert breaker.select_by_colour and not proximity_config_for_task("open_cap").select_by_colour
+    plain = contact_position(on, before, after, ProximityConfig())
+    guided = contact_position(on, before, after, breaker)
+    assert plain.p_c is not None and guided.p_c is not None
+    assert np.hypot(plain.p_c[0] - truth[0], plain.p_c[1] - truth[1]) > 2.0, (plain.p_c, truth)
+    assert np.hypot(guided.p_c[0] - truth[0], guided.p_c[1] - truth[1]) <= 0.5, (guided.p_c, truth)
+    moved = _edge_frames((112, 100, 96), None, seed=5)
+    r = contact_position(moved[1], moved[0], moved[2], breaker)
+    assert r.status is ProximityStatus.NOTHING_NEAR, (r.area_px, r.peak_score)
+    bright = _edge_frames((96, 100, 112), None, seed=6)  # the bar's end moving right: table brighter
+    r = contact_position(bright[1], bright[0], bright[2], breaker)
+    assert r.status is ProximityStatus.NOTHING_NEAR, (r.area_px, r.peak_score)
+
+
+def test_colour_choice_config_names_a_bad_field() -> None:
+    for field_name, value in (("led_colour_fraction", 1.5), ("select_margin_counts", float("nan"))):
+        with pytest.raises(ValueError, match=field_name):
+            ProximityConfig(**{field_name: value})
