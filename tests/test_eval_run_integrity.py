@@ -349,3 +349,27 @@ def test_events_are_written_in_time_order(tmp_path: Path) -> None:
     log.append("robot", time_s=np.float64(0.0))
     log.close()
     assert [k for _, k, _ in read_trial(tmp_path / "t.h5")["events"]] == ["early", "middle", "late", "late-second"]
+
+
+def test_a_partial_calibration_folder_is_filled_for_the_run_not_on_disk(tmp_path: Path) -> None:
+    # Only the finger camera calibrated (`pbhw calibrate handeye` alone): the fixed camera's file
+    # comes from the sim's ground truth, the log and the report say so, the folder is left as it
+    # was, so the run's calibration fingerprint still holds and it resumes.
+    from pbhw.calibration.calibration_file import write_calibration
+    from pbhw.rig import open_rig
+    from pbhw.sim.ground_truth_calibration import calibration_path, ground_truth_calibration_files
+
+    calib = tmp_path / "calib"
+    with open_rig("sim") as rig:
+        assert rig.world is not None
+        finger = ground_truth_calibration_files(rig.world.model, rig.config)["finger_camera"]
+    write_calibration(calibration_path(calib, "finger_camera"), finger)
+    config = make_config(methods=["scripted"], trials=1, seed=3, protocol=FAST, calibration_dir=str(calib))
+    run_evaluation(config, tmp_path / "run", workers=1, quiet=True, plots=False)
+    assert sorted(p.name for p in calib.iterdir()) == ["finger_camera.json"]
+    log = read_trial(tmp_path / "run" / LOG0)
+    assert log["attrs"]["calibration_filled"] == ["fixed_camera.json"]
+    assert any(k == "calibration:filled" and d.startswith("fixed_camera.json") for _, k, d in log["events"])
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert "with `fixed_camera.json` missing there: filled from the simulator's ground truth" in report
+    assert run_evaluation(resume=tmp_path / "run", quiet=True, plots=False).ran == 0

@@ -1,6 +1,6 @@
-"""The sensing pipeline's camera calibration files on the sim rig: it fills in only the files
-that are missing (from the simulator's ground truth), never replaces one that is there, and
-says which it filled."""
+"""The sensing pipeline's camera calibration files on the sim rig: it takes only the files that
+are missing from the simulator's ground truth, uses those that are there as they are, never
+writes into the folder (a run fingerprints its files), and says which it filled in."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import pbhw.sim  # noqa: F401  (MUJOCO_GL=egl before mujoco is used)
-from pbhw.calibration.calibration_file import CameraCalibration, camera_from_file, load_calibration, write_calibration
+from pbhw.calibration.calibration_file import CameraCalibration, camera_from_file, write_calibration
 from pbhw.rig import Rig, open_rig
 from pbhw.samples import CameraIntrinsics
 from pbhw.sensing import SensingPipeline
@@ -47,26 +47,32 @@ def test_a_calibrated_file_is_kept_and_only_the_missing_one_is_filled(
     rig: Rig, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     """With only the hand-eye result in the folder (`pbhw calibrate handeye` alone), the
-    pipeline uses it as it is, writes ground truth for the fixed camera only, and says so."""
+    pipeline uses it as it is, takes the fixed camera's from ground truth, says so, and
+    leaves the folder as it was."""
     finger_bytes = _calibrated_finger_file(rig, tmp_path)
     with caplog.at_level(logging.INFO, logger="pbhw.sensing"):
         pipeline = SensingPipeline(rig, tmp_path)
     assert calibration_path(tmp_path, "finger_camera").read_bytes() == finger_bytes
-    fixed = load_calibration(calibration_path(tmp_path, "fixed_camera"), kind="camera", device="fixed_camera")
-    assert fixed.method == METHOD
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["finger_camera.json"]  # nothing written
     assert pipeline.calibration_filled == ("fixed_camera.json",)
-    # The pipeline triangulates with the calibrated focal length, not the truth.
+    # The pipeline triangulates with the calibrated focal length, and the fixed camera's truth.
     assert rig.world is not None
-    truth = camera_from_file(ground_truth_calibration_files(rig.world.model, rig.config)["finger_camera"])
-    assert pipeline.triangulator.finger.intrinsics.K[0, 0] == pytest.approx(1.004 * truth.intrinsics.K[0, 0])
+    truth = ground_truth_calibration_files(rig.world.model, rig.config)
+    finger_truth = camera_from_file(truth["finger_camera"])
+    assert pipeline.triangulator.finger.intrinsics.K[0, 0] == pytest.approx(1.004 * finger_truth.intrinsics.K[0, 0])
+    fixed_truth = camera_from_file(truth["fixed_camera"])
+    np.testing.assert_array_equal(pipeline.triangulator.fixed_view.intrinsics.K, fixed_truth.intrinsics.K)
     assert any("fixed_camera.json" in r.getMessage() and METHOD in r.getMessage() for r in caplog.records)
     assert not any("finger_camera.json" in r.getMessage() for r in caplog.records)
 
 
-def test_nothing_is_written_when_both_files_are_there(rig: Rig, tmp_path: Path) -> None:
+def test_nothing_is_filled_or_touched_when_both_files_are_there(rig: Rig, tmp_path: Path) -> None:
     finger_bytes = _calibrated_finger_file(rig, tmp_path)
-    SensingPipeline(rig, tmp_path)  # fills in the fixed camera
-    fixed = calibration_path(tmp_path, "fixed_camera")
+    assert rig.world is not None
+    fixed = write_calibration(
+        calibration_path(tmp_path, "fixed_camera"),
+        ground_truth_calibration_files(rig.world.model, rig.config)["fixed_camera"],
+    )
     fixed_bytes, fixed_mtime = fixed.read_bytes(), fixed.stat().st_mtime_ns
     again = SensingPipeline(rig, tmp_path)
     assert again.calibration_filled == ()
@@ -74,11 +80,8 @@ def test_nothing_is_written_when_both_files_are_there(rig: Rig, tmp_path: Path) 
     assert fixed.read_bytes() == fixed_bytes and fixed.stat().st_mtime_ns == fixed_mtime
 
 
-def test_an_empty_folder_gets_both_files(rig: Rig, tmp_path: Path) -> None:
+def test_an_empty_folder_gets_both_from_ground_truth_and_stays_empty(rig: Rig, tmp_path: Path) -> None:
     pipeline = SensingPipeline(rig, tmp_path)
     assert pipeline.calibration_filled == ("finger_camera.json", "fixed_camera.json")
-    for device in ("finger_camera", "fixed_camera"):
-        calib = load_calibration(calibration_path(tmp_path, device), kind="camera", device=device)
-        assert calib.method == METHOD
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["finger_camera.json", "fixed_camera.json"]  # no temp files
+    assert list(tmp_path.iterdir()) == []
     np.testing.assert_array_equal(pipeline.triangulator.finger.intrinsics.dist, 0.0)
