@@ -336,8 +336,11 @@ def test_fuzz_mutated_streams(frames: list[tuple[int, int, bytes]], seed: int) -
         for f in got:
             if (f.type, f.seq, f.payload) in originals:
                 continue
-            want = bp.payload_len(f.type)
-            assert len(f.payload) == want if want is not None else 1 <= len(f.payload) <= bp.MAX_PAYLOAD
+            want = bp.payload_len(f.type)  # None: LOG (1..64 bytes) or a type the parser passes on
+            if want is not None:
+                assert len(f.payload) == want
+            else:
+                assert int(f.type == bp.MsgType.LOG) <= len(f.payload) <= bp.MAX_PAYLOAD
             assert bp.check_values(f.type, f.payload)
             assert f.type not in (bp.MsgType.SAMPLE, bp.MsgType.LED_EDGE) or bp.decode_message(f) is not None
 
