@@ -9,10 +9,12 @@ pack and unpack the payload of every message type. This module mirrors
 ``firmware/protocol/pbproto.c``.
 
 What the checks guarantee (``firmware/PROTOCOL.md``, "Error detection"): CRC-16/CCITT-FALSE
-detects every error burst of up to 16 bits within a decoded frame (and every odd number of
-flipped bits, and any 3 flipped bits); any other corruption that still decodes to a frame passes
-the CRC with probability about 2^-16. So a corrupted frame is occasionally accepted; the
-length-per-type and value checks (:func:`check_values`) then stop most of those, not all.
+detects every error of up to 3 flipped bits or an odd number of them, every error burst of up
+to 16 bits inside version..payload or inside the CRC field, and of up to 12 bits anywhere (the
+CRC is stored little-endian, so some 13..16-bit bursts across the payload's end pass); any other
+corruption that still decodes to a frame passes the CRC with probability about 2^-16. So a
+corrupted frame is occasionally accepted; the length-per-type and value checks
+(:func:`check_values`) then stop most of those, not all.
 """
 
 from __future__ import annotations

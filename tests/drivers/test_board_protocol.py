@@ -170,12 +170,13 @@ def test_python_encodes_c_decodes_with_corruption(pbframe: Path) -> None:
 #
 # CRC-16/CCITT-FALSE (0x1021 = (x + 1) p(x), Hamming distance 4 up to 32,751 bits) detects every
 # error of 1, 2 or 3 flipped bits and every odd number of flipped bits in the decoded frame, every
-# burst of up to 16 bits inside version..payload and any error confined to the CRC field. It does
-# not detect every burst that crosses from the payload into the CRC field (stored little-endian),
-# nor a larger corruption: those pass with probability about 2^-16 (firmware/PROTOCOL.md, "Error
-# detection"). The tests below check the guarantee on fresh random inputs (not derandomized), its
-# limits, and that a frame passing the CRC with impossible values is still rejected. The rate of
-# accepted corrupted frames is measured by `python -m pbhw.drivers.board_fuzz`, not here.
+# burst of up to 16 bits inside version..payload, any error confined to the CRC field and every
+# burst of up to 12 bits anywhere. It does not detect every longer burst that crosses from the
+# payload into the CRC field (stored little-endian), nor a larger corruption: those pass with
+# probability about 2^-16 (firmware/PROTOCOL.md, "Error detection"). The tests below check the
+# guarantee on fresh random inputs (not derandomized), its limits, and that a frame passing the
+# CRC with impossible values is still rejected. The rate of accepted corrupted frames is measured
+# by `python -m pbhw.drivers.board_fuzz`, not here.
 
 _types = st.sampled_from([bp.MsgType.SAMPLE, bp.MsgType.LED_EDGE, bp.MsgType.STATUS, bp.MsgType.LOG])
 
@@ -220,13 +221,18 @@ def test_crc_detects_every_error_it_guarantees(t: int, seq: int, data: bytes, pi
         first = pick.randrange(body_bits - length + 1)
         inner = [first + k for k in range(1, length - 1) if pick.random() < 0.5]
         errors.append(sorted({first, first + length - 1, *inner}))
+    length = pick.randint(1, 12)  # a burst of up to 12 bits anywhere, across the CRC field too
+    first = pick.choice([pick.randrange(nbits - length + 1), max(0, body_bits - pick.randint(1, length))])
+    inner = [first + k for k in range(1, length - 1) if pick.random() < 0.5]
+    errors.append(sorted({first, first + length - 1, *inner}))
     for bits in errors:
         assert _parse_raw(_flip(raw, bits)) == bp.Reject.CRC, (raw.hex(), bits)
 
 
 def test_crc_can_miss_a_burst_across_the_little_endian_crc() -> None:
     """The limit of the burst guarantee: the CRC is stored little-endian, so a 13-bit burst from
-    the last payload byte into the CRC field can pass it (found by exhaustive search). On a LOG
+    the last payload byte into the CRC field can pass it (found by exhaustive search, which finds
+    none of 12 bits or fewer). On a LOG
     nothing else can tell; on a SAMPLE this one sets an undefined flag and the value check stops it."""
     for t, data, accepted in [(bp.MsgType.LOG, b"\x01hello", True), (bp.MsgType.SAMPLE, bytes(15), False)]:
         raw = _raw(t, 7, data)
