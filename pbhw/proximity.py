@@ -524,8 +524,7 @@ class ProximityTracker:
         self._last_off: ImageSample | None = None
         self._pending_on: list[ImageSample] = []
         self._latest: ProximityResult = ProximityResult(None, ProximityStatus.BAD_INPUT, "no frame yet")
-        self.process_s: list[float] = []  # host processing time [s] of each evaluation (wall)
-        self.process_cpu_s: list[float] = []  # the same in the process's CPU time [s]
+        self.process_s: list[float] = []  # host processing time [s] of each evaluation
 
     @property
     def latest(self) -> ProximityResult:
@@ -566,12 +565,10 @@ class ProximityTracker:
         return out
 
     def _evaluate(self, on: ImageSample, off_after: ImageSample | None) -> ProximityResult:
-        t0, cpu0 = time.perf_counter(), time.process_time()
+        t0 = time.perf_counter()
         result = contact_position(on, self._last_off, off_after, self.config)
-        self.process_cpu_s.append(time.process_time() - cpu0)
         self.process_s.append(time.perf_counter() - t0)
         if len(self.process_s) > 10000:
             del self.process_s[:5000]
-            del self.process_cpu_s[:5000]
         self._latest = result
         return result
