@@ -47,11 +47,16 @@ def _write_json(figures: dict[str, float], path: Path | None) -> None:
 
 
 def _cmd_sensing_check(args: argparse.Namespace) -> int:
-    from pbhw.sensing_check import sensing_check
+    from pbhw.sensing_check import all_targets_met, sensing_checks
 
-    figures = sensing_check(task=args.task, seed=args.seed)
-    _write_json(figures, args.json)
-    return 0
+    by_task = sensing_checks(args.task, seed=args.seed)
+    if args.task != "all":
+        _write_json(by_task[args.task], args.json)
+    elif args.json:  # the figures per task
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(by_task, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0 if all_targets_met(by_task) else 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -136,9 +141,13 @@ def build_parser() -> argparse.ArgumentParser:
     sensing = sub.add_parser("sensing", help="the sensing pipeline (detection, triangulation, LED, p_c)")
     sensing_sub = sensing.add_subparsers(dest="sensing_command", required=True)
     check = sensing_sub.add_parser(
-        "check", help="scripted approach-and-touch in sim; errors against ground truth and processing time"
+        "check",
+        help="scripted approach-and-touch in sim; errors against ground truth and processing time, each target "
+        "passed or failed (exit 1 if any fails)",
     )
-    check.add_argument("--task", choices=TASKS, default="open_cap")
+    check.add_argument(
+        "--task", choices=(*TASKS, "all"), default="open_cap", help="a task, or all (every target per task)"
+    )
     check.add_argument("--seed", type=int, default=0)
     check.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     check.set_defaults(func=_cmd_sensing_check)

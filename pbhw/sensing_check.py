@@ -20,6 +20,10 @@ sensing step is compared with the truth the simulator knows:
   and on a line contact MuJoCo reports one or two points whose share of the force drifts with
   the solver; neither is visible to a camera.)
 * host processing time per frame (detection + proximity, rendering excluded).
+
+Every figure with a target is in :data:`TARGETS` (the bound and why); :func:`check_targets`
+scores a run against them and :func:`sensing_checks` runs several tasks and prints the verdict
+of every target per task (``pbhw sensing check --task all``).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from pbhw.osc import CartesianAccelerationController
 from pbhw.proximity import ProximityStatus
 from pbhw.realtime import realtime_loop
 from pbhw.rig import open_rig
+from pbhw.rig_config import TASKS
 from pbhw.safety import SafetyLayer
 from pbhw.sensing import PLANES, SensingPipeline
 from pbhw.workspace import R_O_EE_DOWN
@@ -54,6 +59,10 @@ class _Tally:
     centre_err_px: dict[str, list[float]] = field(default_factory=dict)
     iou: dict[str, list[float]] = field(default_factory=dict)
     missed: dict[str, int] = field(default_factory=dict)
+    # Frames showing the part, and the misses among them, LED-lit finger frames left out
+    # (the LED recolours what it lights; a lit frame is read by the proximity channel).
+    shown_unlit: dict[str, int] = field(default_factory=dict)
+    missed_unlit: dict[str, int] = field(default_factory=dict)
     false_detections: dict[str, int] = field(default_factory=dict)
     tri_err_mm: dict[str, list[float]] = field(default_factory=dict)
     track_err_mm: dict[str, list[float]] = field(default_factory=dict)
@@ -172,9 +181,14 @@ def _score_step(rig: Any, pipeline: SensingPipeline, truth: dict[str, Any], seen
         renderer.update(world.data)
         gt = renderer.boxes()
         gt_boxes[cam] = gt
+        lit = cam == "finger" and (rig.finger_camera.led_on_fraction(det.seq) or 0.0) > 0.0
         for plane in PLANES:
             key = f"{cam}_{plane}"
             box, ref = det.boxes[plane], gt[plane]
+            if ref is not None and not lit:
+                tally.count(tally.shown_unlit, key)
+                if box is None:
+                    tally.count(tally.missed_unlit, key)
             if ref is None and box is not None:
                 tally.count(tally.false_detections, key)
             elif ref is not None and box is None:
@@ -224,6 +238,8 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
             out[f"detector_{key}_centre_err_px_median"] = _median(tally.centre_err_px.get(key, []))
             out[f"detector_{key}_iou_median"] = _median(tally.iou.get(key, []))
             out[f"detector_{key}_missed_frames"] = float(tally.missed.get(key, 0))
+            shown = tally.shown_unlit.get(key, 0)
+            out[f"detector_{key}_missed_unlit_fraction"] = tally.missed_unlit.get(key, 0) / shown if shown else 0.0
             out[f"detector_{key}_false_frames"] = float(tally.false_detections.get(key, 0))
     for plane in PLANES:
         out[f"triangulation_{plane}_err_mm_median"] = _median(tally.tri_err_mm.get(plane, []))
@@ -277,6 +293,7 @@ def _figures(pipeline: SensingPipeline, tally: _Tally, finger: Any) -> dict[str,
         triangulations_rejected=float(pipeline.counters.triangulations_rejected),
         triangulations=float(pipeline.counters.triangulations),
     )
+    out["triangulations_accepted"] = out["triangulations"] - out["triangulations_rejected"]
     out["frame_processing_ms_median"] = out["detect_ms_per_frame_median"] + out["proximity_ms_per_frame_median"]
     return out
 
@@ -286,3 +303,127 @@ def _print_table(task: str, figures: dict[str, float], print_fn: Callable[[str],
     width = max(len(k) for k in figures)
     for key, value in figures.items():
         print_fn(f"  {key:<{width}}  {value:10.3f}")
+
+
+# -- targets --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Target:
+    """A bound on one figure of the check.
+
+    Attributes:
+        figure: Key of the figure in :func:`sensing_check`'s result.
+        op: "<=", ">=" or "==".
+        bound: The bound: a number, or the key of another figure (e.g. every mixed frame flagged).
+        why: Where the bound comes from.
+        benchmark: A property of the machine and its load (a timing), not of the pipeline's
+            results: scored and printed, but not part of :func:`all_targets_met`.
+    """
+
+    figure: str
+    op: str
+    bound: float | str
+    why: str
+    benchmark: bool = False
+
+    def bound_value(self, figures: dict[str, float]) -> float:
+        """The bound for a run's ``figures`` (NaN when it names a figure the run lacks)."""
+        return figures.get(self.bound, math.nan) if isinstance(self.bound, str) else float(self.bound)
+
+    def passed(self, figures: dict[str, float]) -> bool:
+        """Whether ``figures`` meets the bound (a missing or NaN figure does not)."""
+        value, bound = figures.get(self.figure, math.nan), self.bound_value(figures)
+        if self.op == "<=":
+            return value <= bound
+        if self.op == ">=":
+            return value >= bound
+        return value == bound
+
+
+def _detector_targets() -> tuple[Target, ...]:
+    out: list[Target] = []
+    for cam in CAMERAS:
+        for plane in PLANES:
+            key = f"detector_{cam}_{plane}"
+            out += [
+                Target(f"{key}_centre_err_px_median", "<=", 3.0, "1 % of the image width (tests/test_detection.py)"),
+                Target(f"{key}_iou_median", ">=", 0.7, "tests/test_detection.py"),
+                Target(f"{key}_false_frames", "==", 0.0, "never a box where the part is not in view"),
+                Target(
+                    f"{key}_missed_unlit_fraction",
+                    "<=",
+                    0.05,
+                    "the track coasts through a rare miss; LED-lit finger frames are read by the proximity channel",
+                ),
+            ]
+    return tuple(out)
+
+
+TARGETS: tuple[Target, ...] = (
+    *_detector_targets(),
+    Target("triangulation_far_err_mm_median", "<=", 5.0, "issue 3: median 3-D error <= 5 mm"),
+    Target("triangulation_near_err_mm_median", "<=", 5.0, "issue 3: median 3-D error <= 5 mm"),
+    Target("track_far_err_mm_median", "<=", 5.0, "the track no worse than the triangulation target"),
+    Target("track_near_err_mm_median", "<=", 5.0, "the track no worse than the triangulation target"),
+    Target("triangulations_accepted", ">=", 100.0, "enough scored pairs that the medians mean something"),
+    Target("led_mislabelled_frames", "==", 0.0, "issue 3: every frame labelled correctly"),
+    Target("led_mixed_flagged", "==", "led_mixed_frames", "issue 3: frames exposed across an edge flagged"),
+    Target("contact_err_px_max", "<=", 2.0, "issue 3: p_c within 2 px of the truth while touching"),
+    Target("contact_frames", ">=", 10.0, "enough touching frames to score"),
+    Target("contact_missed_frames", "==", 0.0, "a p_c in every touching frame"),
+    Target("free_frames", ">=", 10.0, "enough frames with nothing within 1 cm to score"),
+    Target("contact_false_positive_frames", "==", 0.0, "issue 3: p_c None with nothing within 1 cm"),
+    Target("contact_mujoco_points_gap_mm_max", "<=", 0.1, "MuJoCo's contacts on the ray-cast surface"),
+    Target("frame_processing_ms_median", "<=", 2.0, "issue 3: detection + proximity <= 2 ms a frame", benchmark=True),
+)
+"""The check's targets, the same for every task."""
+
+
+@dataclass(frozen=True)
+class TargetResult:
+    """One target scored on one run."""
+
+    target: Target
+    value: float
+    bound: float
+    passed: bool
+
+
+def check_targets(figures: dict[str, float]) -> list[TargetResult]:
+    """Every target of :data:`TARGETS` scored on one run's ``figures``."""
+    return [
+        TargetResult(t, figures.get(t.figure, math.nan), t.bound_value(figures), t.passed(figures)) for t in TARGETS
+    ]
+
+
+def sensing_checks(
+    tasks: str | tuple[str, ...] = "all", seed: int = 0, print_fn: Callable[[str], None] = print
+) -> dict[str, dict[str, float]]:
+    """Run the check on ``tasks`` ("all": every task) and print each run's figures and the
+    verdict of every target; returns the figures per task."""
+    names = TASKS if tasks == "all" else (tasks,) if isinstance(tasks, str) else tasks
+    out: dict[str, dict[str, float]] = {}
+    for task in names:
+        out[task] = sensing_check(task=task, seed=seed, print_fn=print_fn)
+    print_fn("")
+    print_fn(f"sensing targets (seed {seed}): value, bound, verdict")
+    width = max(len(t.figure) for t in TARGETS)
+    for task, figures in out.items():
+        results = check_targets(figures)
+        scored = [r for r in results if not r.target.benchmark]
+        met = sum(r.passed for r in scored)
+        bench = [r for r in results if r.target.benchmark]
+        print_fn(
+            f"  {task}: {met} of {len(scored)} targets met; benchmarks {sum(r.passed for r in bench)} of {len(bench)}"
+        )
+        for r in results:
+            verdict = "pass" if r.passed else "FAIL"
+            verdict += " (benchmark: the machine and its load)" if r.target.benchmark else ""
+            print_fn(f"    {r.target.figure:<{width}}  {r.value:10.3f} {r.target.op} {r.bound:8.3f}  {verdict}")
+    return out
+
+
+def all_targets_met(figures_by_task: dict[str, dict[str, float]]) -> bool:
+    """Whether every task met every target (benchmarks aside)."""
+    return all(
+        r.passed for figures in figures_by_task.values() for r in check_targets(figures) if not r.target.benchmark
+    )

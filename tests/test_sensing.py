@@ -76,3 +76,50 @@ def test_ablation_mask_names() -> None:
     with pytest.raises(ConfigError, match="not both"):
         AblationMask.parse("b^f,-p_c")
     assert math.isinf(BlendingState(0.0)["f_c"].age_s)
+
+
+def test_breaker_meets_the_sensing_targets() -> None:
+    """The breaker, the smallest object (issue 25, item 15): the finger camera finds the
+    housing down to the touch and the fixed camera the red mark as the finger covers it, the
+    fixed camera's housing box takes in the strip of its top seen past the rocker, so the far
+    triangulation is within 5 mm of the truth's (it was 8.3 mm off); every detector, tracking
+    and p_c target of :data:`~pbhw.sensing_check.TARGETS` met on a shorter approach than the
+    full check's (the processing-time benchmark aside)."""
+    from pbhw.sensing_check import TARGETS, check_targets
+
+    f = sensing_check("turn_breaker", seed=0, approach_s=2.5, hold_s=0.5, print_fn=lambda _: None)
+    assert f["triangulation_far_err_mm_median"] <= 5.0
+    for cam in ("finger", "fixed"):
+        for plane in ("far", "near"):
+            assert f[f"detector_{cam}_{plane}_missed_unlit_fraction"] <= 0.05, (cam, plane)
+            assert f[f"detector_{cam}_{plane}_centre_err_px_median"] <= 1.0, (cam, plane)
+    assert {t.figure for t in TARGETS} <= set(f)  # every target names a figure the check makes
+    failed = [
+        (r.target.figure, r.value, r.target.op, r.bound)
+        for r in check_targets(f)
+        if not r.passed and not r.target.benchmark and r.target.figure != "contact_frames"
+    ]
+    assert not failed, failed
+
+
+def test_targets_score_pass_and_fail() -> None:
+    """A target passes on its bound, fails beyond it or on a missing / NaN figure; a bound may
+    be another figure; the CLI takes --task all."""
+    from pbhw.cli import build_parser
+    from pbhw.sensing_check import Target, all_targets_met, check_targets
+
+    le = Target("x_mm", "<=", 5.0, "")
+    assert le.passed({"x_mm": 5.0}) and not le.passed({"x_mm": 5.01})
+    assert not le.passed({"x_mm": math.nan}) and not le.passed({})
+    eq = Target("flagged", "==", "mixed", "")
+    assert eq.passed({"flagged": 3.0, "mixed": 3.0}) and not eq.passed({"flagged": 2.0, "mixed": 3.0})
+    results = check_targets({"triangulation_far_err_mm_median": 8.3})
+    far = next(r for r in results if r.target.figure == "triangulation_far_err_mm_median")
+    assert far.value == 8.3 and far.bound == 5.0 and not far.passed
+    figures = {r.target.figure: r.bound for r in results if r.target.op != ">="} | {"led_mixed_frames": 0.0}
+    figures |= {r.target.figure: r.bound for r in results if r.target.op == ">="}
+    figures["led_mixed_flagged"] = 0.0
+    assert all_targets_met({"t": figures})
+    assert all_targets_met({"t": figures | {"frame_processing_ms_median": 9.0}})  # a benchmark
+    assert not all_targets_met({"t": figures | {"contact_err_px_max": 2.5}})
+    assert build_parser().parse_args(["sensing", "check", "--task", "all"]).task == "all"
