@@ -238,7 +238,7 @@ class ColorCueParams:
             cut by the frame at close range) to ``require_margin_px``: the gap between the
             object and its marker (the breaker's black rocker between the housing and the red
             mark) grows with the object's scale in the image, which the marker's own size
-            measures (4 px from the fixed camera, 100 px at the touch).
+            measures.
         require_join: Every component next to ``require`` joins the chosen one (no size or
             gap limit): they are all pieces of the object, cut apart by the part that carries
             the marker (at the touch the rocker splits the breaker housing into two strips at
@@ -557,8 +557,8 @@ DEFAULT_CUES: dict[str, TaskCues] = {
             require_min_px=2,
             require_margin_px=8,  # the black rocker lies between the housing's top and the mark
             # ... and grows with the breaker's scale in the image: at the touch the rocker
-            # fills the finger camera's view and the housing shows as two corner strips up to
-            # 85 px from the mark (0.8 of the mark's 106 px width), both pieces of the housing.
+            # fills the finger camera's view and the housing shows as two corner strips most
+            # of the mark's width away from it, both pieces of the housing.
             require_margin_fraction=1.0,
             require_join=True,
             open_px=3,

@@ -41,8 +41,8 @@ plus ``green_noise_counts`` leaves the near field. A red part moving that fast s
 Colour-guided neighbour (``select_by_colour``, on for the breaker): where the off frames
 disagree (the scene moved), the smaller difference loses the LED's light at an edge that moved
 from a brighter surface onto a darker one: the breaker's black rocker end, pressed first,
-passes over the grey housing and the table as the finger closes in, and the centre of pressure
-of the first touching frame moved 3.5 px. Each off frame predicts the on frame's green and
+passes over the table as the finger closes in, which moves the centre of pressure of the
+first touching frame. Each off frame predicts the on frame's green and
 blue from its own plus the LED's share (``led_colour_fraction`` of the red rise it implies);
 the one that predicts them better by ``select_margin_counts`` (3x3 mean of the absolute
 residuals) is the one that shows the same surface, and its difference is taken; without a
@@ -143,8 +143,8 @@ class ProximityConfig:
         led_colour_fraction: The LED's green and blue rise as a fraction of its red rise (the
             sim model's 12 %; calibration on the bench).
         select_margin_counts: How much better [8-bit counts] one off frame must predict the
-            on frame's green and blue to be taken (about 2 sigma of the 3x3 mean residual at 2
-            counts of pixel noise).
+            on frame's green and blue to be taken (about 6 sigma of the difference of two 3x3
+            mean residuals at 2 counts of pixel noise: noise alone never decides).
         max_neighbour_gap_s: Largest time [s] between the on frame and an off neighbour.
         require_both_neighbours: Only score an on frame between two off frames (the
             minimum of the two differences cancels motion; one difference does not).

@@ -372,8 +372,8 @@ def test_breaker_parts_on_both_cameras_down_to_the_touch(kinematics: ArmKinemati
     2 px corner once the finger covers it), its housing's top a 3 px strip past the rocker,
     and at the touch the rocker fills the finger camera's view with the housing left as two
     corner strips. Every part is found on both cameras from 6 cm down to 3 mm above the touch,
-    its box centre within 1.5 px of the truth (2 px at the fixed camera is 8 mm of
-    triangulation error), its IoU >= 0.7 where it shows at least 40 px."""
+    its box centre within 1.5 px of the truth (a pixel at the fixed camera's distance is
+    millimetres of triangulation error), its IoU >= 0.7 where it shows at least 40 px."""
     world = SimWorld(_config("turn_breaker"))
     cams = [SegmentationRenderer(world, c, W_PX, H_PX) for c in CAMERAS]
     rng = np.random.default_rng(11)

@@ -82,7 +82,7 @@ def test_breaker_meets_the_sensing_targets() -> None:
     """The breaker, the smallest object (issue 25, item 15): the finger camera finds the
     housing down to the touch and the fixed camera the red mark as the finger covers it, the
     fixed camera's housing box takes in the strip of its top seen past the rocker, so the far
-    triangulation is within 5 mm of the truth's (it was 8.3 mm off); every detector, tracking
+    triangulation is within 5 mm of the truth's; every detector, tracking
     and p_c target of :data:`~pbhw.sensing_check.TARGETS` met on a shorter approach than the
     full check's (the processing-time benchmark aside)."""
     from pbhw.sensing_check import TARGETS, check_targets
