@@ -85,14 +85,14 @@ def test_breaker_meets_the_sensing_targets() -> None:
     triangulation is within 5 mm of the truth's; every detector, tracking
     and p_c target of :data:`~pbhw.sensing_check.TARGETS` met on a shorter approach than the
     full check's (the processing-time benchmark aside)."""
-    from pbhw.sensing_check import TARGETS, check_targets
-
     f = sensing_check("turn_breaker", seed=0, approach_s=2.5, hold_s=0.5, print_fn=lambda _: None)
     assert f["triangulation_far_err_mm_median"] <= 5.0
     for cam in ("finger", "fixed"):
         for plane in ("far", "near"):
-            assert f[f"detector_{cam}_{plane}_missed_unlit_fraction"] <= 0.05, (cam, plane)
             assert f[f"detector_{cam}_{plane}_centre_err_px_median"] <= 1.0, (cam, plane)
+            assert f[f"detector_{cam}_{plane}_missed_unlit_fraction"] <= 0.05, (cam, plane)
+    from pbhw.sensing_check import TARGETS, check_targets
+
     assert {t.figure for t in TARGETS} <= set(f)  # every target names a figure the check makes
     failed = [
         (r.target.figure, r.value, r.target.op, r.bound)
