@@ -423,8 +423,9 @@ class ColorCueDetector(Detector):
             wx0, wy0 = max(0, qx - m), max(0, qy - m)
             wx1, wy1 = min(W, qx + qw + m), min(H, qy + qh + m)
             required = required[wy0:wy1, wx0:wx1]
-            if m > 0:
-                required = cv2.dilate(required, np.ones((2 * m + 1, 2 * m + 1), np.uint8))
+            if m > 0:  # a square dilation as a box sum (its cost does not grow with the margin)
+                k = (2 * m + 1, 2 * m + 1)
+                required = cv2.boxFilter(required, cv2.CV_32F, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
             near = np.zeros((rh, rw), dtype=bool)
             ix0, iy0 = max(ox, wx0), max(oy, wy0)
             ix1, iy1 = min(ox + rw, wx1), min(oy + rh, wy1)

@@ -261,6 +261,9 @@ def _frame_problem(frame: ImageSample, config: ProximityConfig) -> str:
 _WHITE = np.array([255, 255, 255], dtype=np.uint8)
 
 
+_BAND_KERNEL = np.ones((3, 3), np.uint8)
+
+
 class ColourSelect(NamedTuple):
     """What :func:`raw_score` needs for the colour-guided neighbour (module doc).
 
@@ -318,28 +321,28 @@ def _select_by_colour(
     select: ColourSelect,
 ) -> None:
     """Overwrite ``raw`` in the ``moving`` pixels where one off frame predicts the on frame's
-    green and blue clearly better (module doc); only in the box of the moving pixels whose
-    larger red rise exceeds ``select.min_rise_counts``."""
+    green and blue clearly better (module doc); only in the box of the bands (at least 3 x 3
+    px) of moving pixels whose larger red rise exceeds ``select.min_rise_counts``."""
     lift = np.asarray(cv2.subtract(on, cv2.min(offs[0], offs[1]))) > select.min_rise_counts
-    x0, y0, w, h = cv2.boundingRect((moving & lift).view(np.uint8))
+    # The box of the moving bands (an edge that moved), not of isolated noise pixels.
+    bands = cv2.morphologyEx((moving & lift).view(np.uint8), cv2.MORPH_OPEN, _BAND_KERNEL)
+    x0, y0, w, h = cv2.boundingRect(bands)
     if w == 0 or h == 0:
         return
     box = (slice(y0, y0 + h), slice(x0, x0 + w))
-    on_f = select.on_rgb[box].astype(np.float32)
-    c = np.float32(select.led_colour_fraction)
+    on_box = np.ascontiguousarray(select.on_rgb[box])
+    c = float(select.led_colour_fraction)
     rise, residual = [], []
     for off_rgb in select.offs_rgb:
-        d = on_f - off_rgb[box].astype(np.float32)  # (h, w, 3): the rise of each channel
-        led = d[..., 0]
-        rise.append(led)
-        residual.append(cv2.blur(np.abs(d[..., 1] - c * led) + np.abs(d[..., 2] - c * led), (3, 3)))
+        red, green, blue = cv2.split(cv2.subtract(on_box, np.ascontiguousarray(off_rgb[box]), dtype=cv2.CV_32F))
+        led = red * np.float32(c)  # the LED's share of green and blue for this red rise
+        rise.append(red)
+        residual.append(cv2.blur(cv2.add(cv2.absdiff(green, led), cv2.absdiff(blue, led)), (3, 3)))
     m = np.float32(select.margin_counts)
     sel = moving[box]
-    take_before = sel & (residual[0] + m < residual[1])
-    take_after = sel & (residual[1] + m < residual[0])
     out = raw[box]
-    out[take_before] = rise[0][take_before] * np.float32(scale)
-    out[take_after] = rise[1][take_after] * np.float32(scale)
+    np.copyto(out, rise[0] * np.float32(scale), where=sel & (residual[0] + m < residual[1]))
+    np.copyto(out, rise[1] * np.float32(scale), where=sel & (residual[1] + m < residual[0]))
 
 
 def smooth_score(raw: NDArray[np.float32], blur_px: int) -> NDArray[np.float32]:
