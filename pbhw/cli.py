@@ -185,7 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--success-hold", type=float, default=0.5, help="success must hold this long [s] (default 0.5)")
     ev.add_argument("--policy-period", type=float, default=0.01, help="sensing + policy period [s] (default 0.01)")
     ev.add_argument("--policies", default=None, metavar="DIR", help="trained policy artifacts (default: shipped)")
-    ev.add_argument("--calibration", default=None, metavar="DIR", help="camera calibrations (bench; sim: truth)")
+    ev.add_argument("--calibration", default=None, metavar="DIR",
+                    help="calibration folder (finger_camera.json, fixed_camera.json, finger_camera_led.json from "
+                    "pbhw calibrate ... --out DIR); needed on the bench; on sim its files are used as they are and a "
+                    "missing camera file comes from the simulator's ground truth (default: ground truth)")  # fmt: skip
     ev.add_argument("--fault", action="append", default=None, metavar="TRIAL:DEVICE:KIND[:START_S[:DURATION_S]][:K=V]",
                     help="sim drill: inject a mock fault into trial TRIAL of every group (times in s from the trial "
                     "start; devices arm, finger_camera, fixed_camera, board; kinds drop, late, freeze, disconnect, "
