@@ -31,70 +31,11 @@ The imitation data are the teacher's states and copies of them with the object's
 varied plane by plane (:func:`geometry_augmented`), so that what the network learns on the cap
 is the hand-overs, not the cap's shape, and transfers (paper Fig. 3).
 
-Measured (open_cap, the shipped skill sets, 2-core machine shared with other jobs; ``pbhw
-eval --method blend-state --method blend-time --trials 100`` / ``pbhw train check --trials
-100``, run seed 0): blend-time (:class:`TimeBlendConfig`'s defaults: from the prior with reach
-handed over at half its path and adjust and contact held 0.84 and 0.42 of their demonstrated
-durations, 1.06 / 1.25 / 0.30 s), 8 × 8 REPS episodes in 342 s on one worker (63/64 training
-successes), **95/100** (Wilson 95 % 0.89–0.98), **3.46 ± 0.97 s** (3.37 ± 0.05 s over the
-successes; two reflexes from the start cube's near, low corner, two timeouts, a contact-force
-safety stop), peak |ÿ| x/y/z 0.97/0.30/1.05 m/s² (from reach at 95 % of its path and the
-demonstrated adjust and contact, shipped before: 100/100, 4.71 ± 0.06 s, 0.80/0.21/0.65 m/s²;
-from the demonstrated schedule 5.09 s, longer than baseline 1);
-blend-state (:class:`StateBlendConfig`'s defaults: the hand-over rule as teacher, targets held,
-the primitives' phases and |d^n|'s closing speed, copies varied in geometry and in what the rule
-does not read), 16 teacher + 16 SAC episodes in 224 s (30/32), **99/100** (0.95–1.00), **3.26 ±
-0.77 s** (3.19 s over the successes; the failure a timeout), peak |ÿ| 0.98/0.24/1.10 m/s².
-Baseline 1 on the first 25 of those starts: 25/25, 5.03 s; baseline 2 22/25, 3.33 s (its learnt
-reach of 0.95 s cuts the reach short from the start cube's low corner, three reflexes); over all
-100, baseline 1 100/100, 5.02 ± 0.05 s (peak |ÿ| 0.94/0.17/0.75 m/s²) and baseline 2 96/100,
-3.50 ± 0.42 s (3.58 s over its successes; 4 reflexes at 1.4-1.5 s, all from starts near and
-low, x 0.41-0.45 m, z 0.25-0.28 m), peak |ÿ| 1.07/0.35/1.12 m/s². So both blends are shorter
-than both baselines, over all trials and over the successes, with lower peaks than baseline 2 on
-every axis (Table II's ordering); the time blend's margin over baseline 2 is thin over all
-trials (0.04 s; 0.21 s over the successes). Durations and peaks are
-means over all trials, failures included, as the evaluation reports them. The state blend
-taught by the time schedule instead (``--teacher schedule``, reach handed over at 60 % of its
-path and contact held twice its demonstrated length,
-:attr:`StateBlendConfig.teacher_reach_path_fraction`, shipped before): 100/100, 4.54 ± 0.14 s,
-0.94/0.25/0.84 m/s² (without the phases: 98/100, 5.53 s); both blends
-started from baseline 2's schedule (prior and teacher) were as fast (3.3–3.9 s) but inherited
-its low-start collisions (21/25, 22/25). The rule's contact handed over at phase 0.82 instead of
-0.9: 98/100, 3.46 s (3.39 s), 0.91/0.24/0.87. The rule hands contact over before the touch, so
-the breaker's press starts 1.2-2.1 cm above the rocker; while that press was a displacement from
-where it starts (its features [1, p_g − p_c] only), the rocker, which latches only in a narrow
-band of press depths, took no press that fitted every start: refined in this chain it went 1,
-0, 1, 1, 1, 3, 2, 1, 4, 2, 1, 4, 4, 4, 2, 4 of 8 per update (mostly timeouts). With d^n as a
-target feature (:data:`pbhw.dmp.TURN_BREAKER`) it ends at a depth below the sensed rocker
-instead (below). The time blend has no state to hand over on: fixed
-schedules faster than the demonstrated one (the time strategy at its sequential prior over
-these skills, first 10–17 starts) failed where the start needs a longer reach or adjust:
-reach / adjust / contact of 1.0 / 1.25 / 0.3 s 11/17 (5 timeouts, a reflex), 1.0 / 1.4 / 0.3 s
-11/12 in 3.55 s over the successes, 0.7 / 1.4 / 0.3 s 8/10 in 3.05 s (a timeout, a reflex)
-with a peak |ÿ_x| of 1.16 m/s² on average; 1.0 / 1.4 / 0.6 s 11/12 in 3.61 s. Start 4, from
-the cube's low corner, failed in all four. Trained by REPS from such a prior (the default), the
-time blend learns where to overlap them.
-
-Transferred (Fig. 3: open_cap's network and reach / adjust / contact unchanged, the final skill
-REPS-refined in the state blend's own chain, keeping the best search mean,
-:data:`pbhw.train_cli.REFINED_IN_CHAIN`), on the evaluation's starts, 100 trials (``pbhw eval
---task turn_dial|turn_breaker --method blend-state --trials 100``): the dial **95/100** (0.89–0.98),
-3.63 ± 1.25 s (3.46 s over the successes; 3 timeouts in the final turn, 2 collision reflexes,
-63 N and 87 N); the breaker **94/100** (0.88–0.97), 3.65 ± 0.47 s (5 contact-force safety stops
-at 35–38 N and a 62 N reflex, all while the final skill presses).
-The schedule teacher's network had transferred dial 100/100 (5.13 s) and breaker 95/100 (4.42 s).
-Without the phases the state blend transferred 0/25 and 17/25: on the dial the knob's d^f is
-triangulated only from about 3 s on, and that network flipped between adjust and contact above
-the fin (d^n 5–23 cm away, out of what the cap showed it). The time blend transferred (its
-final skill refined in its own chain, 12 × 16 episodes at ε 0.3 keeping the best search mean,
-:data:`pbhw.train_cli.REFINED_IN_CHAIN`) succeeds on the dial **96/100** (0.90–0.98), 4.07 ±
-0.55 s (4.17 s over the successes; 4 joint-2 collision reflexes 1.8 s in, in adjust) and on the
-breaker **93/100** (0.86–0.97), 3.38 ± 0.46 s (5 reflexes and 2 contact-force safety stops at
-35–37 N, 3.0–3.2 s in, all in the press). Its contact hands over before the touch, so these
-final skills start 1–5 cm above the object; refined with the search the other transfers use
-(16 × 8, ε 0.5), whose batches rose and fell by 2–3 successes in 8, they went 80/100 and 81/100.
-From the slower prior (shipped before) the transfers went dial 94/100 (4.78 s), breaker 95/100
-(4.72 s); from the demonstrated schedule the dial 100/100 (5.33 s).
+Why the defaults: both blends hand over before the touch, which makes them faster than both
+baselines on open_cap; so their transfers to the dial and the breaker refine the final skill
+once more in each blend's own chain (:data:`pbhw.train_cli.REFINED_IN_CHAIN`). Measured
+figures and the alternatives tried: docs/experiments.md, section "Training the shipped
+policies: what was tried".
 """
 
 from __future__ import annotations
@@ -177,6 +118,9 @@ def sequential_theta(strategy: TimeBlendingStrategy, durations_s: Sequence[float
 class TimeBlendConfig:
     """REPS over the time-blending parameters.
 
+    Measured figures for the defaults below and the alternatives tried: docs/experiments.md,
+    section "Training the shipped policies: what was tried".
+
     Attributes:
         n_bases: L, time bases over the schedule.
         iterations: REPS updates.
@@ -185,49 +129,22 @@ class TimeBlendConfig:
         init_std: Initial search standard deviation of every θ_{l,m}.
         min_std: Floor of the search standard deviation.
         prior_logit: Logit of the scheduled skill in the initial mean (:func:`sequential_theta`).
-            It must be sharp: with L = 8 bases and logit 4 (≈ 5 % of the blend leaking to each
-            other skill, transitions a basis wide) the skills that succeed one after the other
-            failed 4/4 open_cap episodes (the press began off the tab and was stopped at 35 N);
-            L = 16 and logit 8 succeeded 2/2, like the one-hot schedule. The search is kept
-            local (σ 0.5, ε 0.3, batches of 8): with σ 1 and ε 0.5 over 6 × 8 the mean drifted
-            from the prior's 8/8 successes to 4/8 in the last batch (10 check episodes of the
-            final mean: 7/10, 0.3 s faster), trading success for speed on 8-sample batches.
+            It must be sharp (a few % of another skill's output starts the press off the tab),
+            and the search is kept local (σ 0.5, ε 0.3, batches of 8).
         horizon_scale: The bases span this multiple of the summed skill durations.
         reach_path_fraction: The prior's schedule hands over from reach when the
             demonstrations' reach had covered this fraction of its path
             (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end, 2.17 s on
             open_cap, of which the last half second is still; the other skills keep their
-            demonstrated durations). At 1 the trained time blend took 5.08 s on open_cap,
-            longer than baseline 1 (5.03 s) over the same skills. Evaluation starts, run seed 0:
-            at the prior (no REPS), 0.6 (1.17 s) ran open_cap 24/25 in 3.92 s but the breaker
-            timed out 7/8 (reach ended short of the rocker, whatever the final skill); trained,
-            0.9 (1.56 s) ran open_cap 79/79 in 4.59 s, but the breaker's final skill refined in
-            that chain stayed at 2–6 of 8 per batch over 10 iterations (42 contact reflexes in
-            86 episodes). 0.95 (1.68 s), shipped before: open_cap 100/100 in 4.71 s, its breaker
-            refinement rising from 2/8 to 7–8/8 per batch after 7 iterations. The default, 0.5
-            (1.06 s), goes with a shorter adjust and contact (``contact_scale``).
+            demonstrated durations). Handing over at the demonstrated end made the trained blend
+            slower than baseline 1; the default, 0.5, goes with a shorter adjust and contact
+            (``contact_scale``).
         adjust_scale: The prior's schedule holds adjust this multiple of its demonstrated
             duration (1: as demonstrated, 1.49 s on open_cap).
         contact_scale: The same for contact (0.71 s on open_cap). The defaults (reach at 0.5 of
-            its path, adjust 0.84, contact 0.42: 1.06 / 1.25 / 0.30 s; baseline 2's learnt
-            switches are 0.95 / 1.36 / 0.62 s), trained 8 × 8 (batches 8, 7, then 8 six times,
-            342 s), beat both baselines on open_cap (**95/100**, 3.46 s, module docstring). Its
-            failures: reflexes from starts 4 and 22 (the start cube's near, low corner, where
-            baseline 2 fails too), timeouts from 26 and 35 (their reach ends 10–11 cm short in x,
-            and the adjust that is cut short hands the cap's final skill a start 1.1 cm off in x,
-            0.9 cm in y and 3 cm above the cap, by d^n; trial 27, a success, started it 0.4, 0.3
-            and 2.1 cm off) and a contact-force safety stop. Contact hands over before the
-            touch, so the transfers' final skills start 1–5 cm above the object and need their
-            own search in this chain (:data:`pbhw.train_cli.REFINED_IN_CHAIN`): with the state
-            blend's (16 × 8, ε 0.5) the dial went 80/100 (16 timeouts: its final skill, features
-            [1, p_g − p_c], a displacement from where it starts, began 1.2–1.4 cm off the fin and
-            2.3–2.4 cm above it and pushed into the dial without turning it) and the breaker
-            81/100 (11 contact-force safety stops, 8 reflexes); with 12 × 16 at ε 0.3, 96/100 and
-            93/100. Other fast schedules, trained the same way: reach at 0.45 (1.00 s), 61/67 on
-            the first 67 starts, 3.58 s (3 timeouts, 2 reflexes, a safety stop); adjust 0.92
-            (1.37 s) and 0.88 (1.31 s), reach at 0.5, went 4, 6, 4 and 8, 7, 8, 5 of 8 in their
-            first training batches and were stopped (a longer adjust was not safer here; not
-            investigated).
+            its path, adjust 0.84, contact 0.42: 1.06 / 1.25 / 0.30 s on open_cap) hand contact
+            over before the touch, so the transfers' final skills start above the object and
+            need their own search in this chain (:data:`pbhw.train_cli.REFINED_IN_CHAIN`).
     """
 
     n_bases: int = 16
@@ -553,11 +470,12 @@ TEACHERS = ("schedule", "rule")
 class StateBlendConfig:
     """SAC over the state-blending network.
 
+    Measured figures for the defaults below and the alternatives tried: docs/experiments.md,
+    section "Training the shipped policies: what was tried".
+
     Attributes:
-        teacher_episodes: Rollouts of the teacher for imitation and replay. 16: with 6 (and
-            the time-schedule teacher) the network had seen no start from the cube's low corner
-            and ran the final skill from the first step there (open_cap, 19/25 on the
-            evaluation's starts, 4 of the 6 failures so); with 16 teacher + 16 SAC episodes 24/25.
+        teacher_episodes: Rollouts of the teacher for imitation and replay: enough
+            that the network sees starts from the cube's low corner.
         episodes: SAC's own episodes after that.
         mask: The entries of s_t the network sees (:meth:`AblationMask.parse`).
         decision_every: Policy steps per agent decision (action repeat).
@@ -565,46 +483,31 @@ class StateBlendConfig:
         bc_lr: Its Adam step size.
         bc_log_std: Exploration log σ the imitation fit sets (the actor's log-σ head bias). Small:
             the task does not forgive a leaky blend (a few % of another skill's output starts
-            the press off the tab), and with log σ = −1.5 (logit noise ≈ 1) 16 of 18 SAC
-            episodes failed while the imitated teacher had succeeded 6/6.
+            the press off the tab).
         critic_warmup: Critic-only updates on the teacher's transitions before SAC.
         updates_per_step: SAC updates per agent decision (run after each episode).
         anchor_steps: Imitation steps on the teacher's data after every SAC update (0: none), a
-            behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor (18
-            episodes, 1900 updates) ended at 0/10 check successes where the teacher had 6/6.
+            behaviour-cloning anchor as in TD3+BC: plain SAC from the imitated actor lost the
+            teacher's successes.
         teacher: ``"schedule"``: the time strategy at the demonstrated schedule (the entries
             below); ``"rule"``: the hand-over rule in :attr:`rule`
             (:class:`pbhw.handover_rule.HandoverRule`: reach → adjust and adjust → contact on
             d^n, contact → final on contact's phase), run at every policy step of the teacher's
             episodes (with it :attr:`vary_unread` and :attr:`closing_window_s`; ``pbhw train
-            --teacher schedule`` turns both off). The rule's network is shipped: open_cap
-            **99/100** in **3.26 ± 0.77 s** (3.19 s over the successes), peak |ÿ| 0.98/0.24/1.10
-            m/s² (baseline 2 over the same 100 starts: 96/100, 3.50 s, 1.07/0.35/1.12),
-            transferred dial 95/100, breaker 94/100 (module docstring). It is fast because
+            --teacher schedule`` turns both off). The rule's network is shipped. It is fast because
             contact hands over at its phase 0.9, before the touch; the breaker's press
             transfers since it ends at a depth below the sensed rocker (its d^n target feature,
-            :data:`pbhw.dmp.TURN_BREAKER`), where without it the press, a displacement from
-            wherever the early hand-over left the finger (1.2–2.1 cm above the rocker), was
-            refined to 4/8 per batch at best. The schedule teacher's network (shipped before):
-            open_cap 100/100 in 4.54 s, dial 100/100, breaker 95/100; it idled 0.55 s in
-            adjust's tail at |d^n| ≈ 2 cm and held contact twice its demonstrated length.
+            :data:`pbhw.dmp.TURN_BREAKER`).
         teacher_reach_path_fraction: The teacher (the time strategy at its sequential prior)
             hands over from reach when the demonstrations' reach had covered this fraction of its
             path (:func:`pbhw.skill_sequence.mean_path_time_s`; 1: at its demonstrated end; the
             other skills keep their demonstrated durations). At the demonstrated end the arm has
-            been still for half a second: s_t no longer changes, and the network learnt the
-            hand-over from what stays the cap's own (d^n's offset from d^f). Transferred, it
-            never left reach (0/25 on dial and breaker). With 0.6 (1.17 s) and the geometry
-            copies below it does: breaker 7/25 on the evaluation's starts (each change alone
-            still left it in reach: 0/6 and 0/8 on other starts); open_cap 99/100, 5.33 s
-            (was 97/100, 5.86 s).
+            been still for half a second: s_t no longer changes, and a network taught so learns
+            the hand-over from what stays the object's own (d^n's offset from d^f), which does
+            not transfer.
         teacher_contact_scale: The teacher holds contact this multiple of its demonstrated
             duration (1: as demonstrated). The network that sees the phases hands over from
-            contact early (above), so its teacher holds contact longer. Seed-7 starts, 8 trials,
-            with phases and ``farther_offset_m=0.12``, final skills not refined in this chain:
-            1 → dial 4/8, breaker 0/8; 1.5 → 6/8, 3/8; 2 → 8/8, 3/8 (5 reflexes: the final
-            press starting from a blend of skills; refined in this chain, see
-            :data:`pbhw.train_cli.REFINED_IN_CHAIN`).
+            contact early (above), so its teacher holds contact longer.
         rule: The hand-over rule's thresholds (:class:`pbhw.handover_rule.HandoverRuleConfig`).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
             shape varied (:func:`geometry_augmented`; 0: none).
@@ -612,44 +515,28 @@ class StateBlendConfig:
         geometry_box_px: Largest shift [px] of a plane's box centre in a copy.
         hold_targets: The network sees a lost d^f / d^n held where it was last seen, as the
             skills do (:class:`pbhw.blending_state.TargetHold`), and in half the imitation
-            copies b^f is lost during reach. Without it the network learnt from the cap that
-            "far plane lost" means "past reach" and the breaker transfer succeeded 7/25 (2/8 on
-            seed-7 starts); with it 17/25 (5/8), open_cap 98/100. The dial stayed 0/25 (without
-            ``phases``).
+            copies b^f is lost during reach. Without it the network learns from the cap
+            that "far plane lost" means "past reach".
         farther_offset_m: In each imitation copy, where the teacher ran adjust, d^n is also moved
             by up to this much [m] per axis, row by row, with the sign that takes it farther from
             where adjust handed over to contact (the mean d^n there): farther off, the label
-            (adjust) still right. 0: off. The cap shows d^n only along its own approach; on the
-            dial the network handed over to contact with the fin 8–13 cm away (then a reflex).
+            (adjust) still right. 0: off. The cap shows d^n only along its own approach.
         phases: The network also sees the primitives' canonical states x_m
             (:class:`pbhw.blending_state.BlendObservation`): how far each skill has run, the
             blended system's own state, which s_t alone does not carry. Without them the
-            network must tell from the object alone which skill is due; transferred to the dial
-            it then flipped between adjust and contact above the fin (0/25 as shipped before).
-            With them it keeps its teacher's schedule: imitation alone (``episodes=0``) hands
-            over at x = 0.73 / 0.63 / 0.78 where the teacher's skills end at 0.75 / 0.61 / 0.70,
-            so contact ran 0.45 s of the teacher's 0.71 s and on the breaker the final press
-            never flipped the rocker (timeouts, f_c 0 throughout); hence
+            network must tell from the object alone which skill is due, which does not
+            transfer; with them it keeps its teacher's schedule, contact included, hence
             ``teacher_contact_scale``.
         vary_unread: Vary in the imitation copies what the hand-over rule does not read
             (:func:`geometry_augmented`): f_c in the final skill, reach's phase after reach.
-            Without it, the network that imitated the rule on the cap (where |f_c| stays under
-            0.22 N until the final skill, and the rule hands reach over at x ≈ 0.98) went back
-            to reach during the dial's final turn, at 4–7 N with reach's x at 0.74, and the
-            next reach motion ended in a reflex: 4 of the dial's first 8 evaluation starts.
+            Without it the network keys on what the cap happens to
+            show there (|f_c| small until the final skill) and goes back to reach during the
+            dial's final turn.
         closing_window_s: The network also sees how fast |d^n| closed over this window [s]
             (:class:`pbhw.blending_state.BlendObservation`; 0: not), what the hand-over rule
             ends adjust on (``pbhw train --teacher rule`` sets the rule's window). Without it the
-            rule's network handed adjust over on adjust's phase (x ≈ 0.73, where the cap's adjust
-            ends): on the dial with d^n still 5–7 cm away in 2 of its first 12 evaluation starts
-            (timeouts; 82/100 once its final skill was refined in the chain). With it (window
-            0.1 s) it hands adjust over at |d^n| = 3.4–4.2 cm and adjust's phase 0.61–0.71 there,
-            as the rule does; open_cap 24/25 in 3.49 s (the timeout is the final skill's: the
-            network and the rule agree at every hand-over of that trial), the dial still 82/100
-            (15 timeouts in the final turn, 2 reflexes, a safety stop), the breaker 4 successes in
-            its first 40 refinement episodes (32 timeouts: contact hands over at its phase 0.9,
-            above the rocker; the rule alone holding contact to 0.75 went 3/8 there, unrefined,
-            but a longer contact costs the cap the time it gains).
+            rule's network hands adjust over on adjust's phase, where the cap's adjust ends,
+            not where |d^n| has settled.
     """
 
     teacher_episodes: int = 16
