@@ -1,54 +1,12 @@
 """``pbhw train``: the training pipeline of issue 4, per skill set, per method, per task.
 
     pbhw train --task T --method M [--seed S] [--episodes N] [--out DIR] [--resume]
-    pbhw train skills|baseline1|baseline2 --task T ...
-        (one step alone: the skill and baseline steps of :mod:`pbhw.train_skills_cli`)
+    pbhw train STEP --task T ...        (one step alone: see STEP --help)
 
-Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
-``pbhw/policies``):
-
-1. **skills** (``pbhw train skills``, and implicitly before a method that needs them):
-   :func:`pbhw.train_skills_cli.train_skill_set` records the scripted demonstrations (into
-   ``out/demonstrations``), fits a DMP per skill and writes ``<out>/skills/<task>.pt``. For
-   turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
-   and only the final skill is trained (transfer, Fig. 3): fitted to the task's
-   demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
-   (both), REPS-refined in baseline 1's chain.
-2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
-   ``blend-state`` (imitation of a hand-set hand-over rule, :mod:`pbhw.handover_rule`, or
-   with ``--teacher schedule`` of the time strategy at the demonstrated schedule; then SAC on
-   s_t), ``no-blend`` (REPS on the monolithic DMP,
-   :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
-   and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
-   unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. Each
-   blend's transfer refines its final skill once more in that blend's own chain
-   (:data:`REFINED_IN_CHAIN`).
-3. A short check of the final policy (``--check-trials``, on training starts after the
-   training episodes, never the evaluation's), then the artifact
-   ``<out>/<method>/<task>.pt`` + ``.json`` with provenance (command, seed, git commit, final
-   metrics, wall time) and the training curve ``<out>/<method>/<task>.curve.{csv,json,png}``.
-
-The episodes of a REPS batch (and of the check) run side by side in ``--workers`` processes
-(default one per CPU, :meth:`pbhw.training_episode.EpisodeRunner.run_batch`); an episode's
-result does not depend on where it ran, so neither does the artifact. SAC (blend-state) runs
-its episodes one after the other: each depends on the updates before it. Measured on the
-2-core machine with 2 workers, in a fresh clone of 4bf7a42: the turn_dial pipeline as shipped
-(``skills``; ``blend-time``, ``blend-state``, ``baseline1``; ``baseline2 --iterations 3 --samples
-4``; ``no-blend --episodes 8 --batch 4``) took 1917 s, over the 30 min target (skills 602 s;
-blend-time 477 s and blend-state 731 s, each refining the final skill in its own chain, 16 × 8
-episodes; baseline 1 3 s, baseline 2 55 s, no-blend 48 s), and wrote the six shipped artifacts
-bit for bit. (Before the state blend's refinement it took 1117 s; in one process, about 2350
-s.) open_cap's, from nothing in a fresh clone of 561ae94 (10 demonstrations recorded, then the
-shipped flags: ``no-blend --episodes 16``, ``--check-trials 0``, the rest default), took 628 s
-(skills 75 s, blend-time 166 s, blend-state 192 s, baseline 1 3 s, baseline 2 108 s, no-blend
-86 s); its skills, baseline 1, blend-time and blend-state came out bit for bit, while
-baseline 2 and no-blend, trained before the finger body was narrowed (d7c5715), differ: baseline
-2's switch times by up to 4 µs, no-blend's weights by up to 9e-5.
-
-Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
-every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
-method in episodes (split into REPS iterations of ``--batch`` episodes; for blend-state, the
-SAC episodes after the teacher's).
+The skills first (on turn_dial / turn_breaker only the final one, the rest transferred from
+open_cap), then the method, a short check and the artifact <out>/<method>/<task>.pt + .json with
+its training curve. On a transfer task a blend is open_cap's, its final skill refined in that
+blend's chain. How the shipped policies were trained, with figures: docs/experiments.md.
 """
 
 from __future__ import annotations
@@ -298,28 +256,12 @@ REFINED_IN_CHAIN: dict[str, dict[str, Any]] = {
 """Transfers whose final skill is REPS-refined again in their own chain: the task's
 :data:`pbhw.skill_refinement.TRANSFER_REFINE` entry with the fields named here replaced
 (:class:`pbhw.skill_refinement.RefineConfig`). The skill set's final skill was refined in
-baseline 1's chain, and each blend hands over at its own height and time. The time blend hands
-over lower and sooner; on the breaker the unrefined skill then pressed into the rocker's stop (a
-contact reflex in 10 of 25 trials, 10/25 successes). The state blend (with the primitives'
-phases, :attr:`pbhw.blend_training.StateBlendConfig.phases`) hands the breaker's press a blend of
-skills: unrefined 3/8 on seed-7 starts (5 reflexes); refined (batches of 8: 3, 3, 2, 2, 6, then
-8 or 7 successes), 8/8 there and 95/100 on the evaluation's starts. (The state blend without
-phases was not helped: 7/25 → 4/25 on the breaker, its failures beginning before the final
-skill.) Those figures are the schedule teacher's network's, with the breaker's press before its
-d^n feature. The network taught by the hand-over rule (shipped) hands over sooner; its dial
-batches went 4, 7, 7, 7, 6, then 8 six times, then 3, 4, 4, 5, 7 (the press term paying for
-deeper presses past where they fail), so the state blend keeps its best search mean (that of
-the 9th batch): dial 95/100; its breaker batches 2, 4, 5, 8, 7, 7, 6, 5, 8, 8, 8, 8, 7, 8, 8, 7
-(kept: the 15th batch's mean): 94/100.
-
-The time blend (its fast prior, :class:`pbhw.blend_training.TimeBlendConfig`) hands over before
-the touch, so its final skills start 1-5 cm above the object; with the default search (16 × 8,
-ε 0.5) their batches rose and fell by 2-3 successes in 8 (breaker 2, 6, 6, 7, 6, 6, 6, 8, 7, 7,
-7, 5, 6, 6, 6, 5; dial 8, 7, 8, 8, 8, 8, 6, 7, 7, 7, 8, 5, 6, 5, 5, 7) and the best mean went
-80/100 on the dial, 81/100 on the breaker. Smaller steps over batches twice the size (12 × 16,
-ε 0.3; 18–19 min each, the two side by side on this 2-core machine) rose steadily: breaker
-8, 8, 9, 11, 12, 12, 14, 14, 14, 11, 14, 14 of 16 (kept: the 8th batch's mean), **93/100**;
-dial 14, 15, 14, 14, 15, 15, 16, 14, 16, 16, 16, 15 (the 7th), **96/100**."""
+baseline 1's chain, and each blend hands over at its own height and time; the press is learnt
+for the chain it is refined in, so the unrefined skill fails in a blend's chain. ``keep="best"``
+because the press term can lead the search past where presses start to fail; the time blend's
+search takes smaller steps over larger batches because its final skills start above the object.
+The batch-by-batch figures: docs/experiments.md, section "Training the shipped policies: what
+was tried"."""
 
 
 def in_chain_refine(method: str, task: str) -> RefineConfig | None:
@@ -474,6 +416,45 @@ def _expand(value: str, valid: tuple[str, ...], what: str) -> list[str]:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    """Run ``pbhw train`` (the module docstring is its ``--help``).
+
+    Steps, each reusing what an earlier step left in ``--out`` (default: the shipped
+    ``pbhw/policies``):
+
+    1. **skills** (``pbhw train skills``, and implicitly before a method that needs them):
+       :func:`pbhw.train_skills_cli.train_skill_set` records the scripted demonstrations (into
+       ``out/demonstrations``), fits a DMP per skill and writes ``<out>/skills/<task>.pt``. For
+       turn_dial / turn_breaker reach, adjust and contact are taken over from open_cap's skill set
+       and only the final skill is trained (transfer, Fig. 3): fitted to the task's
+       demonstrations, then, where :data:`pbhw.skill_refinement.TRANSFER_REFINE` has an entry
+       (both), REPS-refined in baseline 1's chain.
+    2. **the method** on those skills: ``blend-time`` (REPS on θ, :mod:`pbhw.blend_training`),
+       ``blend-state`` (imitation of a hand-set hand-over rule, :mod:`pbhw.handover_rule`, or
+       with ``--teacher schedule`` of the time strategy at the demonstrated schedule; then SAC on
+       s_t), ``no-blend`` (REPS on the monolithic DMP,
+       :mod:`pbhw.no_blend`), ``baseline1`` / ``baseline2`` (:mod:`pbhw.train_skills_cli`). On turn_dial
+       and turn_breaker the blending strategies are **not trained**: open_cap's strategy is reused
+       unchanged with the task's skill set (transfer); ``--episodes`` does not apply there. Each
+       blend's transfer refines its final skill once more in that blend's own chain
+       (:data:`REFINED_IN_CHAIN`).
+    3. A short check of the final policy (``--check-trials``, on training starts after the
+       training episodes, never the evaluation's), then the artifact
+       ``<out>/<method>/<task>.pt`` + ``.json`` with provenance (command, seed, git commit, final
+       metrics, wall time) and the training curve ``<out>/<method>/<task>.curve.{csv,json,png}``.
+
+    The episodes of a REPS batch (and of the check) run side by side in ``--workers`` processes
+    (default one per CPU, :meth:`pbhw.training_episode.EpisodeRunner.run_batch`); an episode's
+    result does not depend on where it ran, so neither does the artifact. SAC (blend-state) runs
+    its episodes one after the other: each depends on the updates before it.
+
+    Checkpoints go to ``--work`` (default ``out/train``), one per task and method, written after
+    every episode; ``--resume`` continues from them. ``--episodes`` is the training budget of the
+    method in episodes (split into REPS iterations of ``--batch`` episodes; for blend-state, the
+    SAC episodes after the teacher's).
+
+    Wall times and the figures of the shipped runs: docs/experiments.md, section "Training the
+    shipped policies: what was tried".
+    """
     from pbhw.policy import default_policies_dir
 
     args.out = Path(args.out) if args.out is not None else default_policies_dir()
@@ -514,34 +495,33 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     train.add_argument("--task", default=SOURCE_TASK, help=f"{'|'.join(TASKS)}|all (default {SOURCE_TASK})")
     train.add_argument("--method", default=None, help=f"{'|'.join(TRAIN_METHODS)}|all")
-    train.add_argument("--seed", type=int, default=0, help="seed of demonstrations, starts and learners (default 0)")
+    train.add_argument("--seed", type=int, default=0, help="seed of demonstrations, starts, learners (default 0)")
     train.add_argument("--episodes", type=int, default=None,
-                       help="training episodes of the method (REPS: rounded up to whole batches; blend-state: SAC "
-                       "episodes after the teacher's; default: each method's own)")  # fmt: skip
+                       help="the method's training episodes (default: its own; REPS: whole batches; blend-state: "
+                       "after the teacher's)")  # fmt: skip
     train.add_argument("--batch", type=int, default=8, help="episodes per REPS update (default 8)")
     train.add_argument("--check-trials", type=int, default=10,
-                       help="episodes of the final policy on held-out training starts (default 10)")  # fmt: skip
+                       help="check episodes, held-out training starts (default 10)")  # fmt: skip
     train.add_argument("--time-limit", type=float, default=10.0, help="policy time limit per episode [s] (default 10)")
     train.add_argument("--mask", default=None, metavar="ENTRIES",
                        help="blend-state: the entries of s_t its network sees, e.g. 'all', '-b^f,-b^r' "
                        "(default: the StateBlendConfig's)")  # fmt: skip
     train.add_argument("--teacher", default=None, choices=("schedule", "rule"),
-                       help="blend-state: the imitation teacher, the hand-over rule on d^n and the phases "
-                       "(default; open_cap 99/100 in 3.26 s, dial 95/100, breaker 94/100) or the time strategy "
-                       "at the demonstrated schedule (open_cap 100/100 in 4.54 s)")  # fmt: skip
+                       help="blend-state: imitate the hand-over rule (default) or the time strategy at the "
+                       "demonstrated schedule")  # fmt: skip
     train.add_argument("--out", default=None, metavar="DIR",
                        help="policies folder: skills and artifacts (default: the shipped pbhw/policies)")  # fmt: skip
     train.add_argument("--work", default="out/train", metavar="DIR",
                        help="checkpoints and demonstrations (default out/train)")  # fmt: skip
     train.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
     train.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="processes the episodes of a REPS batch (and the check) run in (default: one per "
-                       "CPU; the trained artifacts do not depend on it)")  # fmt: skip
+                       help="processes for REPS batches and the check (default: one per CPU; the artifacts "
+                       "do not depend on it)")  # fmt: skip
     train.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)
     steps = train.add_subparsers(dest="train_step", metavar="STEP", required=False,
-                                 help="run one step alone: skills, baseline1, baseline2 (see STEP --help)")  # fmt: skip
+                                 help="one step alone (see STEP --help)")  # fmt: skip
     _add_step_parsers(steps)
     return train
 
@@ -554,7 +534,7 @@ def _add_step_parsers(steps: Any) -> None:
     add_parsers(steps)
     check = steps.add_parser(
         "check",
-        help="a trained policy on the evaluation's starts, counting an unrecoverable arm error as a failed trial",
+        help="score a trained policy on the evaluation's starts",
         description="Run the evaluation's trial protocol on the evaluation's starts (as `pbhw eval --seed S`) "
         "with the shipped (or --policies) artifact; a trial that ends in an arm error the protocol cannot recover "
         "from counts as a failure (cause 'crash') instead of ending the run. Prints and writes the Table II figures.",
