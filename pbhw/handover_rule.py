@@ -15,16 +15,10 @@ Each skill hands over to the next on what s_t shows, not on the clock:
   fixed schedule would wait out the rest of its demonstrated duration;
 * contact → final once contact's canonical state x has run down to ``contact_phase``: contact
   brings the finger towards the object and the final skill presses on. It cannot hand over on
-  the force: contact's DMP does not reach the touch within its demonstrated 0.71 s (run that
-  long in baseline 1's chain, open_cap's 100 evaluation starts: largest |f_c| 0.19 N median,
-  0.29 N at most); held about twice as long, as the schedule teacher's network held it, it
-  reaches 1 N 0.83-1.1 s in (17 of 25 trials; the others hand over before). So the final skill of
-  every faster chain starts before the touch (see :class:`HandoverRuleConfig`). Held to the
-  touch (1 N) the rule took 5.09 s on open_cap's first 10 evaluation starts (10/10, over its
-  skill set); with contact's DMP run twice as fast (τ × 2) still 3.97 s, and three
-  times as fast 7/10 (reflexes, a safety stop). The breaker's press, started above the rocker
-  this way, ends at a depth below the sensed rocker (its d^n target feature,
-  :data:`pbhw.dmp.TURN_BREAKER`).
+  the force: contact's DMP does not reach the touch within its demonstrated duration, so the
+  final skill of every faster chain starts before the touch (see :class:`HandoverRuleConfig`).
+  The breaker's press, started above the rocker this way, ends at a depth below the sensed
+  rocker (its d^n target feature, :data:`pbhw.dmp.TURN_BREAKER`).
 
 The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over
 is a short blend, not a jump in the commanded acceleration. The state is read raw (a lost d^n hands
@@ -51,26 +45,10 @@ CHAIN = ("reach", "adjust", "contact", "final")
 class HandoverRuleConfig:
     """Thresholds of :class:`HandoverRule` (module docstring); SI units.
 
-    Measured on open_cap's 25 evaluation starts (run seed 0) with the rule as the blending
-    strategy over the shipped blend-time skills, durations as the evaluation reports them (mean
-    over all trials): the defaults 24/25, 3.49 s (3.22 s over the successes; the failure a
-    timeout, adjust handed over at 1.7 cm while still closing), peak |ÿ| 0.98 / 0.24 / 1.08
-    m/s²; baseline 2 there 22/25, 3.33 s, 0.99 / 0.38 / 1.15. Hand-overs at 13.5 cm / 4 cm /
-    1.5 cm/s ran 10/10 in 3.58 s; on distance alone (12.8 cm / 2.4 cm) 10/10 in 4.31 s, adjust's
-    tail then differing per start. Handing contact over on |f_c| ≥ 2 N instead of its phase
-    timed out 4 of the first 6 starts.
-
-    ``min_reach_s``: without the settled-reach hand-over the rule never left reach on the dial
-    (2/16 on its evaluation starts over its skill set, 14 timeouts at |d^n| ≈ 21 cm); with it
-    after 1 s, 12/12 there (4.25 s), and open_cap's figures above are unchanged (its near part
-    comes within ``reach_dn_m`` first). After 0.5 s it also fired on open_cap: 23/25, peak z
-    1.17 m/s². On the breaker the rule hands contact over above the rocker: 0/6 over its skill
-    set (timeouts; the final skill was refined in a chain whose contact ran its whole length),
-    1/8 with ``contact_phase`` 0.82 and 3/8 with 0.75 (5 reflexes each: the final skill, not
-    refined in this chain, presses into the rocker's stop). On open_cap a longer contact costs
-    time and smooths the press: ``contact_phase`` 0.82 → 25/25, 3.39 s, peak 0.88 / 0.24 / 0.84
-    m/s²; 0.75 → 25/25, 3.50 s, 0.78 / 0.24 / 0.80 (baseline 2: 3.33 s over all trials, 3.58 s
-    over its 22 successes).
+    ``min_reach_s`` is what lets reach end where the near part stays far (the dial's fin);
+    ``contact_phase`` trades time for a smoother press. The defaults' figures on open_cap, the
+    dial and the breaker, and the thresholds tried: docs/experiments.md, section "Training the
+    shipped policies: what was tried".
     """
 
     reach_dn_m: float = 0.16

@@ -21,27 +21,10 @@ is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
   that starts short of the rocker (the transferred chain's contact ends 5–10 mm above it) and
   pushes too little scores 0 in every episode however close it came.
 
-Measured (turn_breaker, seed 0, ``pbhw eval --task turn_breaker --method M --trials 25``): the
-skill set's final skill, refined in baseline 1's chain (16 × 8 episodes): baseline 1 0/25 →
-19/25, baseline 2 13/25 (11 contact reflexes). Run as it is in the blend-time transfer it gave
-10/25 with 10 reflexes: that chain hands over lower and sooner, and the press, a position
-target, then bears into the rocker's stop. The press is learnt for the chain it is refined
-in, so each blend's transfer refines it once more in that blend's own chain (``chain``,
-:data:`pbhw.train_cli.REFINED_IN_CHAIN`): blend-time 20/25, 2 reflexes (90/100 over 100
-trials; 90/100 again in the time blend with the shorter reach,
-:attr:`pbhw.blend_training.TimeBlendConfig.reach_path_fraction`); blend-state 95/100 (3
-contact-force stops, 2 reflexes, all in the press). Since the press has d^n as a target feature
-(it ends at a depth below the sensed rocker, :data:`pbhw.dmp.TURN_BREAKER`), its refinement in
-baseline 1's chain ended at 8/8 per batch for six updates (mean return 2.35–2.41, where the
-press before it levelled off at 1.3–1.6), and over the same 25 starts baseline 1 went 25/25
-(5.55 s), baseline 2 23/25 (a reflex, a timeout); refined in their own chains, blend-time
-95/100 and the state blend taught by the hand-over rule 94/100 over 100 trials. turn_dial,
-the same way (its final skill demonstrated from where the transferred chain touches the fin,
-see :data:`pbhw.demonstrator.PRESS_SCRIPTS`): baseline 1 25/25 (5.50 s), baseline 2 20/25,
-blend-time 25/25 (5.32 s; 100/100 over 100 trials; with the shorter reach 94/100, 4.78 s); the
-search's mean return rose 1.58 → 2.30 in 16 updates. (Those blend-time figures are its slower
-prior's; the shipped time blend hands over before the touch, and its transfers, refined with a
-steadier search, :data:`pbhw.train_cli.REFINED_IN_CHAIN`, went dial 96/100, breaker 93/100.)
+The press is learnt for the chain it is refined in (a chain that hands over lower and sooner
+makes the same press bear into the breaker's rocker stop), so each blend's transfer refines it
+once more in that blend's own chain (``chain``, :data:`pbhw.train_cli.REFINED_IN_CHAIN`).
+Measured figures: docs/experiments.md, section "Training the shipped policies: what was tried".
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
 ``abs_std`` per weight. Checkpoints (JSON, after every episode) resume.
@@ -202,16 +185,13 @@ class RefineConfig:
         failure_cost: Subtracted after a safety stop or reflex.
         margin_s: Extra policy time after a non-final skill ends [s].
         press_weight: Weight of the final skill's press term (module docstring) [-].
-        press_cap: Its cap, in demonstrated presses [-] (on the breaker it was not reached in
-            the first 6 updates: their returns equal those with a cap of 1).
+        press_cap: Its cap, in demonstrated presses [-].
         keep: Which weights the skill ends with: ``"last"`` (every shipped artifact), the
             search mean after the last update; or ``"best"``, the search mean whose batch had
             the highest mean return. Once a batch succeeds throughout, the press term still
             pays for pressing deeper, and the search can follow it past the point where presses
-            start to fail: the dial's final skill in the chain of a state blend taught by the
-            hand-over rule (``pbhw train --teacher rule``) went 8/8 for six updates (mean
-            return 2.39-2.42), then 3/8, 4/8 and 4/8 (mean return 0.94-1.52), where "best"
-            would keep a mean whose batch went 8/8.
+            start to fail; "best" keeps a mean whose batch succeeded (figures:
+            docs/experiments.md).
     """
 
     iterations: int = 3
