@@ -338,10 +338,8 @@ class Variation:
     The hover point (where reach ends and adjust starts) varies widely, 5.5–14 cm above the
     press point and ±2.5 cm laterally, as a person's does: adjust then learns to come in from
     anywhere around its target, which is what a transferred chain needs (the reach's offset from
-    the far target learnt on the cap ends 13 cm above and 3 cm aside the dial's fin). With the
-    earlier 5.5–6.5 cm / ±0.8 cm, adjust extrapolated from such a start and drove the finger into
-    the dial's knob (a joint reflex in 4 of 4 baseline-1 dial trials); with this variation it
-    arrives above the fin in all four, and open_cap is unchanged (8/8).
+    the far target learnt on the cap ends 13 cm above and 3 cm aside the dial's fin). A narrower
+    variation left adjust to extrapolate from such a start (figures: docs/experiments.md).
     """
 
     hover_height_m: tuple[float, float] = (0.055, 0.14)
@@ -695,8 +693,7 @@ class RecordedDemonstration:
         * ``"commanded"``: the operator's command (sim only);
         * ``"measured"``: the measured ÿ (the recorded velocity differentiated) — the free-space
           skills' target: there the equivalent's Λ⁻¹ f_c term is only the force sensor's noise
-          and bias, which, integrated twice, cost several % of the path (reach: 5 % → 0.3 %
-          RMSE / amplitude in a per-demonstration fit);
+          and bias, which, integrated twice, cost several % of the path;
         * ``"equivalent"``: the free-drive equivalent ÿ − Λ⁻¹ f_c (f_c is the force of the
           environment on the end effector, up when pressing down; ÿ by differentiating the
           recorded velocity) — what reproduces the motion *and* the contact force;
@@ -704,8 +701,9 @@ class RecordedDemonstration:
           laterally (x, y). Laterally the part's reaction is not something to push against: the
           cap's tab shoves the finger +x as the lid tips, the operator's stiff hold answered with
           a −x push, and a primitive that replays that push where the tab does not shove drifts
-          off the tab (baseline 1 failed 7/10 that way). The lateral hold comes from the
-          primitive's own spring instead (:data:`pbhw.skill_sequence.CONTACT_ALPHA_Z`)."""
+          off the tab. The lateral hold comes from the primitive's own spring instead
+          (:data:`pbhw.skill_sequence.CONTACT_ALPHA_Z`). Measured figures for each choice:
+          docs/experiments.md."""
         if kind == "commanded":
             return np.asarray(self.robot["a_cmd_m_s2"], dtype=float)
         ydd = np.gradient(self.robot["v_ee_m_s"], self.period_s, axis=0)

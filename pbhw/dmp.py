@@ -36,7 +36,7 @@ motion. For features that settle to φ(∞) the DMP converges to (see :meth:`DMP
 Why not y_0 alone: with the attractor at y_0 the end offset y_end − y_0 (starts vary ±10 cm)
 must come from the features at the end of the motion, which are nearly the same for every
 demonstration; the regression then picks large cancelling weights on d (fed back through
-d = g − y), unstable in closed loop (baseline 1 succeeded 0/10 that way).
+d = g − y), unstable in closed loop (measured: docs/experiments.md).
 
 Invalid features. A briefly invalid entry is held at its last valid value with its age
 (:class:`FeatureHold`; limits ``Feature.hold_s``: targets as positions in the base frame
@@ -812,10 +812,8 @@ class DMP:
             targets: Override the target priors.
             target_cross_terms: Fit weights from each target component to every output axis
                 (default). False: component i drives output axis i only. On the open_cap
-                demonstrations False generalises better open loop (leave-one-out end error reach
-                16 → 12 mm, adjust 5 → 4 mm) but worse in closed loop (baseline 1: adjust ended
-                1 cm off the tab in 3 of 7 trials, 4/7 success, against 10/12 with cross terms),
-                so the couplings are kept.
+                demonstrations False generalises better open loop but worse in closed loop, so
+                the couplings are kept (figures: docs/experiments.md).
             feature_ridge: Multiplier of ``ridge`` per feature name (default 1 for every
                 feature), e.g. ``{"b_f_err": 100}``: the image-box feedback then carries only
                 what the target feature cannot.

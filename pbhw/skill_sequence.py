@@ -15,13 +15,10 @@ closed loop does (:class:`pbhw.dmp.FeatureHold`, :meth:`pbhw.dmp.DMP.demo_phi`).
 adjust are goal-relative: their distance feature moves the attractor to the sensed target
 (:mod:`pbhw.dmp`).
 
-Before the press fix (equivalent action on all axes, α_z = 25 everywhere) baseline 1 succeeded
-on 3/10 open_cap trials (the final press replayed the operator's push against the tab's lateral
-reaction and drifted off the tab). With it and the OSC's friction compensation
-(:mod:`pbhw.osc`), ``pbhw eval --method baseline1 --trials 25`` (seed 0): 25/25, 5.03 ± 0.05 s;
-adjust ends within 1.4 mm (x) and 2.4 mm (y) of the press point. Running the skills in closed
-loop is the evaluation's trial protocol with :class:`pbhw.baselines.SkillSequencePolicy`
-(baseline 1 and 2), not a loop here.
+The ``"press"`` action and the stiffer spring are what keep the final press on the tab (the
+figures before and after: docs/experiments.md, section "Training the shipped policies: what was
+tried"). Running the skills in closed loop is the evaluation's trial protocol with
+:class:`pbhw.baselines.SkillSequencePolicy` (baseline 1 and 2), not a loop here.
 """
 
 from __future__ import annotations
@@ -55,19 +52,16 @@ CONTACT_ALPHA_Z = 50.0
 the primitive's only lateral hold in contact (its forcing is fitted to the demonstrated lateral
 *motion*, not to the part's reaction, see :meth:`RecordedDemonstration.action`): with α_z = 25
 it is 10 /s² for the 2 s press (a 2 cm slip costs 0.2 m/s², against ~2.5 m/s² of lateral shove
-from the tab), with 50 four times that. Measured on open_cap (baseline 1, trial protocol
-starts of run seed 7): 6/6 with both changes, 1/3 with neither, and the "press" action alone
-(α_z = 25) ended in a reflex the protocol could not recover from."""
+from the tab), with 50 four times that (measured: docs/experiments.md)."""
 
 
 FEATURE_RIDGE: dict[str, dict[str, float]] = {"reach": {"b_f_err": 1e4}}
 """Per skill, ridge multipliers of features (:meth:`pbhw.dmp.DMP.fit`'s ``feature_ridge``).
 Reach's image-box feedback b_g^f − b_c^f is nearly collinear with its target feature d^f on the
-demonstrations, and the plain ridge split the motion between them; from the start cube's low
-corner (the finger 4–5 cm above the cap and 15 cm short of it, the box seen at a grazing angle)
-the box term then drove the reach 15 cm past the bottle or into it (baseline 1, evaluation starts
-22 and 24: a joint-velocity stop and a 74 N reflex). Penalised 10⁴× harder, d^f carries the
-motion and the box only what d^f cannot: 16/16 on starts 0–11, 22, 24, 4, 15."""
+demonstrations, and the plain ridge split the motion between them, so that from the start
+cube's low corner (the box seen at a grazing angle) the box term drove the reach past the part.
+Penalised 10⁴× harder, d^f carries the motion and the box only what d^f cannot (figures:
+docs/experiments.md)."""
 
 
 def default_action(skill: str) -> ActionKind:
