@@ -81,12 +81,11 @@ def fit_monolithic(
     """The monolithic DMP by ridge regression over the whole of each demonstration (from the
     first tick of reach to the last of the final skill); T is the mean demonstrated whole
     duration. ``n_basis`` Gaussian bases over the whole motion (10 per skill, 17·3·41 = 2091
-    weights), the contact skills' stiffer spring ``alpha_z`` (with 25 bases and α_z = 25 the
-    closed loop ended every episode in a joint-velocity violation of the wrist at the end of
-    the motion, never touching the part); the regression target is the ``"press"`` action
-    (measured ÿ laterally, the free-drive equivalent along z, so the motion ends pushing into
-    the part, :meth:`RecordedDemonstration.action`); further keyword
-    arguments go to :func:`pbhw.skill_sequence.fit_skill`."""
+    weights), the contact skills' stiffer spring ``alpha_z`` (a softer spring with fewer bases
+    failed, docs/experiments.md); the regression target is the ``"press"`` action (measured ÿ
+    laterally, the free-drive equivalent along z, so the motion ends pushing into the part,
+    :meth:`RecordedDemonstration.action`); further keyword arguments go to
+    :func:`pbhw.skill_sequence.fit_skill`."""
     from pbhw.skill_sequence import fit_skill, skill_demonstrations
 
     if not recorded:
