@@ -1,12 +1,9 @@
-"""``pbhw train``: the training pipeline of issue 4, per skill set, per method, per task.
-
-    pbhw train --task T --method M [--seed S] [--episodes N] [--out DIR] [--resume]
-    pbhw train STEP --task T ...        (one step alone: see STEP --help)
+"""``pbhw train``: the training pipeline, per skill set, per method, per task.
 
 The skills first (on turn_dial / turn_breaker only the final one, the rest transferred from
 open_cap), then the method, a short check and the artifact <out>/<method>/<task>.pt + .json with
-its training curve. On a transfer task a blend is open_cap's, its final skill refined in that
-blend's chain. How the shipped policies were trained, with figures: docs/experiments.md.
+its training curve; or one STEP alone. On a transfer task a blend is open_cap's, its final skill
+refined in that blend's chain. How the shipped policies were trained: docs/experiments.md.
 """
 
 from __future__ import annotations
