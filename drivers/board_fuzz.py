@@ -131,6 +131,27 @@ def _classify(chunk: bytes, originals: dict[bytes, None], by_len: dict[int, list
     tally.crc_passed += passes
 
 
+def mutate(clean: bytes, rng: random.Random, max_mutations: int = 4) -> tuple[bytearray, int]:
+    """``clean`` with 1..``max_mutations`` random mutations (a bit flipped, a byte replaced, lost
+    or inserted); returns the stream and how many were made (fewer if the stream ran out)."""
+    stream = bytearray(clean)
+    made = 0
+    for _ in range(rng.randint(1, max_mutations)):
+        if not stream:
+            break
+        made += 1
+        op, i = rng.randrange(4), rng.randrange(len(stream))
+        if op == 0:
+            stream[i] ^= 1 << rng.randrange(8)
+        elif op == 1:
+            stream[i] = rng.randrange(256)
+        elif op == 2:
+            del stream[i]
+        else:
+            stream.insert(i, rng.randrange(256))
+    return stream, made
+
+
 def run_streams(seed: int, n: int) -> Tally:
     """Fuzz ``n`` fresh streams from ``seed``; returns the tally."""
     rng = random.Random(seed)
@@ -145,20 +166,8 @@ def run_streams(seed: int, n: int) -> Tally:
         by_len: dict[int, list[int]] = {}
         for r in raws:
             by_len.setdefault(len(r), []).append(int.from_bytes(r, "big"))
-        stream = bytearray(b"".join(wires))
-        for _m in range(rng.randint(1, 4)):
-            tally.mutations += 1
-            op, i = rng.randrange(4), rng.randrange(len(stream))
-            if op == 0:
-                stream[i] ^= 1 << rng.randrange(8)
-            elif op == 1:
-                stream[i] = rng.randrange(256)
-            elif op == 2:
-                del stream[i]
-                if not stream:
-                    break
-            else:
-                stream.insert(i, rng.randrange(256))
+        stream, mutations = mutate(b"".join(wires), rng)
+        tally.mutations += mutations
         data = bytes(stream)
         for chunk in data.split(b"\x00"):
             if chunk:

@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pbhw.drivers import board_protocol as bp
+from pbhw.drivers.board_fuzz import mutate
 
 FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
 
@@ -322,20 +323,7 @@ def test_fuzz_mutated_streams(frames: list[tuple[int, int, bytes]], seed: int) -
     originals = set(payloads)
     clean = b"".join(bp.encode_frame(t, s, p) for t, s, p in payloads)
     for _ in range(STREAMS_PER_EXAMPLE):
-        stream = bytearray(clean)
-        for _m in range(rng.randint(1, 4)):
-            op = rng.randrange(4)
-            i = rng.randrange(len(stream))
-            if op == 0:
-                stream[i] ^= 1 << rng.randrange(8)
-            elif op == 1:
-                stream[i] = rng.randrange(256)
-            elif op == 2:
-                del stream[i]
-                if not stream:
-                    break
-            else:
-                stream.insert(i, rng.randrange(256))
+        stream, _ = mutate(clean, rng)
         p = bp.StreamParser()
         cut = rng.randrange(len(stream) + 1)
         got = p.feed(stream[:cut]) + p.feed(stream[cut:])
