@@ -15,6 +15,7 @@ import re
 import shutil
 import time
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -25,9 +26,9 @@ from pbhw.eval_protocol import ProtocolConfig
 from pbhw.evaluation import make_config, parse_fault, run_evaluation
 from pbhw.interfaces import LedPattern
 from pbhw.led_sync import ClockMap, FrameLabel, LabelledFrame, LedSync
-from pbhw.rig import open_rig, resolve_config
+from pbhw.rig import Rig, open_rig, resolve_config
 from pbhw.rig_config import FaultConfig, RigConfig, default_config_path
-from pbhw.samples import LedEdge
+from pbhw.samples import LedEdge, RewardSample
 from pbhw.sim.mock_camera import MockRgbCamera
 from pbhw.sim.wire_board_rig import WireBoardBackend
 from pbhw.trial_log import read_trial
@@ -41,6 +42,21 @@ def wire_config(*faults: FaultConfig) -> RigConfig:
     return base.replace(board=board, faults=faults)
 
 
+def _hold_and_read(rig: Rig, until_s: float) -> Iterator[tuple[float, RewardSample | None]]:
+    """Hold the arm tick by tick until ``until_s`` [s] of sim time, reading the reward at the
+    trial runner's rate (every 10 ticks): (time, the reading or None when it was stale)."""
+    tick = 0
+    while rig.clock.now() < until_s:
+        state = rig.arm.read_state()
+        rig.arm.write_torque(state.tau_J_d)
+        tick += 1
+        if tick % 10 == 0:
+            try:
+                yield state.time, rig.board.read_reward()
+            except StaleDataError:
+                yield state.time, None
+
+
 def test_readings_stale_during_the_outages_and_fresh_after() -> None:
     pull = FaultConfig(device="board", kind="cable_pull", start_s=0.2, duration_s=0.2)
     reset = FaultConfig(device="board", kind="board_reset", start_s=1.0, duration_s=0.2)
@@ -50,19 +66,10 @@ def test_readings_stale_during_the_outages_and_fresh_after() -> None:
         assert isinstance(board, SerialSensorBoard) and world is not None
         (backend,) = rig.backends
         assert isinstance(backend, WireBoardBackend)
-        tick = 0
-        while rig.clock.now() < 1.8:
-            state = rig.arm.read_state()
-            rig.arm.write_torque(state.tau_J_d)
-            tick += 1
-            if tick % 10 == 0:  # the trial runner's reward rate
-                try:
-                    s = board.read_reward()
-                except StaleDataError:
-                    reads.append((state.time, False))
-                else:
-                    reads.append((state.time, True))
-                    assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
+        for t_s, s in _hold_and_read(rig, 1.8):
+            reads.append((t_s, s is not None))
+            if s is not None:
+                assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
         counters = board.health().counters
         outages = board.outages()
         applied = backend.faults.applied
@@ -112,19 +119,10 @@ def test_serial_garbage_is_rejected_and_counted_and_the_line_recovers() -> None:
         assert isinstance(board, SerialSensorBoard) and world is not None
         (backend,) = rig.backends
         assert isinstance(backend, WireBoardBackend)
-        tick = 0
-        while rig.clock.now() < 1.2:
-            state = rig.arm.read_state()
-            rig.arm.write_torque(state.tau_J_d)
-            tick += 1
-            if tick % 10:
-                continue
-            try:
-                s = board.read_reward()
-            except StaleDataError:
-                continue
-            assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
-            fresh_after += state.time > 0.8
+        for t_s, s in _hold_and_read(rig, 1.2):
+            if s is not None:
+                assert s.cap_angle_rad == pytest.approx(world.object_angle_rad(), abs=5e-3)
+                fresh_after += t_s > 0.8
         counters = board.health().counters
         applied = backend.faults.applied
     assert [(round(t, 3), what.split(":")[0]) for t, what in applied] == [(0.3, "line noise"), (0.6, "line clean")]
