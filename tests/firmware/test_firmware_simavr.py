@@ -120,16 +120,19 @@ def _session(built: tuple[Path, Path], tmp_path: Path, script: str) -> Iterator[
         err.append(e)
 
 
-def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, led: bytes):
+def _run(built: tuple[Path, Path], tmp_path: Path, script: str, until_us: int, led: bytes, span_us: int = 0):
+    """Configure the LED, START at 100 Hz and stream until board time ``until_us`` (counted from
+    reset, as the harness's script is) and at least ``span_us`` after the first sample: under
+    load the handshake itself can take half a second of board time."""
     with _session(built, tmp_path, script) as (info, board, err):
         board.send(bp.MsgType.LED_CONFIG, led)
         assert board.wait_for(bp.Ack).result == 0
         board.send(bp.MsgType.START, bp.pack(bp.MsgType.START, 100))
-        deadline = time.monotonic() + until_us / 1e6 + 20
+        deadline = time.monotonic() + max(until_us, span_us) / 1e6 + 20
         while time.monotonic() < deadline:
             board.poll()
             samples = [m for m in board.messages if isinstance(m, bp.Sample)]
-            if samples and samples[-1].board_us >= until_us:
+            if samples and samples[-1].board_us >= max(until_us, samples[0].board_us + span_us):
                 break
         else:
             raise AssertionError("simulation did not reach the end time")
@@ -240,7 +243,7 @@ def test_board_clock_counts_from_reset(built: tuple[Path, Path], tmp_path: Path)
     simulated time (the harness counts from reset) from the reported time is that latency plus
     under 1 us."""
     led = bp.pack(bp.MsgType.LED_CONFIG, bp.LED_FIXED, 5000, 7000, 0, 1)
-    _info, board, led_lines, _err = _run(built, tmp_path, "0 0 1000\n", 600_000, led)
+    _info, board, led_lines, _err = _run(built, tmp_path, "0 0 1000\n", 0, led, span_us=300_000)
     edges = [m for m in board.messages if isinstance(m, bp.LedEdgeMsg)]
     assert len(edges) > 20
     off0 = statistics.median(_led_offsets_us(edges, led_lines))
