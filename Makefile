@@ -24,8 +24,15 @@ eval: setup
 demo: setup
 	$(VENV)/bin/pbhw demo
 
+# The import contracts (pyproject's [tool.importlinter]) run on a copy with the installed layout:
+# sim/, drivers/ and calibration/ under pbhw/, as the build maps them.
 lint: setup
 	$(VENV)/bin/ruff check .
+	rm -rf build/importlint && mkdir -p build/importlint/pbhw
+	cp -r pbhw/. build/importlint/pbhw/ && cp -r sim build/importlint/pbhw/sim
+	cp -r drivers build/importlint/pbhw/drivers && cp -r calibration build/importlint/pbhw/calibration
+	cd build/importlint && PYTHONPATH=. "$(CURDIR)/$(VENV)/bin/lint-imports" --no-cache "$(CURDIR)/pyproject.toml"
+	cd build/importlint && PYTHONPATH=. "$(CURDIR)/$(VENV)/bin/python" "$(CURDIR)/.ci/import_cycles.py"
 
 # The build maps sim/, drivers/ and calibration/ under pbhw.*; mypy checks a link tree with
 # that layout so it sees the same module names as the installed package.

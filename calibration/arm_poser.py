@@ -22,14 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from pbhw.demo import min_jerk
+from pbhw.control.osc import CartesianAccelerationController
+from pbhw.control.realtime import realtime_loop
+from pbhw.control.safety import SafetyLayer
+from pbhw.control.trajectory import min_jerk
 from pbhw.errors import CalibrationError, PbhwError
 from pbhw.franka_constants import FLANGE_SITE, Q_MAX_RAD, Q_MIN_RAD, Q_READY_RAD
 from pbhw.interfaces import RgbCamera
-from pbhw.osc import CartesianAccelerationController
-from pbhw.realtime import realtime_loop
 from pbhw.rig import Rig
-from pbhw.safety import SafetyLayer
 from pbhw.samples import FloatArray, ImageSample, RobotState
 
 EXTRA_JOINT_MARGIN_RAD = 0.05

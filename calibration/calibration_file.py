@@ -373,3 +373,8 @@ def camera_from_file(
             f"at most {MOUNT_DISTANCE_MAX_M:g} m"
         )
     return CameraCalibration(intrinsics, mount, T)
+
+
+def calibration_path(directory: str | Path, device: str) -> Path:
+    """Where the calibration of ``device`` lives in ``directory``: ``<device>.json``."""
+    return Path(directory) / f"{device}.json"

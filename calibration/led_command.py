@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from pbhw.calibration.calibration_file import write_calibration
-from pbhw.calibration.led_threshold import FILE_NAME, LedCalibrationResult
+from pbhw.calibration.led_threshold import LedCalibrationResult
+from pbhw.calibration.led_threshold_file import FILE_NAME
 
 DEFAULT_SPOT_XY_M = (0.35, -0.25)
 """A spot on the sim table clear of every task object [m]."""

@@ -7,7 +7,7 @@ reach, for the noise floor), with the finger camera's frames taken while it is h
 
 * :class:`RobotStage` moves the finger, pointing straight down, to exact heights over a flat
   surface of known height (the table): through the operational-space controller and the safety
-  layer (:func:`pbhw.demo.reach_targets`), with the workspace floor lowered to just above that
+  layer (:func:`pbhw.cli.demo.reach_targets`), with the workspace floor lowered to just above that
   surface (:func:`surface_floor_config`). The distance of each station is measured on the arm's
   own state (forward kinematics of the fingertip, the centre of the skin's outer face), not
   assumed. The same on the bench (the surface height measured once) and in sim (the scripted
@@ -17,7 +17,7 @@ reach, for the noise floor), with the finger camera's frames taken while it is h
 
 :func:`collect_stations` locks the camera's exposure, gain and white balance, starts the LED,
 visits every station, and labels all frames LED-on / LED-off from the board's edge reports
-(:func:`pbhw.led_sync.label_frames`). The board reporting no LED edges is a
+(:func:`pbhw.sensing.led_sync.label_frames`). The board reporting no LED edges is a
 :class:`~pbhw.errors.CalibrationError` ("the LED never blinked").
 """
 
@@ -32,15 +32,15 @@ from typing import Protocol
 
 import numpy as np
 
-from pbhw.demo import reach_targets
+from pbhw.control.reach import reach_targets
+from pbhw.control.workspace import R_O_EE_DOWN
 from pbhw.errors import CalibrationError
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.interfaces import ExposureSettings, LedPattern, RgbCamera, SensorBoard
-from pbhw.led_sync import LabelledFrame, PhaseCheck, label_frames
 from pbhw.rig import Rig
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray, ImageSample, LedEdge, RobotState
-from pbhw.workspace import R_O_EE_DOWN
+from pbhw.sensing.led_sync import LabelledFrame, PhaseCheck, label_frames
 
 FLOOR_CLEARANCE_M = 0.001
 """The lowered workspace floor's height above the calibration surface [m]."""

@@ -7,8 +7,8 @@ workspace. At each, the robot points the finger camera at it from ``view_distanc
 (approaching from above and from the robot's side, so that the arm never hides the target from
 the fixed camera); one finger frame and the fixed frame exposed with it are taken at rest; the
 target's centroid is found in both (colour threshold + image moments); and the pipeline's own
-:class:`~pbhw.triangulation.TwoViewTriangulator`, loaded from the calibration directory exactly
-as :class:`~pbhw.sensing.SensingPipeline` loads it, gives its 3-D position. The error is the
+:class:`~pbhw.sensing.triangulation.TwoViewTriangulator`, loaded from the calibration directory exactly
+as :class:`~pbhw.sensing.pipeline.SensingPipeline` loads it, gives its 3-D position. The error is the
 distance to the target's true position. On the sim rig the same centroids are also
 triangulated with the simulator's true camera parameters, which separates the error due to
 the calibration from that of the centroids themselves.
@@ -45,7 +45,7 @@ from pbhw.calibration.camera_procedures import open_calibration_rig
 from pbhw.errors import CalibrationError
 from pbhw.rig import Rig
 from pbhw.samples import FloatArray, ImageSample
-from pbhw.triangulation import TwoViewTriangulator
+from pbhw.sensing.triangulation import TwoViewTriangulator
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt

@@ -1,39 +1,16 @@
 """The fixed RGB-D camera (Azure Kinect) behind :class:`pbhw.interfaces.RgbdCamera`.
 
-Two sources, one frame pipeline:
+Two sources, one frame pipeline: :class:`K4aPlaybackCamera` replays a K4A recording (``.mkv``)
+with no SDK (:class:`K4aRecording` reads the Matroska container: MJPG colour, raw 16-bit depth,
+the factory calibration); :class:`AzureKinectCamera` drives a device through pyk4a in a helper
+process (:data:`HELPER_SOURCE`; pyk4a-bundle needs NumPy 1, so another interpreter).
 
-* :class:`K4aPlaybackCamera` replays a K4A recording (``.mkv`` as ``k4arecorder`` writes it)
-  with no SDK: :class:`K4aRecording` reads the Matroska container itself (tracks, tags, the
-  attached factory calibration, the blocks of each capture). The colour track is MJPG (decoded
-  by OpenCV), the depth track raw 16-bit big-endian millimetres (FOURCC ``b16g``; bit-exact
-  with libk4a's playback). OpenCV 5.1's bundled FFmpeg opens the file but reads only its first
-  video track, the colour, as 8-bit BGR (``CAP_PROP_VIDEO_STREAM`` is refused at open), so the
-  16-bit depth track needs the reader.
-* :class:`AzureKinectCamera` drives a device through pyk4a in a HELPER PROCESS:
-  ``pyk4a-bundle`` ships libk4a but is built against NumPy 1.x and cannot be imported next to
-  OpenCV 5 (NumPy 2). The helper (:data:`HELPER_SOURCE`, run by another interpreter, e.g. a
-  venv with ``pip install pyk4a-bundle "numpy<2"``) streams each capture's MJPG colour and raw
-  depth bytes over a pipe; exposure commands go back over its stdin. The same helper replays a
-  recording with pyk4a's own playback (``--playback``), which checks the pipe against libk4a.
-  Orbbec Femto cameras work through Orbbec's K4A wrapper library under the same pyk4a API.
-
-Times: ``time`` is the device timestamp (the centre of exposure, on the camera's clock) in
-[s]; in a recording it is the block time plus ``K4A_START_OFFSET_NS``, as libk4a reports it.
-``host_time`` is the rig's clock when the capture reached this process.
-
-Geometry: ``intrinsics`` is the colour camera at the configured resolution, from the factory
-calibration (:class:`K4aCalibration`, the ``calibration.json`` attached to every recording and
-read from every device): the K4A Brown-Conrady model's pixel intrinsics per mode (crop and
-scale of the sensor, principal point shifted by half a pixel to OpenCV's pixel-centre
-convention) and its 8 rational coefficients (OpenCV order k1, k2, p1, p2, k3, k4, k5, k6;
-``K4aCameraModel.dist_rational``). pbhw's :class:`~pbhw.samples.CameraIntrinsics` carries the
-5-coefficient model, so ``intrinsics.dist`` is the least-squares fit of (k1, k2, p1, p2, k3) to
-the rational model over the image (its worst error in pixels is ``fit_error_px``).
-``depth_m`` is registered to the colour image (:class:`DepthRegistration`): each valid depth
-pixel is lifted to 3-D with the depth camera's model, moved into the colour camera with the
-factory extrinsics and projected with the colour model; the nearest surface wins, and each
-point fills the 2x2 colour pixels around it (the colour pixels at 720p are smaller than the
-depth pixels). Depth is along the colour camera's optical axis in [m], 0 where unknown.
+``time`` is the device timestamp (centre of exposure) [s]; ``host_time`` the rig's clock on
+arrival. ``intrinsics`` is the colour camera from the factory calibration
+(:class:`K4aCalibration`), its rational distortion fitted by the 5-coefficient model
+(``fit_error_px``); ``depth_m`` is registered to the colour image
+(:class:`DepthRegistration`), along the colour camera's axis [m], 0 where unknown. In full:
+docs/drivers.md.
 """
 
 from __future__ import annotations

@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from pbhw.clock import MonotonicClock
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.drivers.azure_kinect import COLOR_MODES, AzureKinectCamera, K4aPlaybackCamera, helper_problem
 from pbhw.drivers.franka_arm import VENDOR_PACKAGES, FrankaArm
 from pbhw.drivers.uvc_camera import UvcCamera, camera_intrinsics_file
 from pbhw.errors import ConfigError, DeviceError
-from pbhw.franka_constants import EE_SITE, FLANGE_SITE, Q_READY_RAD
+from pbhw.franka_constants import EE_SITE, FLANGE_SITE, Q_READY_RAD, arm_model_path
 from pbhw.interfaces import ExposureSettings, LedPattern, RgbdCamera, SensorBoard
-from pbhw.kinematics import ArmKinematics
 from pbhw.rig import Rig
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray
@@ -162,14 +162,12 @@ def _board(config: RigConfig, calib_dir: Path, clock: MonotonicClock) -> SensorB
 
 def build_bench_rig(config: RigConfig, *, check_robot: bool = True) -> Rig:
     """The bench rig of ``config`` (not yet connected); BenchRigError listing what is missing."""
-    from pbhw.sim.scene import arm_xml_path  # the arm's MJCF: the one model of kinematics
-
     _check_sizes(config)
     problems = bench_problems(config, check_robot=check_robot)
     if problems:
         raise BenchRigError(problems)
     clock = MonotonicClock()
-    kinematics = ArmKinematics(arm_xml_path(), task_damping=config.control.damping_lambda)
+    kinematics = ArmKinematics(arm_model_path(), task_damping=config.control.damping_lambda)
     calib_dir = Path(config.bench.calibration_dir)
     fcfg, fb = config.finger_camera, config.bench.finger_camera
     intrinsics_file = calib_dir / "finger_camera.json"

@@ -23,7 +23,7 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
 
-from pbhw.errors import DeviceError
+from pbhw.errors import DeviceError, InvalidArgumentError
 
 PROTOCOL_VERSION = 1
 BAUD_RATE = 250_000
@@ -141,13 +141,13 @@ def cobs_decode(data: bytes) -> bytes:
     while i < n:
         code = data[i]
         if code == 0:
-            raise ValueError("zero byte inside a COBS frame")
+            raise InvalidArgumentError("zero byte inside a COBS frame")
         end = i + code
         if end > n:
-            raise ValueError("COBS code points past the end of the frame")
+            raise InvalidArgumentError("COBS code points past the end of the frame")
         chunk = data[i + 1 : end]
         if 0 in chunk:
-            raise ValueError("zero byte inside a COBS frame")
+            raise InvalidArgumentError("zero byte inside a COBS frame")
         out += chunk
         i = end
         if code != 0xFF and i < n:

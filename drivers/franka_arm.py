@@ -1,67 +1,21 @@
 """The real Franka arm behind :class:`pbhw.interfaces.Arm`: libfranka's 1 kHz torque loop.
 
-Callers see the mock arm's contract (:mod:`pbhw.sim.mock_arm`, :mod:`pbhw.interfaces.arm`):
+Callers see the mock arm's contract (:mod:`pbhw.interfaces.arm`): ``read_state()`` blocks for
+the robot's next state (SI units, the robot's ``time``, the host receive time, ``O_T_EE`` 4×4);
+``write_torque(tau)`` sends the next torque without gravity, checked first as the robot would:
+NaN/Inf or a wrong length is an :class:`~pbhw.errors.InvalidCommandError`, a change above 1 Nm
+per tick or a torque beyond the limit stops the loop (:class:`~pbhw.errors.TorqueDiscontinuityError`,
+:class:`~pbhw.errors.TorqueLimitError`) until ``recover()``. A missed command re-sends the
+previous one (20 in a row: :class:`~pbhw.errors.CommunicationError`); libfranka's errors are
+mapped by name (:func:`device_error_from_libfranka`). The torque loop starts at the first
+``read_state()``, from a zero command.
 
-* ``read_state()`` blocks for the robot's next 1 kHz state (libfranka's ``readOnce``) and
-  returns it as a :class:`~pbhw.samples.RobotState`: SI units, the robot's own ``time``, the
-  host receive time on the rig's clock, ``O_T_EE`` as a 4x4 matrix (libfranka sends it
-  column-major, 16 values, translation at 12..14);
-* ``write_torque(tau)`` sends the torque for the next tick (libfranka's ``writeOnce``), without
-  gravity: the robot adds it. Before anything is sent the command is checked as the robot would
-  check it: NaN/Inf or a wrong length is an :class:`~pbhw.errors.InvalidCommandError` (the arm
-  keeps running); a change above 1 Nm per tick or a torque beyond the joint limit is a
-  :class:`~pbhw.errors.TorqueDiscontinuityError` / :class:`~pbhw.errors.TorqueLimitError`: the
-  command is not sent, the control loop is stopped and every later ``write_torque`` raises until
-  ``recover()``, as on the mock. (pylibfranka's ``writeOnce`` applies no rate limiter, so a jump
-  that reached the robot would stop it with the same error; the safety layer keeps commands
-  inside these bounds.)
-* a tick without a command re-sends the previous one (as the robot reuses a lost packet's
-  predecessor); 20 in a row stop the arm with :class:`~pbhw.errors.CommunicationError`;
-* errors the robot raises (libfranka's ``ControlException`` and friends) are mapped by
-  libfranka's error name (:func:`device_error_from_libfranka`): ``cartesian_reflex`` and
-  ``joint_reflex`` to :class:`~pbhw.errors.ReflexError`, ``controller_torque_discontinuity`` to
-  :class:`~pbhw.errors.TorqueDiscontinuityError`, ... (the name in ``franka_error``); a lost
-  network link to :class:`~pbhw.errors.DeviceDisconnectedError`. After an error
-  ``read_state()`` goes on returning the robot's (idle) state with ``robot_mode`` REFLEX and
-  ``last_error`` set, and ``recover()`` runs libfranka's automatic error recovery; the torque
-  loop restarts at the next ``read_state()``, from a zero command.
-
-The torque loop is started at the first ``read_state()``, not in ``connect()``: the robot
-stops a loop that misses 20 ticks, and a rig connects its other devices after the arm. Before
-it, ``write_torque`` accepts only a zero command (nothing is sent; anything else is an
-InvalidCommandError), since the robot's first command must start from zero.
-
-Backends
---------
-``pylibfranka`` (extra ``bench-fr3``; libfranka >= 0.10, which only talks to the Franka
-Research 3): ``robot.start_torque_control()`` gives an active control whose ``readOnce()`` /
-``writeOnce(Torques)`` are exactly this interface.
-
-``panda-python`` (extra ``bench-panda``; its bundled libfranka 0.9.2 drives a Panda / FER,
-robot server version 5): libfranka 0.9 has no ``readOnce``/``writeOnce``, only a callback loop,
-``Robot.control(callback, limit_rate, cutoff_frequency)``. :class:`PandaPyBackend` runs that
-loop in its own thread and hands each state to ``read_state()`` and the next command back to
-the callback, which waits up to ``command_deadline_s`` (0.7 ms) for it; a late command is
-replaced by the previous one (counted as ``late_commands``), as the robot does with a lost
-packet. The loop runs with ``limit_rate=False`` and the low-pass filter off (cutoff 1 kHz,
-libfranka's ``kMaxCutoffFrequency``), so the robot sees the commands unaltered as with
-pylibfranka. The limit of this backend: a state reaches Python after the callback's GIL
-handoff, so the caller's budget per tick is smaller than with pylibfranka; run it on a
-real-time kernel and keep the inner loop in its own process (DESIGN.md, "Loops").
-
-End effector and load
----------------------
-On connect the driver sets libfranka's ``NE_T_EE`` so that ``O_T_EE`` is the same frame as in
-the model (the fingertip): ``NE_T_EE = inv(F_T_NE) @ F_T_EE``, with ``F_T_EE`` (flange to
-fingertip) from the arm's MJCF and ``F_T_NE`` the robot's (Desk's end-effector setting), and
-checks the robot's ``F_T_EE`` afterwards. The payload (``[bench.arm] load_*``) goes to
-``set_load``; the collision thresholds of ``[arm]`` to ``set_collision_behavior`` (lower =
-upper: contact flags and reflexes at the same level; the Cartesian threshold per axis, where the
-mock compares the contact force's norm). ``tau_ext_hat_filtered`` is passed on as the robot
-reports it.
-
-Vendor packages are imported when the arm is built, never at module import; a missing one is a
-:class:`~pbhw.errors.DeviceError` naming the pip package.
+Backends: ``pylibfranka`` (extra ``bench-fr3``, Franka Research 3) and ``panda-python`` (extra
+``bench-panda``, Panda / FER; its callback loop in a thread, :class:`PandaPyBackend`). On connect
+``NE_T_EE`` is set so that ``O_T_EE`` is the model's fingertip; the payload and the collision
+thresholds come from the rig config. Vendor packages are imported when the arm is built; a
+missing one is a :class:`~pbhw.errors.DeviceError` naming the pip package. In full:
+docs/drivers.md.
 """
 
 from __future__ import annotations
@@ -79,6 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from pbhw.clock import Clock, MonotonicClock
+from pbhw.control.osc_kernel import torque_command_violation
 from pbhw.errors import (
     ArmError,
     CommunicationError,
@@ -95,7 +50,6 @@ from pbhw.errors import (
 from pbhw.franka_constants import DOF, MAX_MISSED_COMMANDS, TAU_MAX_NM, TAU_RATE_MAX_NM_PER_TICK
 from pbhw.interfaces import Arm, requires_connection
 from pbhw.interfaces.arm import validate_torque
-from pbhw.osc_kernel import torque_command_violation
 from pbhw.rig_config import ArmConfig, BenchArmConfig
 from pbhw.samples import FloatArray, Health, RobotMode, RobotState
 

@@ -1,47 +1,18 @@
 """The sensor-board session over any frame transport (serial bytes or CAN messages).
 
-:class:`LinkedSensorBoard` implements :class:`pbhw.interfaces.SensorBoard` on top of a
-:class:`FrameTransport` that sends and receives protocol frames (``firmware/PROTOCOL.md``); the
-serial driver (:mod:`pbhw.drivers.sensor_board_serial`) and the CAN driver
-(:mod:`pbhw.drivers.sensor_board_can`) differ only in their transport.
+:class:`LinkedSensorBoard` implements :class:`pbhw.interfaces.SensorBoard` on a
+:class:`FrameTransport` of protocol frames (``firmware/PROTOCOL.md``); the serial and the CAN
+drivers differ only in their transport. A background reader thread drains the link, keeps the
+newest calibrated sample, the LED edges, the clock estimate and the counters, sends time-sync
+requests and watches the heartbeat; public methods may be called from any thread.
 
-Threading
----------
-A background reader thread owns the receive side: it parses frames, keeps the newest
-calibrated sample, the LED edges, the clock estimate and the counters, sends the periodic
-time-sync requests and watches the heartbeat. Public methods may be called from any thread;
-the state they read is guarded by one lock, and frames are sent under a separate write lock.
-A thread (rather than a ``poll()`` the caller must drive) is used because the link must be
-drained continuously: the board streams about 2.5 kB/s, a pty or USB-serial buffer is small,
-and round-trip times for the clock estimate are only meaningful when responses are read as
-soon as they arrive. The thread is a daemon and stops in :meth:`close`.
-
-Session
--------
-The host starts every session: HELLO → INFO (a frame in another protocol version, or an INFO
-of another version, raises :class:`~pbhw.drivers.board_protocol.BoardVersionError`), then
-LED_CONFIG and START (each answered by ACK), then a burst of time-sync requests. A session is
-lost when the transport fails (port gone: cable pulled, USB re-enumerated), or when no STATUS
-heartbeat arrived for ``missed_heartbeats`` periods (the link is declared dead). The reader
-thread then closes the transport and re-establishes the session every
-``reconnect_interval_s`` until it succeeds; the run continues (the object, its counters and
-its sample history survive). The INFO of the new session tells whether the board was reset
-meanwhile (it is no longer streaming): then the board clock restarted, so the clock estimate
-and the board-time unwrapping start over, and LED pattern and START are sent again. A board
-that was not reset (a cable pull) keeps its sample counter, so the samples lost during the
-outage show as a counter gap. A board reset during a session (a STATUS that says "not
-streaming", or the firmware's boot log) also re-establishes the session.
-
-Staleness: :meth:`read_reward` raises :class:`~pbhw.errors.StaleDataError` while the session
-is down and whenever the newest sample is older than its limit on the host clock; the host
-intervals during which the readings were missing because a session was lost are kept in
-:meth:`outages`. An outage starts at the last sample received before the loss, not when the
-loss was noticed: a board that went silent (powered off, in its bootloader) is noticed only at
-its boot log or after the missed heartbeats, but its readings were missing from its last sample.
-
-Times: ``RewardSample.time`` and ``LedEdge.time`` are board time in [s] (unwrapped across the
-u32 µs wrap; it restarts at 0 after a board reset); ``host_time`` is the host clock when the
-frame was read. :meth:`clock_estimate` maps between the two.
+The host starts every session (HELLO → INFO, LED_CONFIG, START, time sync) and re-establishes a
+lost one (transport gone, missed heartbeats, a board reset) every ``reconnect_interval_s``; a
+board reset restarts the clock estimate. :meth:`read_reward` raises
+:class:`~pbhw.errors.StaleDataError` while the session is down or the newest sample is too old;
+:meth:`outages` keeps the host intervals without readings. ``RewardSample.time`` and
+``LedEdge.time`` are board time [s] (unwrapped; 0 after a reset), ``host_time`` the host clock;
+:meth:`clock_estimate` maps between them. In full: docs/drivers.md.
 """
 
 from __future__ import annotations
@@ -58,7 +29,14 @@ from pbhw.clock import Clock, MonotonicClock
 from pbhw.drivers import board_protocol as bp
 from pbhw.drivers.board_calibration import BreakerState, RewardCalibration, default_sim_calibration
 from pbhw.drivers.board_clock_sync import ClockEstimate, ClockSync
-from pbhw.errors import DeviceDisconnectedError, DeviceError, DeviceTimeoutError, InvalidCommandError, StaleDataError
+from pbhw.errors import (
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceTimeoutError,
+    InvalidArgumentError,
+    InvalidCommandError,
+    StaleDataError,
+)
 from pbhw.interfaces import BoardInfo, LedPattern, SensorBoard, requires_connection
 from pbhw.samples import Health, LedEdge, RewardSample
 
@@ -352,7 +330,7 @@ class LinkedSensorBoard(SensorBoard):
         was received more than ``max_age_s`` [s] ago (default three sample periods)."""
         limit = 3.0 * self.sample_period_s if max_age_s is None else max_age_s
         if not limit > 0.0:
-            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
+            raise InvalidArgumentError(f"max_age_s must be > 0, got {max_age_s}")
         with self._lock:
             s = self._latest
             age = math.inf if s is None else self._clock.now() - s.host_time

@@ -8,6 +8,7 @@ Quick start::
 """
 
 import os
+from typing import TYPE_CHECKING, Any
 
 # Offscreen rendering without a display or GPU (EGL on Mesa); must be set before MuJoCo is
 # first imported. Set MUJOCO_GL yourself to use another backend.
@@ -27,10 +28,23 @@ from pbhw.errors import (
     StaleDataError,
     TorqueDiscontinuityError,
 )
-from pbhw.rig import Rig, open_rig
 from pbhw.samples import RobotState
 
+if TYPE_CHECKING:
+    from pbhw.rig import Rig, open_rig
+
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str) -> Any:
+    """``pbhw.Rig`` and ``pbhw.open_rig`` on first use: the rig imports Pinocchio, so that
+    ``import pbhw`` (and ``pbhw --help``) stays light."""
+    if name in ("Rig", "open_rig"):
+        from pbhw import rig
+
+        return getattr(rig, name)
+    raise AttributeError(f"module 'pbhw' has no attribute {name!r}")
+
 
 __all__ = [
     "ArmError",

@@ -11,6 +11,8 @@ from __future__ import annotations
 import time
 from typing import Protocol
 
+from pbhw.errors import InvalidArgumentError
+
 
 class Clock(Protocol):
     """A monotonic time source in seconds."""
@@ -36,7 +38,7 @@ class SimClock:
 
     def __init__(self, tick_s: float) -> None:
         if not tick_s > 0.0:
-            raise ValueError(f"tick_s must be > 0, got {tick_s}")
+            raise InvalidArgumentError(f"tick_s must be > 0, got {tick_s}")
         self.tick_s = tick_s
         self.ticks = 0
 

@@ -41,6 +41,11 @@ class ConfigError(PbhwError, ValueError):
         self.field = field
 
 
+class InvalidArgumentError(PbhwError, ValueError):
+    """A function was called with a value outside its contract (a shape, a range, a state):
+    the message names the argument and what it takes. A ``ValueError``, as Python's own are."""
+
+
 class DeviceError(PbhwError):
     """A device failed or refused an operation."""
 

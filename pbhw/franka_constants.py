@@ -6,6 +6,9 @@ Sources: Franka's "Robot and interface specifications" (joint, velocity and torq
 
 from __future__ import annotations
 
+from importlib import resources
+from pathlib import Path
+
 import numpy as np
 
 DOF = 7
@@ -32,3 +35,10 @@ FINGER_CAMERA = "finger_cam"
 FINGER_LED = "finger_led"
 FIXED_CAMERA = "fixed_cam"
 ARM_BODIES = ("link1", "link2", "link3", "link4", "link5", "link6", "link7", "finger")
+
+
+def arm_model_path() -> Path:
+    """The arm's MJCF: the one model file both MuJoCo (the sim's scenes include it) and Pinocchio
+    (:class:`pbhw.control.kinematics.ArmKinematics`, on the sim and on the bench) load. It ships
+    with the sim's assets."""
+    return Path(str(resources.files("pbhw.sim") / "assets" / "panda_finger.xml"))

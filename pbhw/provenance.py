@@ -2,9 +2,9 @@
 git commit. Trained policies, skill sets and evaluation manifests all record these two.
 
 The command is what a user would type to make the artifact again. When the ``pbhw`` CLI made it
-(:func:`pbhw.cli.main` records its arguments with :func:`record_cli_invocation`), that is
+(:func:`pbhw.cli.main.main` records its arguments with :func:`record_cli_invocation`), that is
 ``pbhw <arguments>`` however the entry point was reached: the ``pbhw`` script, ``python -c``
-calling :func:`pbhw.cli.main`, or a test calling it directly. Otherwise it is the process's own
+calling :func:`pbhw.cli.main.main`, or a test calling it directly. Otherwise it is the process's own
 command line.
 """
 

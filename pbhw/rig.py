@@ -26,9 +26,9 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, Self
 
 from pbhw.clock import Clock
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import ConfigError
 from pbhw.interfaces import Arm, Device, RgbCamera, RgbdCamera, SensorBoard
-from pbhw.kinematics import ArmKinematics
 from pbhw.rig_config import RIG_KINDS, RigConfig, default_config_path, load_rig_config
 
 if TYPE_CHECKING:
@@ -49,6 +49,10 @@ class Rig:
     board: SensorBoard
     world: SimWorld | None = None
     backends: tuple[Device, ...] = ()
+    truth_calibrations: Callable[[Path], tuple[dict[str, Path], str]] | None = None
+    """Sim only: writes the scene's ground-truth camera calibration files into a folder and
+    returns their paths by device name and the method they record (the sensing pipeline fills
+    a missing calibration through it, without importing the simulator)."""
     _opened: list[Device] = field(default_factory=list, repr=False)
 
     @property

@@ -15,8 +15,8 @@ from typing import Any
 from pbhw.config import check, from_dict, load_toml, param
 from pbhw.errors import ConfigError
 from pbhw.franka_constants import TAU_MAX_NM
+from pbhw.tasks import TASKS
 
-TASKS = ("open_cap", "turn_dial", "turn_breaker")
 RIG_KINDS = ("sim", "bench")
 FAULT_DEVICES = ("arm", "finger_camera", "fixed_camera", "board")
 FAULT_KINDS = ("drop", "late", "freeze", "disconnect", "reflex", "board_reset", "cable_pull", "garbage")
@@ -116,7 +116,7 @@ class SafetyConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """Operational-space control gains (see pbhw.osc)."""
+    """Operational-space control gains (see pbhw.control.osc)."""
 
     orientation_kp_per_s2: float = param(400.0, bounds=(0.0, 1e4), doc="orientation stiffness")
     orientation_kd_per_s: float = param(40.0, bounds=(0.0, 1e3))

@@ -1,45 +1,18 @@
 """The sim rig's sensor board at the wire: physical sensor models, the firmware's own protocol
 code, and a pty that the serial driver cannot tell from a real port.
 
-Pipeline, once per sample instant (board time, ``1 / rate`` apart):
+Once per sample instant: object joint angle [rad] → sensor model [V] (flex divider on the cap,
+a 300° potentiometer on the dial, 4.5 V with contact bounce on the breaker) → the 12-bit
+oversampled ADC [counts] → a SAMPLE frame built by ``firmware/protocol/pbproto.c`` through ctypes
+(:class:`PbProto`; ``codec="python"`` uses :mod:`pbhw.drivers.board_protocol`, held byte for
+byte equal) → the pty. Sensor constants: :mod:`pbhw.drivers.board_calibration`.
 
-    object joint angle [rad] ──► sensor model [V] ──► 12-bit ADC [counts] ──► SAMPLE frame ──► pty
-
-* cap: a flex sensor (25 kΩ straight, +25 kΩ/rad of bend) from Vcc to A0 over 47 kΩ to ground;
-* dial: a linear 300° potentiometer as a divider (5 % of the track at 0 rad);
-* breaker: 4.5 V while the rocker is past centre, 0 V otherwise, with contact bounce: for
-  ``bounce_s`` after each change the contact chatters pseudo-randomly (seeded) between both;
-* ADC: ``round(V * 4096 / 5)`` clipped to 0..4092, the datasheet's transfer as the firmware's
-  16× oversampling gives it (4096 counts per 5 V, largest reading 4092);
-  the breaker flag uses the firmware's thresholds (3.0 V / 2.0 V) and 3-sample debounce.
-
-(sensor constants: :mod:`pbhw.drivers.board_calibration`, whose default calibration inverts them.)
-Only the task object in the world is measured; the other two channels read their rest values.
-
-Frames are built, and host commands parsed, by ``firmware/protocol/pbproto.c`` itself, built
-as a shared library (``make -C firmware host-lib``) and called through ctypes (:class:`PbProto`).
-Where no C compiler is available, ``codec="python"`` uses :mod:`pbhw.drivers.board_protocol`
-instead, which the tests hold byte-for-byte equal to the C code.
-
-The mock runs in its own thread (not in lockstep with the world: a pty and a reader thread are
-not deterministic), with the board clock ``board = (clock − boot) · (1 + drift_ppm·1e-6)``, where
-``clock`` is the host's monotonic clock, or, given ``clock_s``, another time source: the sim rig
-passes the simulation time it publishes after each tick, so that the board samples, blinks and
-beats its heartbeat on the world's time line, and wakes the board (:meth:`WireBoardMock.wake`)
-after every tick. :meth:`WireBoardMock.led_on_at` tells from the LED schedule whether
-the LED is lit at a board time, without waiting for the board's thread (the sim rig lights the
-world's finger LED from it at every tick). Faults: ``corrupt_ppm`` (bit flips in the
-output), :meth:`WireBoardMock.pull_cable` (the pty closes and the link vanishes, as a USB
-device's ``/dev/serial/by-id`` name does; a new pty appears behind the same link after a while,
-or at :meth:`WireBoardMock.plug_cable`), :meth:`WireBoardMock.reset_board` (a power cycle: stops
-streaming, clock and counters restart, boot log) and :meth:`WireBoardMock.power_off` /
-:meth:`WireBoardMock.power_on` (the same with the board dead in between: the port stays, as
-behind a USB-serial bridge, but nothing answers and what the host sends is lost).
-
-Thread safety: ``read_angle_rad`` is called from the mock's thread. Do not hand it a function
-that reads a live ``MjData`` (MuJoCo releases the GIL while stepping, so such a read can see a
-step half done); the sim rig hands it a snapshot that the lockstep loop publishes after each
-tick (:class:`pbhw.sim.wire_board_rig.PublishedWorldState`).
+The mock runs in its own thread on its own board clock (the host's monotonic clock, or the
+simulation time the sim rig publishes, :meth:`WireBoardMock.wake`); faults: ``corrupt_ppm``,
+:meth:`WireBoardMock.pull_cable`, :meth:`WireBoardMock.reset_board`,
+:meth:`WireBoardMock.power_off` / :meth:`WireBoardMock.power_on`. ``read_angle_rad`` is called
+from the mock's thread: hand it a published snapshot, never a function reading a live
+``MjData``. In full: docs/sim.md.
 """
 
 from __future__ import annotations
@@ -68,6 +41,7 @@ from pbhw.drivers.board_calibration import (
     pot_volts,
     volts_to_counts,
 )
+from pbhw.errors import InvalidArgumentError
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 _MAX_WAIT_S = 0.005
@@ -181,7 +155,7 @@ class WireBoardMock:
         clock_s: Callable[[], float] | None = None,
     ) -> None:
         if sensor not in ("cap", "dial", "breaker"):
-            raise ValueError(f"sensor must be cap, dial or breaker, got {sensor!r}")
+            raise InvalidArgumentError(f"sensor must be cap, dial or breaker, got {sensor!r}")
         self.read_angle_rad = read_angle_rad
         self.sensor = sensor
         self.link = link

@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Generic, TypeVar
 
 import numpy as np
 
-from pbhw.errors import ConfigError
+from pbhw.errors import ConfigError, InvalidArgumentError
 from pbhw.rig_config import FAULT_KINDS, FaultConfig
 
 if TYPE_CHECKING:
@@ -53,7 +53,7 @@ T = TypeVar("T")
 
 def _check_kind(kind: str) -> None:
     if kind not in FAULT_KINDS:
-        raise ValueError(f"unknown fault kind {kind!r}; valid kinds: {list(FAULT_KINDS)}")
+        raise InvalidArgumentError(f"unknown fault kind {kind!r}; valid kinds: {list(FAULT_KINDS)}")
 
 
 def device_rng(world: SimWorld, name: str) -> np.random.Generator:

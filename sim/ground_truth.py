@@ -1,44 +1,14 @@
-"""Ground truth for perception from the simulator: tight boxes of object parts and the
-projection of world points into a camera.
+"""Ground truth for perception from the simulator: tight boxes of object parts, the projection
+of world points into a camera, and the contact point.
 
-Boxes
------
-A segmentation render (``mujoco.Renderer.enable_segmentation_rendering()``) labels every
-pixel with the geom it shows. The ground-truth box of a part is the tight box around the
-pixels of that part's geoms, as seen (occlusion included) by the camera. It uses the
-convention of :class:`pbhw.detection.BoundingBox`: pixel centres at integer coordinates, so a
-part covering columns ``u0..u1`` and rows ``v0..v1`` (inclusive) has centre
-``((u0 + u1) / 2, (v0 + v1) / 2)`` and size ``(u1 - u0 + 1, v1 - v0 + 1)`` in [px].
-
-The parts of each task (:data:`TASK_PARTS`) are the geoms a colour cue sees: the *far* plane
-is the object as a whole (the red bottle body, the blue dial panel, the grey breaker
-housing), the *near* plane the part the finger acts on (the cap's push tab, the dial fin, the
-breaker rocker's red mark).
-
-Projection
-----------
-:func:`project_points` maps world (= robot base frame "O") points through a camera's
-``T_world_optical`` (see :mod:`pbhw.sim.mock_camera` for the OpenCV optical frame) and its
-:class:`~pbhw.samples.CameraIntrinsics` (distortion included) to pixels.
-
-Contact point
--------------
-The ground-truth contact point of the finger is the skin's centre of pressure in the finger
-image, the definition :mod:`pbhw.proximity` estimates p_c by: with ``gap(u, v)`` the height
-of the surface seen through pixel (u, v) above the skin plane (optical z minus the skin's)
-and ``b`` the skin's conformance depth (1 mm)::
-
-    w = max(0, b - max(gap, 0))        centre = sum(w * (u, v)) / sum(w)      [px]
-
-defined while MuJoCo reports a contact of the skin geom. :class:`ContactTruthProbe` computes
-``gap`` with MuJoCo's ray casts through the pixel centres (the collider's analytic geometry,
-not the depth render the mock's LED light is drawn from) and records MuJoCo's skin contacts.
-Those support the definition: their points lie where the ray-cast surface meets the skin (gap
-~ 0), and on a flat contact their polygon has the same centre. They are not the definition:
-on a line contact (a tilted fin or rocker under the flat skin) the collider reports one or two
-points, a corner picked by a tilt of 0.1 deg, and the force-weighted mean depends on how the
-arm's orientation control and the solver share the load (on the flat cap tab it sits 40 px
-from the polygon centre; on the static breaker it drifts by 15 px), which no camera sees.
+Boxes come from a segmentation render: the tight box [px] (pixel-centre convention of
+:class:`pbhw.sensing.detection.BoundingBox`) around the pixels of a part's geoms as the camera
+sees them; a task's parts (:data:`TASK_PARTS`) are the far plane (the object) and the near
+plane (the part the finger acts on). :func:`project_points` maps base-frame points through a
+camera's pose and intrinsics to pixels. The contact point is the skin's centre of pressure in
+the finger image, ``w = max(0, b - max(gap, 0))``, ``centre = sum(w (u, v)) / sum(w)``, with the
+gaps from MuJoCo's ray casts (:class:`ContactTruthProbe`): the definition
+:mod:`pbhw.sensing.proximity` estimates. Why not MuJoCo's contact points: docs/sim.md.
 """
 
 from __future__ import annotations
@@ -51,15 +21,15 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from pbhw.detection import BoundingBox
-from pbhw.errors import ConfigError
+from pbhw.control.kinematics import ArmKinematics
+from pbhw.control.workspace import R_O_EE_DOWN
+from pbhw.errors import ConfigError, InvalidArgumentError
 from pbhw.franka_constants import Q_READY_RAD
-from pbhw.kinematics import ArmKinematics
-from pbhw.proximity import DEFAULT_CONTACT_BAND_M
 from pbhw.samples import CameraIntrinsics, FloatArray
+from pbhw.sensing.detection import BoundingBox
+from pbhw.sensing.proximity import DEFAULT_CONTACT_BAND_M
 from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics
 from pbhw.sim.world import SimWorld
-from pbhw.workspace import R_O_EE_DOWN
 
 PLANES = ("far", "near")
 """Detection planes: the object seen from afar, and the part the finger acts on."""
@@ -233,7 +203,7 @@ def place_fingertip(
     world: SimWorld, kinematics: ArmKinematics, p_m: FloatArray, object_angle_rad: float = 0.0
 ) -> FloatArray:
     """Teleport the arm at rest so that the fingertip is at ``p_m`` (base frame, [m]) with the
-    finger pointing down (:data:`pbhw.workspace.R_O_EE_DOWN`), and the task object's joint at
+    finger pointing down (:data:`pbhw.control.workspace.R_O_EE_DOWN`), and the task object's joint at
     ``object_angle_rad``. Returns the joint positions (7,) in [rad]."""
     q = kinematics.inverse_kinematics(np.asarray(p_m, dtype=float), R_O_EE_DOWN, Q_READY_RAD, q_posture=Q_READY_RAD)
     world.reset(q, object_angle_rad)
@@ -272,7 +242,7 @@ def project_points(
     """
     pts = np.atleast_2d(np.asarray(points_world_m, dtype=float))
     if pts.shape[1] != 3:
-        raise ValueError(f"points must be (N, 3), got {pts.shape}")
+        raise InvalidArgumentError(f"points must be (N, 3), got {pts.shape}")
     T_opt_world = np.linalg.inv(np.asarray(T_world_opt, dtype=float))
     p_opt = pts @ T_opt_world[:3, :3].T + T_opt_world[:3, 3]
     in_front = p_opt[:, 2] > 1e-9
@@ -318,7 +288,7 @@ SKIN_GEOM = "finger_skin"
 """The finger's skin pad (MJCF geom) whose contacts with the scene are the touch."""
 SKIN_BAND_M = DEFAULT_CONTACT_BAND_M
 """Conformance depth ``b`` [m] of the skin in the contact-point definition, the estimator's
-default (module doc of :mod:`pbhw.proximity`)."""
+default (module doc of :mod:`pbhw.sensing.proximity`)."""
 
 
 @dataclass(frozen=True)

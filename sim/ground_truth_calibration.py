@@ -28,7 +28,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from pbhw.calibration.calibration_file import CalibrationFile, CameraCalibration, create_calibration
+from pbhw.calibration.calibration_file import CalibrationFile, CameraCalibration, calibration_path, create_calibration
 from pbhw.errors import CalibrationError, ConfigError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA, FLANGE_SITE
 from pbhw.rig_config import RigConfig
@@ -145,11 +145,6 @@ def ground_truth_calibration_files(model: mujoco.MjModel, config: RigConfig) -> 
             quality={"rms_reprojection_px": 0.0},
         )
     return files
-
-
-def calibration_path(directory: str | Path, device: str) -> Path:
-    """Where the calibration of ``device`` lives in ``directory``: ``<device>.json``."""
-    return Path(directory) / f"{device}.json"
 
 
 def write_ground_truth_calibrations(directory: str | Path, model: mujoco.MjModel, config: RigConfig) -> dict[str, Path]:

@@ -22,6 +22,8 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from pbhw.errors import InvalidArgumentError
+
 _QUANTILES = np.array([NormalDist().inv_cdf((i + 0.5) / 65536.0) for i in range(65536)], dtype=np.float32)
 """Standard-normal quantiles at the centres of 65,536 equal-probability bins."""
 
@@ -69,9 +71,9 @@ def expose_frame(
     """``rgb`` (H, W, 3) uint8 with gain, LED light (H, W) in counts, and Gaussian noise of
     ``noise_std`` counts; a new uint8 array. ``rng`` is the camera's own stream (one draw)."""
     if rgb.ndim != 3 or rgb.dtype != np.uint8:
-        raise ValueError(f"expected an (H, W, C) uint8 frame, got {rgb.shape} {rgb.dtype}")
+        raise InvalidArgumentError(f"expected an (H, W, C) uint8 frame, got {rgb.shape} {rgb.dtype}")
     if light is not None and light.shape != rgb.shape[:2]:
-        raise ValueError(f"LED light image {light.shape} does not match the frame {rgb.shape[:2]}")
+        raise InvalidArgumentError(f"LED light image {light.shape} does not match the frame {rgb.shape[:2]}")
     lit = light is not None
     bits = np.frombuffer(rng.bytes(2 * rgb.size), dtype=np.uint16) if noise_std > 0.0 else _NO_BITS
     return _expose(

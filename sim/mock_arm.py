@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
+from pbhw.control.osc_kernel import torque_command_violation
 from pbhw.errors import (
     ArmError,
     CommunicationError,
@@ -46,7 +47,6 @@ from pbhw.franka_constants import (
 )
 from pbhw.interfaces import Arm, requires_connection
 from pbhw.interfaces.arm import validate_torque
-from pbhw.osc_kernel import torque_command_violation
 from pbhw.rig_config import ArmConfig, FaultConfig
 from pbhw.samples import FloatArray, Health, RobotMode, RobotState
 from pbhw.sim.faults import FaultInjector

@@ -1,57 +1,17 @@
-"""A simple mock of the sensor board: reward sensors read from the task object's joint, and
-the finger LED toggled in the MuJoCo model.
+"""A sample-level mock of the sensor board: reward sensors read from the task object's joint,
+the finger LED toggled in the MuJoCo model (the wire-level board is
+:mod:`pbhw.sim.board_wire_mock`).
 
-This mock works at the level of samples, not bytes; a later one speaks the board's wire
-protocol.
+The board has its own clock, ``board_time_s = world_time_s * (1 + clock_drift_ppm * 1e-6) +
+clock_offset_s``; reward samples are taken every ``1 / sample_rate_Hz`` of board time and go
+stale on the host clock. Only the task object is measured; the breaker's ``breaker_on`` is a
+debounced Schmitt trigger on its volts (:class:`BreakerDebouncer`). LED blink patterns are
+scheduled on the board clock (optionally pseudo-random, :func:`lfsr16_bits`) and reported as
+:class:`~pbhw.samples.LedEdge`; :func:`led_on_fraction` gives the lit fraction of any interval
+of world time, which the finger camera mock integrates. Faults: ``drop``, ``late``,
+``disconnect``.
 
-Clocks
-------
-The board is a separate microcontroller with its own clock::
-
-    board_time_s = world_time_s * (1 + clock_drift_ppm * 1e-6) + clock_offset_s
-
-Reward samples are taken every ``1 / sample_rate_Hz`` of *board* time (at the first control
-tick at or after each due time) and carry the board time of that tick. ``host_time`` is the
-simulation time at which the host received the sample (later than the sample under a
-``late`` fault). Staleness (:meth:`MockSensorBoard.read_reward`) is measured on the host
-clock from the moment the sample was taken.
-
-Readings
---------
-Only the task object in the scene is measured (``world.task.joint``); the other two sensors
-read their reset values (0 rad, 0 V). The breaker outputs :data:`BREAKER_ON_VOLTS` while its
-rocker is past centre (joint angle > 0 rad), else 0 V; ``breaker_on`` is the output of a
-Schmitt trigger with debounce on those volts (:class:`BreakerDebouncer`), so a rocker
-dithering around centre does not chatter.
-
-LED
----
-:meth:`MockSensorBoard.set_led_pattern` starts a blink pattern at once (LED on first), with
-edges scheduled on the board clock: on for ``duty * period_s``, off for the rest. With
-``pseudo_random`` each half period is lengthened by :data:`PRBS_STRETCH` of itself when the
-next bit of a 16-bit LFSR (:func:`lfsr16_bits`, seeded with ``pattern.seed``) is 1. The board
-switches the MJCF light ``finger_led`` (``model.light_active``) at the control tick at or after
-each scheduled edge and reports a :class:`~pbhw.samples.LedEdge` with the board time of that
-tick (the instant the light really changed in the world). With ``BoardConfig.led_jitter_frac``
-``f > 0`` every half period is further multiplied by ``1 + U(-f, f)`` (the board's own seeded
-stream), which stands in for a firmware whose blink timing wanders.
-
-The physical light is a world-level quantity: the board keeps the world times of its recent
-switches and its schedule of the next ones (drawn ahead as far as asked, in order, so the
-draws do not depend on who asks), and :func:`led_on_fraction` gives the fraction of any
-interval of world time during which the LED is lit, including switches still to come in the
-current exposure. The finger camera mock uses it for exposures that straddle an edge, so the
-order of the tick hooks does not matter for its LED model (the MuJoCo light, which the finger
-camera does not render, is toggled only for other viewers).
-
-Faults (``RigConfig.faults`` with ``device`` equal to the board's ``name``)
--------------------------------------------------------------------------
-* ``drop``: a reward sample or an LED edge report is lost (its ``seq`` is used, so a gap
-  shows; the LED itself still switches);
-* ``late``: a sample or edge report reaches the host ``delay_s`` later;
-* ``disconnect``: the link is down: every call raises
-  :class:`~pbhw.errors.DeviceDisconnectedError`, reports sent meanwhile are lost, the board
-  keeps running (its LED keeps blinking).
+In full (clocks, readings, the LED schedule, faults): docs/sim.md.
 """
 
 from __future__ import annotations
@@ -64,7 +24,7 @@ from collections.abc import Iterator
 
 import mujoco
 
-from pbhw.errors import ConfigError, DeviceDisconnectedError, InvalidCommandError, StaleDataError
+from pbhw.errors import ConfigError, DeviceDisconnectedError, InvalidArgumentError, InvalidCommandError, StaleDataError
 from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import BoardInfo, LedPattern, SensorBoard, requires_connection
 from pbhw.rig_config import BoardConfig
@@ -146,9 +106,9 @@ class BreakerDebouncer:
         off_threshold_V: float = BREAKER_OFF_THRESHOLD_V,
     ) -> None:
         if count < 1:
-            raise ValueError(f"count must be >= 1, got {count}")
+            raise InvalidArgumentError(f"count must be >= 1, got {count}")
         if not off_threshold_V < on_threshold_V:
-            raise ValueError(f"off_threshold_V {off_threshold_V} must be < on_threshold_V {on_threshold_V}")
+            raise InvalidArgumentError(f"off_threshold_V {off_threshold_V} must be < on_threshold_V {on_threshold_V}")
         self.count = count
         self.on_threshold_V = on_threshold_V
         self.off_threshold_V = off_threshold_V
@@ -344,7 +304,7 @@ class MockSensorBoard(SensorBoard):
         three sample periods) on the host clock, or if there is none yet."""
         limit_s = 3.0 * self._period_s if max_age_s is None else max_age_s
         if not limit_s > 0.0:
-            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
+            raise InvalidArgumentError(f"max_age_s must be > 0, got {max_age_s}")
         self._check_link()
         taken = self._latest
         age_s = math.inf if taken is None else self._world.clock.now() - taken.taken_host_s

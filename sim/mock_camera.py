@@ -1,78 +1,19 @@
 """MuJoCo-rendered mocks of the finger camera (RGB) and the fixed camera (RGB-D).
 
-Frames
-------
-MuJoCo cameras look along their **-z** axis with **+y up** and +x right. The OpenCV optical
-frame that the intrinsics ``K`` and all perception code use has x right, **y down**, **z
-forward**. The two differ by a rotation of pi about the camera x axis::
+Frames are OpenCV optical frames (x right, y down, z forward; MuJoCo's camera frame turned by π
+about x); pixels are OpenCV pixel-centre coordinates; the world frame is the robot base "O".
+Intrinsics are MuJoCo's symmetric pinhole (``fy = (h / 2) / tan(fovy / 2)``, ``fx = fy``,
+principal point at the image centre, no distortion).
 
-    R_cam_optical = diag(1, -1, -1)        p_cam = R_cam_optical @ p_optical
-    T_world_optical = T_world_cam @ [[R_cam_optical, 0], [0, 1]]
+Frame k is due at ``t_connect + k / rate_Hz`` of simulation time (jittered with
+``frame_jitter_frac``) and captured at the first control tick at or after it; ``time`` is that
+tick (mid-exposure), ``host_time`` when it was delivered. The finger LED's near-field light is a
+photometric model on a depth render (``led_gain_counts``, e-folding ``led_falloff_m``, nothing
+beyond ``led_range_m``), weighted by the fraction of the exposure the LED was lit. Faults:
+``drop``, ``late``, ``freeze``, ``disconnect``. One offscreen renderer per camera; Gaussian
+pixel noise from the device's own stream.
 
-so a point at optical coordinates ``p = (x, y, z)`` (``z > 0`` in front of the camera) projects
-to the pixel ``(u, v) = (fx x / z + cx, fy y / z + cy)``, ``u`` along the image rows (right),
-``v`` down the columns, with pixel centres at integer coordinates (OpenCV convention; row 0 of
-the image array is the top row). The world frame is the robot base frame "O" (the arm is
-attached at the world origin).
-
-Intrinsics
-----------
-MuJoCo renders a symmetric pinhole frustum with vertical field of view ``fovy`` and square
-pixels, so ``fy = (h / 2) / tan(fovy / 2)``, ``fx = fy`` and the principal point is the image
-centre, ``(cx, cy) = ((w - 1) / 2, (h - 1) / 2)`` in pixel-centre coordinates. No distortion.
-
-Timing
-------
-On ``connect()`` a camera registers a tick hook with the world. Frame ``k`` is due at
-``t_connect + k / rate_Hz`` on the simulation clock and is captured at the first control tick
-at or after that, so frame intervals jitter by at most one control tick and never drift. With
-``CameraConfig.frame_jitter_frac`` ``f > 0`` each interval between due times is instead
-``(1 + U(-f, f)) / rate_Hz`` (seeded, the camera's own stream). The geometry of the whole
-exposure is collapsed to the instant of the rendered physics state: ``time`` (the camera's
-timestamp, mid-exposure) is that tick's simulation time, and the image shows the kinematics
-of the current ``qpos`` (recomputed on a private ``MjData``, never touching the shared one).
-The exposure itself is the interval ``[time - exposure_s / 2, time + exposure_s / 2]``: the
-finger LED's light is integrated over it (below). ``host_time`` is the simulation time at
-which the frame was delivered (equal to ``time`` unless a ``late`` fault delays it).
-
-Finger LED (arm-mounted cameras in a scene with the ``finger_led`` light)
--------------------------------------------------------------------------
-The LED's near-field light is a photometric model on a depth render of the camera, not the
-MuJoCo light (which such a camera does not render: its GL falloff reaches far beyond 1 cm).
-With ``d`` the distance of each pixel's surface from the skin plane along the optical axis
-(``d = z - z_skin``, ``z_skin`` = 10 mm: the skin's outer face, the ``fingertip`` site, is 1
-cm in front of the camera; ``d`` clipped at 0 for a surface pressed into the skin), the
-light added is::
-
-    I(d) = led_gain_counts * (exp(-d / led_falloff_m) - exp(-R / led_falloff_m))
-                           / (1 - exp(-R / led_falloff_m))       for 0 <= d < R = led_range_m
-
-and 0 beyond ``R`` or where nothing was hit; with the defaults (150 counts, 3.5 mm, 15 mm)
-``I`` is 150 at the skin, 34 at 5 mm, 6.6 at 1 cm and 0 from 1.5 cm. ``f * I`` is added to
-the red channel and ``LED_GREEN_BLUE_FRACTION * f * I`` to green and blue (before pixel
-noise, clipped at 255), with ``f`` the fraction of the exposure interval during which the LED
-was lit (:func:`pbhw.sim.mock_board.led_on_fraction`): a frame exposed across an edge is
-neither clean on nor clean off. The depth render (~3 ms on a software renderer) is done only
-for frames with ``f > 0``. :meth:`MockRgbCamera.led_on_fraction` gives ``f`` of recent frames
-(ground truth for tests).
-
-Faults (``RigConfig.faults`` with ``device`` equal to the camera's ``name``)
----------------------------------------------------------------------------
-* ``drop``: the frame is not produced, but ``seq`` still counts it, so a gap is visible;
-* ``late``: the frame is delivered ``delay_s`` later (``host_time > time``);
-* ``freeze``: no new frame: the last one is repeated, its timestamps stop advancing, and it
-  goes stale;
-* ``disconnect``: the link is down: ``read()``/``latest()`` raise
-  :class:`~pbhw.errors.DeviceDisconnectedError`, ``health()`` reports not connected, and the
-  frames captured meanwhile are lost (``seq`` keeps counting them).
-
-Rendering
----------
-One ``mujoco.Renderer`` (one EGL context) per camera, offscreen multisampling and shadows off.
-Cameras mounted on the arm (the finger camera) do not render geom group 3, the transparent
-skin they look through; other cameras render groups 0-3. Gaussian pixel noise of
-``noise_std`` 8-bit counts comes from the device's own random stream. Exposure, gain and white
-balance are recorded (and can be locked) but not simulated photometrically.
+The model in full (frames, timing, the LED's light, faults, rendering): docs/sim.md.
 """
 
 from __future__ import annotations
@@ -91,6 +32,7 @@ from pbhw.errors import (
     ConfigError,
     DeviceDisconnectedError,
     DeviceError,
+    InvalidArgumentError,
     InvalidCommandError,
     StaleDataError,
 )
@@ -144,7 +86,7 @@ def intrinsics_from_fovy(fovy_deg: float, width_px: int, height_px: int) -> Came
         width_px, height_px: Image size in [px].
     """
     if not 0.0 < fovy_deg < 180.0:
-        raise ValueError(f"fovy_deg must be in (0, 180), got {fovy_deg}")
+        raise InvalidArgumentError(f"fovy_deg must be in (0, 180), got {fovy_deg}")
     fy_px = (height_px / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
     K = np.array([[fy_px, 0.0, (width_px - 1) / 2.0], [0.0, fy_px, (height_px - 1) / 2.0], [0.0, 0.0, 1.0]])
     return CameraIntrinsics(width_px=width_px, height_px=height_px, K=K)
@@ -490,7 +432,7 @@ class MockRgbCamera(RgbCamera):
     def _check_fresh(self, max_age_s: float | None) -> None:
         limit_s = self._default_max_age_s if max_age_s is None else max_age_s
         if not limit_s > 0.0:
-            raise ValueError(f"max_age_s must be > 0, got {max_age_s}")
+            raise InvalidArgumentError(f"max_age_s must be > 0, got {max_age_s}")
         self._check_link()
         frame = self._latest_frame
         age_s = math.inf if frame is None else self._world.clock.now() - frame.time_s

@@ -12,6 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from pbhw.errors import InvalidArgumentError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA
 from pbhw.rig_config import default_config_path, load_rig_config
 from pbhw.sim.mock_camera import CameraRenderer
@@ -45,7 +46,7 @@ def render_benchmark(
         width_px, height_px: Image size in [px].
     """
     if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
+        raise InvalidArgumentError(f"frames must be >= 1, got {frames}")
     config = load_rig_config(default_config_path("sim")).replace(task=task)
     world = SimWorld(config)
     finger = CameraRenderer(world, FINGER_CAMERA, width_px, height_px)

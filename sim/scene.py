@@ -20,7 +20,8 @@ from pathlib import Path
 import mujoco
 
 from pbhw.errors import ConfigError
-from pbhw.rig_config import TASKS
+from pbhw.franka_constants import arm_model_path
+from pbhw.tasks import TASKS
 
 
 @dataclass(frozen=True)
@@ -79,8 +80,9 @@ def assets_dir() -> Path:
 
 
 def arm_xml_path() -> Path:
-    """The arm model: the one file both MuJoCo and Pinocchio load."""
-    return assets_dir() / "panda_finger.xml"
+    """The arm model: the one file both MuJoCo and Pinocchio load
+    (:func:`pbhw.franka_constants.arm_model_path`)."""
+    return arm_model_path()
 
 
 def task_object(task: str) -> TaskObject:

@@ -7,11 +7,13 @@ driver on a pty to the wire-level mock (:mod:`pbhw.sim.wire_board_rig`; not bit-
 
 from __future__ import annotations
 
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import ConfigError
 from pbhw.interfaces import Device, SensorBoard
-from pbhw.kinematics import ArmKinematics
 from pbhw.rig import Rig
 from pbhw.rig_config import RigConfig
+from pbhw.sim.ground_truth_calibration import METHOD as GROUND_TRUTH_METHOD
+from pbhw.sim.ground_truth_calibration import write_ground_truth_calibrations
 from pbhw.sim.mock_arm import ARM_FAULT_KINDS, MockArm
 from pbhw.sim.mock_board import BOARD_FAULT_KINDS, MockSensorBoard
 from pbhw.sim.mock_camera import CAMERA_FAULT_KINDS, MockRgbCamera, MockRgbdCamera
@@ -66,4 +68,8 @@ def build_sim_rig(config: RigConfig) -> Rig:
         board=board,
         world=world,
         backends=backends,
+        truth_calibrations=lambda directory: (
+            write_ground_truth_calibrations(directory, world.model, config),
+            GROUND_TRUTH_METHOD,
+        ),
     )

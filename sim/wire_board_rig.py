@@ -1,52 +1,18 @@
 """The sim rig's sensor board at the wire (``[board] transport = "wire"``).
 
-``rig.board`` is then the real host driver, :class:`~pbhw.drivers.sensor_board_serial.SerialSensorBoard`,
-on a pty served by :class:`~pbhw.sim.board_wire_mock.WireBoardMock` (sensor models, the
-firmware's own protocol code): handshake, framing, CRC, heartbeats, reconnection and staleness
-are the bench's code paths, exercised during sim trials. :class:`WireBoardBackend` is the sim
-side that the rig starts before its devices and stops after them (``Rig.backends``). The board
-runs on the simulation clock (the time of the newest published tick): it samples at 100 Hz of
-simulation time, blinks its LED and beats its heartbeat on the world's time line, so its
-timestamps, the driver's clock estimate and the LED edges all refer to simulation time. After
-every control tick of the lockstep loop the backend
+``rig.board`` is then the real host driver,
+:class:`~pbhw.drivers.sensor_board_serial.SerialSensorBoard`, on a pty served by
+:class:`~pbhw.sim.board_wire_mock.WireBoardMock`: handshake, framing, CRC, heartbeats,
+reconnection and staleness are the bench's code paths, exercised during sim trials.
+:class:`WireBoardBackend` is the sim side the rig starts before its devices (``Rig.backends``).
+After every control tick it publishes one immutable :class:`WorldSnapshot` for the board's
+thread (never a live ``MjData``), applies the board's faults on the simulation clock
+(:class:`WireFaultSequencer`: ``cable_pull``, ``board_reset``), wakes the board and lights the
+world's LED from the board's schedule, and paces the world to the wall clock
+(:class:`RealTimePacer`). The driver's clock is the rig's (simulation time).
 
-1. publishes the world state the board measures, with its time (:class:`PublishedWorldState`),
-2. applies the board's injected faults on the simulation clock (:class:`WireFaultSequencer`:
-   ``cable_pull`` closes the pty and removes its link for the fault's window, ``board_reset``
-   powers the board off for the window and lets it boot at its end),
-3. wakes the board's thread (its clock advanced: a sample or an LED edge may be due; woken at
-   every tick rather than only when something is due, its samples reach the driver sooner on
-   a loaded machine: p99 age 8-18 ms against 40-59 ms), and lights the world's finger LED as
-   the board's LED schedule says for this tick (:meth:`WireBoardMock.led_on_at`), so the
-   finger camera sees the blinking that the board reports,
-4. keeps the simulation from running ahead of the wall clock (:class:`RealTimePacer`): the
-   board's thread, the pty and the driver's reader are real-time, and a world faster than
-   real time would leave them further behind in simulation time.
-
-Hand-over of the world state: the board runs in its own thread, and MuJoCo releases the GIL
-while it steps, so the board must never read ``MjData`` itself. The lockstep loop copies what
-the board needs into one immutable :class:`WorldSnapshot` after each tick and publishes it by
-rebinding one attribute (atomic in Python); the board's thread reads that reference, so it
-sees one whole tick's state or the previous one, never a torn or half-stepped value.
-
-The driver's clock is the rig's clock (simulation time), as the sample contract asks:
-``RewardSample.host_time``, staleness, the heartbeat watch and :meth:`outages` are in
-simulation seconds, on the trial's own time line.
-
-Limits (why ``lockstep`` stays the default):
-
-* **Not reproducible**: the board's thread, the pty and the driver's reader run when the OS
-  and the GIL let them, so when a sample is taken, and when the driver receives it, varies by
-  a few ticks from run to run (more on a loaded machine: an odd reading arrives more than the
-  driver's three sample periods late and is stale). The same seed does not give the same
-  trial bit for bit; keep ``lockstep`` for evaluations that must reproduce.
-* **LED at tick resolution**: the world's finger LED switches at the first tick at or after
-  each of the board's edges, and an exposure straddling an edge sees the LED as it was at the
-  capture tick (the lockstep board integrates the lit fraction of each exposure instead).
-* **Late reports**: edge reports reach the driver a few ticks after the edge (more on a loaded
-  machine). A labeller must wait for them and should not fit the board clock to their receipt
-  times alone; the sensing pipeline does both, so it can mislabel a few LED frames on this
-  transport. Take LED and p_c figures on the lockstep board.
+Not reproducible bit for bit (threads and a pty), the LED at tick resolution, edge reports a
+few ticks late: ``lockstep`` stays the default. In full: docs/sim.md.
 """
 
 from __future__ import annotations

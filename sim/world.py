@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from pbhw.clock import SimClock
-from pbhw.errors import ConfigError
+from pbhw.errors import ConfigError, InvalidArgumentError
 from pbhw.franka_constants import ACTUATOR_NAMES, ARM_BODIES, DOF, EE_SITE, JOINT_NAMES, Q_READY_RAD
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray
@@ -95,7 +95,7 @@ class SimWorld:
         """
         q_arm = np.asarray(q_arm, dtype=float)
         if q_arm.shape != (DOF,) or not np.all(np.isfinite(q_arm)):
-            raise ValueError(f"q_arm must be 7 finite joint positions, got {q_arm!r}")
+            raise InvalidArgumentError(f"q_arm must be 7 finite joint positions, got {q_arm!r}")
         d = self.data
         d.qvel[:] = 0.0
         d.qacc[:] = 0.0

@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from pbhw.kinematics import ArmKinematics
+from pbhw.control.kinematics import ArmKinematics
+from pbhw.control.workspace import R_O_EE_DOWN
 from pbhw.rig import resolve_config
 from pbhw.rig_config import RigConfig, rig_config_from_dict
 from pbhw.sim.mock_arm import MockArm
 from pbhw.sim.world import SimWorld
-from pbhw.workspace import R_O_EE_DOWN
 
 
 @dataclass

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import pytest
 from arm_bench import ArmBench, make_bench
 
-from pbhw.kinematics import ArmKinematics
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.sim.scene import arm_xml_path
 
 

@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from arm_bench import ArmBench, make_bench
 
+from pbhw.control.kinematics import ArmKinematics
+from pbhw.control.safety import SafetyLayer
 from pbhw.errors import (
     CommunicationError,
     InvalidCommandError,
@@ -15,8 +17,6 @@ from pbhw.errors import (
     TorqueDiscontinuityError,
     TorqueLimitError,
 )
-from pbhw.kinematics import ArmKinematics
-from pbhw.safety import SafetyLayer
 from pbhw.samples import RobotMode
 
 
@@ -149,7 +149,7 @@ def test_contact_beyond_threshold_triggers_reflex(kinematics: ArmKinematics) -> 
     (lowered to 8 N here) triggers the robot's reflex."""
     b = make_bench(kinematics, arm={"collision_force_threshold_N": 8.0})
     b.place(np.array([0.40, 0.25, 0.004]))
-    from pbhw.osc import CartesianAccelerationController
+    from pbhw.control.osc import CartesianAccelerationController
 
     state = b.arm.read_state()
     ctrl = CartesianAccelerationController(kinematics, b.config.control, state.q, state.O_T_EE[:3, :3])

@@ -1,5 +1,5 @@
 """Provenance of trained artifacts: the command recorded is the ``pbhw`` command line however
-pbhw.cli.main was reached (the script, ``python -c``, a test), and the commit is the checkout's."""
+pbhw.cli.main.main was reached (the script, ``python -c``, a test), and the commit is the checkout's."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from pbhw import provenance
-from pbhw.cli import main
-from pbhw.task_skills import shipped_skills_dir
+from pbhw.cli.main import main
+from pbhw.policy.skill_set import shipped_skills_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 

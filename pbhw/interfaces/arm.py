@@ -15,7 +15,7 @@ Contract (what the real Franka enforces and the mock enforces too):
 * contact beyond the collision thresholds is a reflex: the arm stops and holds, every
   ``write_torque`` raises :class:`~pbhw.errors.ReflexError` until ``recover()``.
 
-Commands should go through :class:`pbhw.safety.SafetyLayer`, which keeps them inside this
+Commands should go through :class:`pbhw.control.safety.SafetyLayer`, which keeps them inside this
 contract.
 """
 

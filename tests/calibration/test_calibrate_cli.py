@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pbhw.cli import main
+from pbhw.cli.main import main
 
 CAMERA_COMMANDS = (["intrinsics"], ["handeye"], ["fixed"], ["triangulation"])
 

@@ -10,8 +10,8 @@ import pytest
 import pbhw.sim  # noqa: F401  (MUJOCO_GL=egl before mujoco renders)
 from pbhw.calibration.calibration_poses import BeforeCameraPlan, OverBoardPlan
 from pbhw.calibration.charuco_board import FINGER_BOARD, TABLE_BOARD
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.franka_constants import Q_READY_RAD
-from pbhw.kinematics import ArmKinematics
 from pbhw.rig import resolve_config
 from pbhw.sim.charuco_target import T_flange_board, T_world_board, board_scene_extra
 from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics

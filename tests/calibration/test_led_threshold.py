@@ -24,26 +24,18 @@ from pbhw.calibration.led_stations import (
     sim_surface_z_m,
     surface_floor_config,
 )
-from pbhw.calibration.led_threshold import (
-    FAR_MIN_M,
-    NEAR_MAX_M,
-    calibrate_led_threshold,
-    choose_threshold,
-    led_threshold_path,
-    load_led_threshold,
-    on_frame_scores,
-    pixel_accuracy,
-)
-from pbhw.demo import reach_targets
+from pbhw.calibration.led_threshold import calibrate_led_threshold, choose_threshold, on_frame_scores, pixel_accuracy
+from pbhw.calibration.led_threshold_file import FAR_MIN_M, NEAR_MAX_M, led_threshold_path, load_led_threshold
+from pbhw.control.reach import reach_targets
+from pbhw.control.workspace import R_O_EE_DOWN
 from pbhw.errors import CalibrationError
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.interfaces import ExposureSettings, LedPattern
-from pbhw.led_sync import FrameLabel, LabelledFrame
-from pbhw.proximity import DEFAULT_THRESHOLD
 from pbhw.rig import Rig, open_rig, resolve_config
 from pbhw.samples import ImageSample, RobotState
-from pbhw.sensing import SensingPipeline
-from pbhw.workspace import R_O_EE_DOWN
+from pbhw.sensing.led_sync import FrameLabel, LabelledFrame
+from pbhw.sensing.pipeline import SensingPipeline
+from pbhw.sensing.proximity import DEFAULT_THRESHOLD
 
 SPOT_XY_M = (0.35, -0.25)
 

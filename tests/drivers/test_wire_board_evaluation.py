@@ -22,16 +22,16 @@ import pytest
 
 from pbhw.drivers.sensor_board_serial import SerialSensorBoard
 from pbhw.errors import ConfigError, DeviceTimeoutError, StaleDataError
-from pbhw.eval_protocol import ProtocolConfig
-from pbhw.evaluation import make_config, parse_fault, run_evaluation
+from pbhw.evaluation.protocol import ProtocolConfig
+from pbhw.evaluation.runner import make_config, parse_fault, run_evaluation
+from pbhw.evaluation.trial_log import read_trial
 from pbhw.interfaces import LedPattern
-from pbhw.led_sync import ClockMap, FrameLabel, LabelledFrame, LedSync
 from pbhw.rig import Rig, open_rig, resolve_config
 from pbhw.rig_config import FaultConfig, RigConfig, default_config_path
 from pbhw.samples import LedEdge, RewardSample
+from pbhw.sensing.led_sync import ClockMap, FrameLabel, LabelledFrame, LedSync
 from pbhw.sim.mock_camera import MockRgbCamera
 from pbhw.sim.wire_board_rig import WireBoardBackend
-from pbhw.trial_log import read_trial
 
 CODEC = "c" if shutil.which("gcc") and shutil.which("make") else "python"
 

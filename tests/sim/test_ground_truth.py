@@ -10,9 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import ConfigError
-from pbhw.kinematics import ArmKinematics
-from pbhw.rig_config import TASKS, default_config_path, load_rig_config
+from pbhw.rig_config import default_config_path, load_rig_config
 from pbhw.samples import CameraIntrinsics
 from pbhw.sim.ground_truth import (
     TASK_PARTS,
@@ -27,6 +27,7 @@ from pbhw.sim.ground_truth import (
 )
 from pbhw.sim.mock_camera import T_world_optical, camera_intrinsics
 from pbhw.sim.world import SimWorld
+from pbhw.tasks import TASKS
 
 
 @pytest.fixture(scope="module")
