@@ -149,7 +149,7 @@ def _budget(args: argparse.Namespace, default_iterations: int) -> tuple[int, int
 
 
 def train_blend_time(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.learning.blend_training import TimeBlendConfig, train_time_blending
+    from pbhw.learning.time_blend_training import TimeBlendConfig, train_time_blending
 
     wall0 = time.perf_counter()
     skills = ensure_skills(task, args)
@@ -183,7 +183,8 @@ def _reach_cut_schedule(
 
 
 def train_blend_state(task: str, args: argparse.Namespace) -> dict[str, Any]:
-    from pbhw.learning.blend_training import StateBlendConfig, TimeBlendConfig, time_strategy, train_state_blending
+    from pbhw.learning.state_blend_training import StateBlendConfig, train_state_blending
+    from pbhw.learning.time_blend_training import TimeBlendConfig, time_strategy
     from pbhw.policy.blending import BlendingStrategy
     from pbhw.policy.handover_rule import CHAIN, HandoverRule
 

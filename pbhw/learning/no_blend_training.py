@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from pbhw.errors import ConfigError
-from pbhw.learning.blend_training import Progress, TrainedBlend, _no_progress, run_reps
+from pbhw.learning.blend_training import Progress, TrainedBlend, no_progress, run_reps
 from pbhw.learning.demonstrator import ActionKind, RecordedDemonstration
 from pbhw.learning.reps import REPS
 from pbhw.learning.training_episode import EpisodeRunner
@@ -97,7 +97,7 @@ def train_no_blend(
     seed: int = 0,
     checkpoint: str | Path | None = None,
     resume: bool = False,
-    progress: Progress = _no_progress,
+    progress: Progress = no_progress,
 ) -> TrainedBlend:
     """REPS on the monolithic DMP's weights from their regressed values (module docstring);
     checkpointed after every episode, resumable like :func:`pbhw.learning.blend_training.train_time_blending`."""

@@ -1,5 +1,6 @@
 """Training curves (the paper's Fig. 5: success rate against episodes) and the JSON training
-checkpoints every learner in :mod:`pbhw.learning.blend_training` and :mod:`pbhw.policy.no_blend` resumes from.
+checkpoints every learner resumes from (:mod:`pbhw.learning.time_blend_training`,
+:mod:`pbhw.learning.state_blend_training`, :mod:`pbhw.learning.no_blend_training`).
 
 A curve is one row per episode (index, success, return, duration, peak acceleration, and the
 batch / iteration it belonged to); :meth:`TrainingCurve.success_rate` is the success rate over

@@ -1,7 +1,7 @@
 """A hand-set state-dependent blending rule over the chain reach → adjust → contact → final:
-an imitation teacher for the state blend (:func:`pbhw.learning.blend_training.train_state_blending`,
+an imitation teacher for the state blend (:func:`pbhw.learning.state_blend_training.train_state_blending`,
 ``pbhw train --method blend-state --teacher rule``; not the default, see
-:attr:`pbhw.learning.blend_training.StateBlendConfig.teacher`).
+:attr:`pbhw.learning.state_blend_training.StateBlendConfig.teacher`).
 
 Each skill hands over to the next on what s_t shows, not on the clock:
 

@@ -15,17 +15,10 @@ import torch
 
 from pbhw.errors import ConfigError
 from pbhw.evaluation.protocol import ProtocolConfig
-from pbhw.learning.blend_training import (
-    StateBlendConfig,
-    TimeBlendConfig,
-    geometry_augmented,
-    ratios_to_action,
-    sequential_theta,
-    time_strategy,
-    train_state_blending,
-    train_time_blending,
-)
+from pbhw.learning.state_blend_training import StateBlendConfig, geometry_augmented, train_state_blending
+from pbhw.learning.time_blend_training import TimeBlendConfig, sequential_theta, time_strategy, train_time_blending
 from pbhw.learning.training_episode import EpisodeRunner, RewardConfig
+from pbhw.learning.trial_blend_env import ratios_to_action
 from pbhw.policy.blend_policy import BlendPolicy, write_artifact
 from pbhw.policy.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy, softmax
 from pbhw.policy.dmp import DMP, SKILLS
@@ -289,10 +282,10 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
     # The prior's reach is cut where the demonstrations' reach covered reach_path_fraction of
     # its path (one demonstration here, where the CLI records ten); adjust and contact are
     # scaled from their demonstrated durations (here by other scales than the defaults').
-    from pbhw.learning import blend_training
+    from pbhw.learning import time_blend_training
 
     faster = functools.partial(TimeBlendConfig, adjust_scale=0.5, contact_scale=0.25)
-    monkeypatch.setattr(blend_training, "TimeBlendConfig", faster)
+    monkeypatch.setattr(time_blend_training, "TimeBlendConfig", faster)
     from pbhw.cli import train as train_cli
     from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
     from pbhw.learning.skill_fitting import mean_path_time_s
