@@ -113,16 +113,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="pbhw",
-        description="Sim-to-real hardware interface stack for contact-rich manipulation "
-        "(Franka + finger vision + reward sensors).",
-    )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    parser.add_argument("--version", action="version", version=f"pbhw {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_demo_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``pbhw demo``."""
     demo = sub.add_parser("demo", help="closed-loop reaching demo on the sim rig, with tracking figures")
     demo.add_argument("--task", choices=TASKS, default=None, help="task scene (default: from config)")
     demo.add_argument("--seed", type=int, default=None, help="seed of the start pose and targets")
@@ -133,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.set_defaults(func=_cmd_demo)
 
+
+def _add_sim_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``pbhw sim export``."""
     sim = sub.add_parser("sim", help="simulation utilities")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
     export = sim_sub.add_parser(
@@ -146,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
     export.set_defaults(func=_cmd_sim_export)
 
+
+def _add_sensing_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``pbhw sensing check``."""
     sensing = sub.add_parser("sensing", help="the sensing pipeline (detection, triangulation, LED, p_c)")
     sensing_sub = sensing.add_subparsers(dest="sensing_command", required=True)
     check = sensing_sub.add_parser(
@@ -160,11 +158,17 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     check.set_defaults(func=_cmd_sensing_check)
 
+
+def _add_bench_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``pbhw bench``."""
     bench = sub.add_parser("bench", help="benchmarks (medians and ratios to a same-run baseline)")
     bench.add_argument("which", choices=("control", "sim", "render"))
     bench.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     bench.set_defaults(func=_cmd_bench)
 
+
+def _add_eval_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """``pbhw eval``."""
     ev = sub.add_parser(
         "eval",
         help="the N-trial evaluation (success from the reward sensors, Table II metrics, logs, report)",
@@ -208,6 +212,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "of every group (repeatable), e.g. 0:finger_camera:late:2.0:1.0:delay_s=0.05")  # fmt: skip
     ev.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     ev.set_defaults(func=_cmd_eval)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pbhw",
+        description="Sim-to-real hardware interface stack for contact-rich manipulation "
+        "(Franka + finger vision + reward sensors).",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("--version", action="version", version=f"pbhw {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    for add in (_add_demo_parser, _add_sim_parser, _add_sensing_parser, _add_bench_parser, _add_eval_parser):
+        add(sub)
 
     from pbhw.cli.train import add_train_parser
 
