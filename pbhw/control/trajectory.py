@@ -11,21 +11,33 @@ from numpy.typing import ArrayLike
 from pbhw.samples import FloatArray
 
 
-def min_jerk_profile(s: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The unit minimum-jerk profile m(s) = 10 s³ − 15 s⁴ + 6 s⁵ and its first two derivatives
-    with respect to s, for s clipped to [0, 1] (the derivatives are zero outside (0, 1))."""
+def min_jerk_basis(s: ArrayLike) -> FloatArray:
+    """The unit minimum-jerk profile m(s) = 10 s³ − 15 s⁴ + 6 s⁵ for s clipped to [0, 1],
+    elementwise (a DMP's ψ_0 basis over many phases at once)."""
     u: FloatArray = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
-    m = u**3 * (10.0 - 15.0 * u + 6.0 * u**2)
-    dm = 30.0 * u**2 * (1.0 - u) ** 2
-    ddm = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
-    return np.asarray(m, dtype=float), np.asarray(dm, dtype=float), np.asarray(ddm, dtype=float)
+    return np.asarray(u**3 * (10.0 - 15.0 * u + 6.0 * u**2), dtype=float)
+
+
+def min_jerk_profile(s: float) -> tuple[float, float, float]:
+    """m(s) of :func:`min_jerk_basis` and its first two derivatives with respect to s, for one
+    s clipped to [0, 1] (the derivatives are zero outside (0, 1)). Plain floats: it runs every
+    control tick of a scripted move, where NumPy's per-call overhead would dominate."""
+    if s <= 0.0:
+        return 0.0, 0.0, 0.0
+    if s >= 1.0:
+        return 1.0, 0.0, 0.0
+    return (
+        s**3 * (10.0 - 15.0 * s + 6.0 * s**2),
+        30.0 * s**2 * (1.0 - s) ** 2,
+        60.0 * s * (1.0 - s) * (1.0 - 2.0 * s),
+    )
 
 
 def min_jerk(p0: FloatArray, p1: FloatArray, T_s: float, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Position [m], velocity [m/s] and acceleration [m/s²] of the minimum-jerk path p0 → p1 over
     ``T_s`` [s] at ``t_s`` [s] (held at p1 after T_s).
 
-    The same profile as :func:`min_jerk_profile`, written in its expanded form: evaluation runs
+    The same profile as :func:`min_jerk_basis`, written in its expanded form: evaluation runs
     are compared bit for bit across versions, and the two forms differ in the last bit."""
     s = min(max(t_s / T_s, 0.0), 1.0)
     pos = 10 * s**3 - 15 * s**4 + 6 * s**5

@@ -184,7 +184,7 @@ class Segment:
         """Reference position [m], velocity [m/s], acceleration [m/s²] at ``t_s`` into it."""
         T = self.duration_s
         s = min(max(t_s / T, 0.0), 1.0)
-        m, dm, ddm = (float(v) for v in min_jerk_profile(s))
+        m, dm, ddm = min_jerk_profile(s)
         b, db, ddb = _bump(s)
         d = self.p1 - self.p0
         return (

@@ -27,7 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pbhw.control.trajectory import min_jerk_profile
+from pbhw.control.trajectory import min_jerk_basis
 from pbhw.errors import ConfigError
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import SIZES, AblationMask, BlendingState
@@ -551,8 +551,7 @@ class DMP:
         psi = np.exp(-self.widths * (xe - self.centers) ** 2)
         rbf = xe * psi / np.maximum(psi.sum(axis=-1, keepdims=True), 1e-300)
         s = -np.log(np.maximum(x, 1e-300)) / (self.tau * self.skill.duration_s)
-        profile, _, _ = min_jerk_profile(s)
-        return np.asarray(self.alpha_z * self.beta_z * np.concatenate([rbf, profile[..., None]], axis=-1))
+        return np.asarray(self.alpha_z * self.beta_z * np.concatenate([rbf, min_jerk_basis(s)[..., None]], axis=-1))
 
     def _clip(self, phi: ArrayLike) -> FloatArray:
         phi = np.asarray(phi, dtype=float)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pbhw.control.trajectory import min_jerk_profile
+from pbhw.control.trajectory import min_jerk_basis
 from pbhw.errors import ConfigError
 from pbhw.policy.dmp import (
     ATTRACTOR_GAIN,
@@ -50,7 +50,7 @@ def reach_demo(
     s = np.clip(t / Td, 0.0, 1.0)
     move = obj + pregrasp - y0
     side = np.cross(move, [0.0, 0.0, 1.0])
-    y = y0 + move * min_jerk_profile(s)[0][:, None] + 0.1 * side * (np.sin(np.pi * s) ** 2)[:, None]
+    y = y0 + move * min_jerk_basis(s)[:, None] + 0.1 * side * (np.sin(np.pi * s) ** 2)[:, None]
     d = obj - y
     return Demonstration(DT, y, {"d_f": d, "b_f": bbox(d, rng.uniform(0.9, 1.1))})
 
@@ -62,7 +62,7 @@ def press_demo(rng: np.random.Generator) -> Demonstration:
     t = np.arange(0.0, 1.5 * T + 1e-9, DT)
     s = np.clip(t / (0.9 * T), 0.0, 1.0)
     surface, k = 0.02, rng.uniform(800.0, 1200.0)  # [m] below the start, [N/m]
-    depth = 0.03 * min_jerk_profile(s)[0]  # [m] downwards
+    depth = 0.03 * min_jerk_basis(s)  # [m] downwards
     y = HOME + np.array([0.0, 0.0, -1.0]) * depth[:, None]
     fz = k * np.maximum(depth - surface, 0.0)
     f = np.stack([0.05 * fz, np.zeros_like(fz), fz], -1)
@@ -145,7 +145,7 @@ def rocker_press_demo(rng: np.random.Generator, height_m: float) -> Demonstratio
     t = np.arange(0.0, 1.5 * T + 1e-9, DT)
     s = np.clip(t / (rng.uniform(0.85, 0.95) * T), 0.0, 1.0)
     g = OBJ + rng.uniform(-0.01, 0.01, 3)
-    y = g + np.array([0.0, 0.0, height_m]) + np.array([0.0, 0.0, -0.016 - height_m]) * min_jerk_profile(s)[0][:, None]
+    y = g + np.array([0.0, 0.0, height_m]) + np.array([0.0, 0.0, -0.016 - height_m]) * min_jerk_basis(s)[:, None]
     return Demonstration(DT, y, {"d_n": g - y, "p_c": np.zeros((t.size, 2))})
 
 
