@@ -19,6 +19,9 @@ TASKS = ("open_cap", "turn_dial", "turn_breaker")
 SKILL_CHAIN = ("reach", "adjust", "contact")
 """The skills every task starts with, in order."""
 
+SOURCE_TASK = "open_cap"
+"""The task whose skill chain and blending strategies the other tasks reuse (transfer, paper Fig. 3)."""
+
 FINAL_SKILL = {"open_cap": "open_cap", "turn_dial": "turn_dial", "turn_breaker": "turn_breaker"}
 """The task-specific final skill of each task."""
 

@@ -70,7 +70,7 @@ class TimeBlendConfig:
         contact_scale: The same for contact (0.71 s on open_cap). The defaults (reach at 0.5 of
             its path, adjust 0.84, contact 0.42: 1.06 / 1.25 / 0.30 s on open_cap) hand contact
             over before the touch, so the transfers' final skills start above the object and
-            need their own search in this chain (:data:`pbhw.cli.train.REFINED_IN_CHAIN`).
+            need their own search in this chain (:data:`pbhw.learning.presets.REFINED_IN_CHAIN`).
     """
 
     n_bases: int = 16

@@ -18,6 +18,7 @@ from pbhw.evaluation.protocol import ProtocolConfig
 from pbhw.learning.state_blend_training import StateBlendConfig, geometry_augmented, train_state_blending
 from pbhw.learning.time_blend_training import TimeBlendConfig, sequential_theta, time_strategy, train_time_blending
 from pbhw.learning.training_episode import EpisodeRunner, RewardConfig
+from pbhw.learning.training_run import TrainingRun
 from pbhw.learning.trial_blend_env import ratios_to_action
 from pbhw.policy.blend_policy import BlendPolicy, write_artifact
 from pbhw.policy.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy, softmax
@@ -286,13 +287,12 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
 
     faster = functools.partial(TimeBlendConfig, adjust_scale=0.5, contact_scale=0.25)
     monkeypatch.setattr(time_blend_training, "TimeBlendConfig", faster)
-    from pbhw.cli import train as train_cli
     from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
     from pbhw.learning.skill_fitting import mean_path_time_s
 
     record_demonstrations(TASK, n=1, seed=11, out_dir=tmp_path / "demos")
     demos = load_demonstrations(tmp_path / "demos" / TASK)
-    monkeypatch.setattr(train_cli, "_demonstrations", lambda task, args, who: demos)
+    monkeypatch.setattr(TrainingRun, "demonstrations", lambda self, task, who: demos)
     _skillset(TASK, tmp_path)
     _skillset("turn_dial", tmp_path)
     common = ["--out", str(tmp_path), "--work", str(tmp_path / "work"), "--check-trials", "0", "--quiet"]
@@ -338,6 +338,54 @@ def test_train_steps_write_into_train_out_not_the_shipped_policies(tmp_path: Pat
     with pytest.raises(ConfigError, match="unknown entry 'b\\^q'"):
         StateBlendConfig(mask="-b^q")
     assert StateBlendConfig(mask="-b^f,-b^r").mask == "-b^f,-b^r"
+
+
+def test_train_writes_under_out_by_default_and_reads_the_shipped_inputs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With no --out, ``pbhw train`` writes under ./out/policies, reading the skill sets and the
+    open_cap strategy a transfer reuses from the shipped policies, which stay as they were."""
+    from pbhw.cli.main import main
+    from pbhw.learning import skill_refinement
+    from pbhw.policy.interface import default_policies_dir
+
+    monkeypatch.chdir(tmp_path)
+    # The transfer alone: the dial's REPS refinement in the chain is a training run, not a test.
+    monkeypatch.delitem(skill_refinement.TRANSFER_REFINE, "turn_dial")
+    shipped = default_policies_dir()
+    before = {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()}
+    assert main(["train", "--method", "baseline1", "--task", TASK, "--check-trials", "0"]) == 0
+    assert "using " + str(shipped / "skills" / f"{TASK}.pt") in capsys.readouterr().err
+    assert main(["train", "--method", "blend-time", "--task", "turn_dial", "--check-trials", "0", "--quiet"]) == 0
+    assert main(["train", "baseline1", "--task", "turn_dial"]) == 0
+    out = tmp_path / "out" / "policies"
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*.pt")) == [
+        "baseline1/open_cap.pt", "baseline1/turn_dial.pt", "blend-time/turn_dial.pt",
+    ]  # fmt: skip
+    for task in (TASK, "turn_dial"):
+        mine, theirs = load_policy("baseline1", task, out), load_policy("baseline1", task)
+        assert mine.switch_s == theirs.switch_s  # type: ignore[attr-defined]
+    dial, source = load_policy("blend-time", "turn_dial", out), load_policy("blend-time", TASK)
+    np.testing.assert_array_equal(dial.strategy.theta, source.strategy.theta)  # type: ignore[attr-defined]
+    assert {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()} == before
+
+
+def test_train_options_name_the_bad_field() -> None:
+    from pbhw.learning.train_options import TrainOptions
+
+    assert TrainOptions().out == Path("out/policies") and not TrainOptions().writes_shipped
+    for kwargs, field in [
+        ({"batch": 1}, "train.batch"), ({"episodes": 0}, "train.episodes"),
+        ({"check_trials": -1}, "train.check_trials"),
+        ({"time_limit_s": float("nan")}, "train.time_limit_s"), ({"time_limit_s": 0.0}, "train.time_limit_s"),
+        ({"teacher": "oracle"}, "train.teacher"), ({"workers": 0}, "train.workers"), ({"seed": 1.5}, "train.seed"),
+    ]:  # fmt: skip
+        with pytest.raises(ConfigError, match=field.replace(".", "\\.")) as exc:
+            TrainOptions(**kwargs)  # type: ignore[arg-type]
+        assert exc.value.field == field
+    from pbhw.policy.interface import default_policies_dir
+
+    assert TrainOptions(out=default_policies_dir()).writes_shipped
 
 
 def test_training_starts_are_disjoint_from_the_evaluation_starts() -> None:
@@ -465,7 +513,7 @@ def test_shipped_state_blend_was_trained_with_the_defaults_it_documents() -> Non
     defaults as the teacher, the network seeing the phases and |d^n|'s closing speed over the
     rule's window, and the transfers' final skills refined in the state blend's own chain,
     with the search :data:`REFINED_IN_CHAIN` gives it."""
-    from pbhw.cli.train import in_chain_refine
+    from pbhw.learning.presets import in_chain_refine
     from pbhw.policy.handover_rule import HandoverRuleConfig
     from pbhw.policy.interface import default_policies_dir
 
@@ -493,7 +541,7 @@ def test_shipped_time_blend_was_trained_with_the_defaults_it_documents() -> None
     defaults and the prior they give over the shipped skill set (reach cut, adjust and contact
     scaled), and its dial and breaker transfers run its θ unchanged, their final skills refined
     in the time blend's own chain with the search :data:`REFINED_IN_CHAIN` gives it."""
-    from pbhw.cli.train import in_chain_refine
+    from pbhw.learning.presets import in_chain_refine
     from pbhw.policy.interface import default_policies_dir
     from pbhw.policy.skill_set import load_skills, shipped_skills_dir
 

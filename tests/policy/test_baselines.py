@@ -381,7 +381,7 @@ def test_refinement_keeps_the_last_or_the_best_search_mean(tmp_path: Path) -> No
 
 
 def test_transferred_final_skills_are_refined_by_their_default_and_open_cap_skills_are_not() -> None:
-    from pbhw.cli.train_skills import refine_config
+    from pbhw.learning.step_artifacts import refine_config
 
     assert refine_config("open_cap", transferred=False) is None
     assert set(TRANSFER_REFINE) == {"turn_dial", "turn_breaker"}  # both transfers are refined
