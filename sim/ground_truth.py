@@ -28,7 +28,8 @@ from pbhw.franka_constants import Q_READY_RAD
 from pbhw.samples import CameraIntrinsics, FloatArray
 from pbhw.sensing.detection import BoundingBox
 from pbhw.sensing.proximity import DEFAULT_CONTACT_BAND_M
-from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics
+from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics
+from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.world import SimWorld
 
 PLANES = ("far", "near")
@@ -110,7 +111,7 @@ def part_mask(segmentation: NDArray[np.int32], ids: NDArray[np.int32]) -> NDArra
 
 
 class SegmentationRenderer(CameraRenderer):
-    """A :class:`~pbhw.sim.mock_camera.CameraRenderer` (same camera, size, hidden groups and
+    """A :class:`~pbhw.sim.camera_renderer.CameraRenderer` (same camera, size, hidden groups and
     kinematics) that also renders segmentation and the ground-truth boxes of a task's parts.
 
     Args:
@@ -387,7 +388,7 @@ class ContactTruthProbe:
         stride_px: int = 4,
         guard_m: float = 0.002,
     ) -> None:
-        from pbhw.sim.mock_camera import _skin_plane_z_m, camera_id
+        from pbhw.sim.camera_geometry import camera_id, skin_plane_z_m
 
         model = world.model
         self.world = world
@@ -397,7 +398,7 @@ class ContactTruthProbe:
         self.cutoff_m = cutoff_m
         self.stride_px = max(1, int(stride_px))
         self.guard_m = guard_m
-        skin_z = _skin_plane_z_m(model, camera)
+        skin_z = skin_plane_z_m(model, camera)
         if skin_z is None:
             raise ConfigError("camera", f"camera {camera!r} is not under the finger's skin")
         self.skin_z_m = skin_z

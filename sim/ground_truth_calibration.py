@@ -10,7 +10,7 @@ bench:
   the ``flange`` site frame (what hand-eye calibration measures);
 * the fixed camera (``fixed_camera``, MJCF camera ``fixed_cam``): mount ``"base"``,
   ``T_mount_optical`` = T_base_optical (the world frame of the sim is the robot base frame);
-* intrinsics: :func:`pbhw.sim.mock_camera.camera_intrinsics` at the rig's configured image size
+* intrinsics: :func:`pbhw.sim.camera_geometry.camera_intrinsics` at the rig's configured image size
   (no distortion);
 * ``method`` ``"sim_ground_truth"``.
 
@@ -33,7 +33,7 @@ from pbhw.errors import CalibrationError, ConfigError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA, FLANGE_SITE
 from pbhw.rig_config import RigConfig
 from pbhw.samples import FloatArray
-from pbhw.sim.mock_camera import T_CAM_OPTICAL, camera_id, camera_intrinsics
+from pbhw.sim.camera_geometry import T_CAM_OPTICAL, camera_id, camera_intrinsics
 
 METHOD = "sim_ground_truth"
 """The ``method`` stamped on every file this module writes."""

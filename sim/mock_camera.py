@@ -1,17 +1,15 @@
 """MuJoCo-rendered mocks of the finger camera (RGB) and the fixed camera (RGB-D).
 
-Frames are OpenCV optical frames (x right, y down, z forward; MuJoCo's camera frame turned by π
-about x); pixels are OpenCV pixel-centre coordinates; the world frame is the robot base "O".
-Intrinsics are MuJoCo's symmetric pinhole (``fy = (h / 2) / tan(fovy / 2)``, ``fx = fy``,
-principal point at the image centre, no distortion).
+Frames, intrinsics and poses are those of :mod:`pbhw.sim.camera_geometry` (OpenCV optical
+frames in the robot base frame "O"); images come from :mod:`pbhw.sim.camera_renderer`.
 
 Frame k is due at ``t_connect + k / rate_Hz`` of simulation time (jittered with
 ``frame_jitter_frac``) and captured at the first control tick at or after it; ``time`` is that
 tick (mid-exposure), ``host_time`` when it was delivered. The finger LED's near-field light is a
 photometric model on a depth render (``led_gain_counts``, e-folding ``led_falloff_m``, nothing
-beyond ``led_range_m``), weighted by the fraction of the exposure the LED was lit. Faults:
-``drop``, ``late``, ``freeze``, ``disconnect``. One offscreen renderer per camera; Gaussian
-pixel noise from the device's own stream.
+beyond ``led_range_m``; :mod:`pbhw.sim.finger_led_light`), weighted by the fraction of the
+exposure the LED was lit. Faults: ``drop``, ``late``, ``freeze``, ``disconnect``. One offscreen
+renderer per camera; Gaussian pixel noise from the device's own stream.
 
 The model in full (frames, timing, the LED's light, faults, rendering): docs/sim.md.
 """
@@ -21,7 +19,6 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-import weakref
 from typing import ClassVar
 
 import mujoco
@@ -29,9 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pbhw.errors import (
-    ConfigError,
     DeviceDisconnectedError,
-    DeviceError,
     InvalidArgumentError,
     InvalidCommandError,
     StaleDataError,
@@ -40,216 +35,22 @@ from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera, requires_connection
 from pbhw.rig_config import CameraConfig
 from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, RgbdSample
+from pbhw.sim.camera_geometry import T_world_optical, camera_id, camera_intrinsics, skin_plane_z_m
+from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION, led_light_counts
 from pbhw.sim.image_noise import expose_frame
 from pbhw.sim.mock_board import led_on_fraction
 from pbhw.sim.world import SimWorld
 
-R_CAM_OPTICAL: FloatArray = np.diag([1.0, -1.0, -1.0])
-"""Rotation of the OpenCV optical frame in the MuJoCo camera frame (x right, y down, z forward
-versus x right, y up, looking along -z). It is its own inverse."""
-
-T_CAM_OPTICAL: FloatArray = np.diag([1.0, -1.0, -1.0, 1.0])
-"""Homogeneous transform of the optical frame in the MuJoCo camera frame (no translation)."""
-
 CAMERA_FAULT_KINDS = ("drop", "late", "freeze", "disconnect")
 """Fault kinds a camera accepts."""
 
-SKIN_GEOM_GROUP = 3
-"""Geom group of the finger's transparent skin, hidden from cameras mounted on the arm."""
-
 DEFAULT_WHITE_BALANCE_K = 6500.0
-LED_GREEN_BLUE_FRACTION = 0.12
-"""Fraction of the LED's red light that also reaches the green and blue pixels."""
-SKIN_SITE = "fingertip"
-"""Site at the centre of the skin's outer face (defines the skin plane of the LED model)."""
 _LED_LOG_LEN = 4096  # frames whose LED exposure fraction is kept for queries
 _TIME_EPS_S = 1e-9
-_DEPTH_FAR_FRACTION = 0.999  # depth at or beyond this fraction of zfar is "no return" (0)
 
 
-# -- geometry -------------------------------------------------------------------------------
-def camera_id(model: mujoco.MjModel, camera: str) -> int:
-    """Id of the MJCF camera named ``camera``; ConfigError listing the cameras if absent."""
-    cid = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera))
-    if cid < 0:
-        names = [model.camera(i).name for i in range(model.ncam)]
-        raise ConfigError("camera", f"no camera {camera!r} in the scene; cameras: {names}")
-    return cid
-
-
-def intrinsics_from_fovy(fovy_deg: float, width_px: int, height_px: int) -> CameraIntrinsics:
-    """Pinhole intrinsics of a MuJoCo perspective camera (see the module docstring).
-
-    Args:
-        fovy_deg: Vertical field of view in [deg].
-        width_px, height_px: Image size in [px].
-    """
-    if not 0.0 < fovy_deg < 180.0:
-        raise InvalidArgumentError(f"fovy_deg must be in (0, 180), got {fovy_deg}")
-    fy_px = (height_px / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
-    K = np.array([[fy_px, 0.0, (width_px - 1) / 2.0], [0.0, fy_px, (height_px - 1) / 2.0], [0.0, 0.0, 1.0]])
-    return CameraIntrinsics(width_px=width_px, height_px=height_px, K=K)
-
-
-def camera_intrinsics(model: mujoco.MjModel, camera: str, width_px: int, height_px: int) -> CameraIntrinsics:
-    """Intrinsics of the MJCF camera ``camera`` rendered at ``width_px`` x ``height_px``."""
-    cid = camera_id(model, camera)
-    if int(model.cam_projection[cid]) != int(mujoco.mjtProjection.mjPROJ_PERSPECTIVE):
-        raise ConfigError("camera", f"camera {camera!r} is not a perspective camera")
-    return intrinsics_from_fovy(float(model.cam_fovy[cid]), width_px, height_px)
-
-
-class _KinematicsSnapshot:
-    """A private MjData holding the position-dependent quantities of the world's current
-    ``qpos`` (MuJoCo leaves ``xpos``/``cam_xpos`` of the previous physics step in the shared
-    data after ``mj_step``)."""
-
-    def __init__(self, model: mujoco.MjModel) -> None:
-        self.model = model
-        self.data = mujoco.MjData(model)
-
-    def update(self, source: mujoco.MjData) -> mujoco.MjData:
-        """Copy the state of ``source`` and compute kinematics, cameras, lights and tendons."""
-        m, d = self.model, self.data
-        d.time = source.time
-        d.qpos[:] = source.qpos
-        d.qvel[:] = source.qvel
-        if m.nmocap:
-            d.mocap_pos[:] = source.mocap_pos
-            d.mocap_quat[:] = source.mocap_quat
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_comPos(m, d)
-        mujoco.mj_camlight(m, d)
-        mujoco.mj_tendon(m, d)
-        return d
-
-
-def _T_world_optical_from(data: mujoco.MjData, cid: int) -> FloatArray:
-    T_world_cam = np.eye(4)
-    T_world_cam[:3, :3] = np.asarray(data.cam_xmat[cid]).reshape(3, 3)
-    T_world_cam[:3, 3] = data.cam_xpos[cid]
-    return T_world_cam @ T_CAM_OPTICAL
-
-
-_SNAPSHOTS: weakref.WeakKeyDictionary[mujoco.MjModel, _KinematicsSnapshot] = weakref.WeakKeyDictionary()
-
-
-def T_world_optical(world: SimWorld, camera: str) -> FloatArray:
-    """Pose (4, 4) of ``camera``'s OpenCV optical frame in the world (= robot base) frame, at
-    the world's current ``qpos`` (the state that a frame captured now shows).
-
-    ``p_world = T @ [p_optical, 1]``; translation in [m]. The shared ``world.data`` is not
-    modified.
-    """
-    cid = camera_id(world.model, camera)
-    snapshot = _SNAPSHOTS.get(world.model)
-    if snapshot is None:
-        snapshot = _SNAPSHOTS[world.model] = _KinematicsSnapshot(world.model)
-    return _T_world_optical_from(snapshot.update(world.data), cid)
-
-
-# -- rendering ------------------------------------------------------------------------------
-class CameraRenderer:
-    """Offscreen renderer of one MJCF camera at one image size (one GL context).
-
-    Multisampling is forced off for its context and shadows and reflections are off in its
-    scene. Cameras mounted on an arm body hide geom group 3 (the skin they look through).
-
-    Args:
-        world: The world whose model is rendered.
-        camera: MJCF camera name.
-        width_px, height_px: Image size in [px].
-    """
-
-    def __init__(self, world: SimWorld, camera: str, width_px: int, height_px: int) -> None:
-        model = world.model
-        self.camera_id = camera_id(model, camera)
-        self.width_px = width_px
-        self.height_px = height_px
-        self.hides_skin = int(model.cam_bodyid[self.camera_id]) in world.arm_body_ids
-        led_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
-        # An arm camera does not render the LED's MuJoCo light (see the module docstring).
-        self.led_light_id: int | None = led_id if self.hides_skin and led_id >= 0 else None
-        self._model = model
-        self._option = mujoco.MjvOption()
-        self._option.geomgroup[:4] = 1
-        if self.hides_skin:
-            self._option.geomgroup[SKIN_GEOM_GROUP] = 0
-        self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._camera.fixedcamid = self.camera_id
-        self._snapshot = _KinematicsSnapshot(model)
-        far_m = float(model.vis.map.zfar * model.stat.extent)
-        self._depth_invalid_m = np.float32(_DEPTH_FAR_FRACTION * far_m)
-        # The GL context takes its framebuffer size and multisampling from the model at
-        # creation: set what we need for the creation only.
-        quality, glob = model.vis.quality, model.vis.global_
-        saved = (int(quality.offsamples), int(glob.offwidth), int(glob.offheight))
-        quality.offsamples = 0
-        glob.offwidth = max(saved[1], width_px)
-        glob.offheight = max(saved[2], height_px)
-        try:
-            self._renderer: mujoco.Renderer | None = mujoco.Renderer(model, height_px, width_px)
-        except Exception as exc:  # mujoco raises FatalError/RuntimeError without a GL backend
-            raise DeviceError(
-                f"cannot create an offscreen renderer for camera {camera!r} ({exc}); "
-                "import pbhw.sim before mujoco so that MUJOCO_GL=egl applies"
-            ) from exc
-        finally:
-            quality.offsamples, glob.offwidth, glob.offheight = saved
-        flags = self._renderer.scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-
-    @property
-    def closed(self) -> bool:
-        return self._renderer is None
-
-    def _live(self) -> mujoco.Renderer:
-        if self._renderer is None:
-            raise DeviceError("the camera renderer is closed")
-        return self._renderer
-
-    def update(self, data: mujoco.MjData) -> None:
-        """Build the scene from ``data``'s current ``qpos`` (kinematics recomputed privately)."""
-        renderer = self._live()
-        snapshot = self._snapshot.update(data)
-        led = self.led_light_id
-        if led is None:
-            renderer.update_scene(snapshot, self._camera, self._option)
-            return
-        active = int(self._model.light_active[led])
-        self._model.light_active[led] = 0
-        try:
-            renderer.update_scene(snapshot, self._camera, self._option)
-        finally:
-            self._model.light_active[led] = active
-
-    def render_rgb(self) -> NDArray[np.uint8]:
-        """Colour image (H, W, 3) of the last :meth:`update`, row 0 at the top."""
-        return self._live().render()
-
-    def render_depth_m(self) -> NDArray[np.float32]:
-        """Depth along the optical axis in [m] (H, W) of the last :meth:`update`; 0 where
-        nothing was hit before the far clipping plane."""
-        renderer = self._live()
-        renderer.enable_depth_rendering()
-        try:
-            depth = renderer.render()
-        finally:
-            renderer.disable_depth_rendering()
-        depth[depth >= self._depth_invalid_m] = 0.0
-        return depth
-
-    def close(self) -> None:
-        """Free the GL context. Idempotent."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-
-# -- the mocks ------------------------------------------------------------------------------
 @dataclasses.dataclass
 class _Frame:
     time_s: float
@@ -288,7 +89,7 @@ class MockRgbCamera(RgbCamera):
         self._faults = FaultInjector(world.config.faults, name, fault_rng, allowed_kinds=CAMERA_FAULT_KINDS)
         self._jitter_rng = jitter_rng
         self._next_due_s = 0.0  # with frame jitter: the due time of the next frame
-        self._skin_z_m = _skin_plane_z_m(world.model, camera)
+        self._skin_z_m = skin_plane_z_m(world.model, camera)
         on_arm = int(world.model.cam_bodyid[camera_id(world.model, camera)]) in world.arm_body_ids
         has_led = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED)) >= 0
         self._models_led = on_arm and has_led and self._skin_z_m is not None
@@ -374,7 +175,7 @@ class MockRgbCamera(RgbCamera):
         return 3.0 * self._period_s
 
     def T_world_optical(self) -> FloatArray:
-        """Pose (4, 4) of this camera's optical frame in the world frame now (see module doc)."""
+        """Pose (4, 4) of this camera's optical frame in the world frame now (see camera_geometry)."""
         return T_world_optical(self._world, self._camera)
 
     @property
@@ -509,7 +310,7 @@ class MockRgbCamera(RgbCamera):
         light = led_light_counts(depth_m, skin_z_m, fraction * c.led_gain_counts, c.led_falloff_m, c.led_range_m)
         # The LED light scales with the camera's exposure like the rest of the image. (It is
         # not weighted by each surface's reflectance: the model is the skin's own glow near a
-        # surface, see the module doc.)
+        # surface, see pbhw.sim.finger_led_light.)
         light *= np.float32(c.image_gain)
         return light
 
@@ -541,41 +342,6 @@ class MockRgbCamera(RgbCamera):
                 exposure_s=exposure_s,
             )
         self.counters["frames"] += 1
-
-
-def _skin_plane_z_m(model: mujoco.MjModel, camera: str) -> float | None:
-    """Optical z [m] of the skin's outer face (the ``fingertip`` site) for a camera on the
-    same body, or None when the scene has no such site on that camera's body."""
-    site_id = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, SKIN_SITE))
-    cid = camera_id(model, camera)
-    if site_id < 0 or int(model.site_bodyid[site_id]) != int(model.cam_bodyid[cid]):
-        return None
-    R_body_cam = np.zeros(9)
-    mujoco.mju_quat2Mat(R_body_cam, model.cam_quat[cid])
-    z_optical_in_body = -R_body_cam.reshape(3, 3)[:, 2]  # optical z is MuJoCo's -z
-    return float(np.dot(model.site_pos[site_id] - model.cam_pos[cid], z_optical_in_body))
-
-
-def led_light_counts(
-    depth_m: NDArray[np.float32], skin_z_m: float, gain_counts: float, falloff_m: float, range_m: float
-) -> NDArray[np.float32]:
-    """The finger LED's light (H, W) in [8-bit counts] on each pixel's surface (module doc).
-
-    Args:
-        depth_m: Depth along the optical axis in [m]; 0 where nothing was hit.
-        skin_z_m: Optical z of the skin plane in [m].
-        gain_counts: Light at the skin plane in [counts].
-        falloff_m: e-folding distance in [m].
-        range_m: No light at or beyond this distance from the skin in [m].
-    """
-    d = depth_m - np.float32(skin_z_m)
-    np.maximum(d, np.float32(0.0), out=d)
-    tail = math.exp(-range_m / falloff_m)
-    light = np.exp(d * np.float32(-1.0 / falloff_m))
-    light -= np.float32(tail)
-    light *= np.float32(gain_counts / (1.0 - tail))
-    light[(d >= np.float32(range_m)) | (depth_m <= 0.0)] = 0.0
-    return light
 
 
 class MockRgbdCamera(MockRgbCamera, RgbdCamera):

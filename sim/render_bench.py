@@ -1,6 +1,6 @@
 """Render benchmark of the simulated cameras: wall-clock cost per frame on this machine.
 
-Times the same :class:`~pbhw.sim.mock_camera.CameraRenderer` path the camera mocks use (scene
+Times the same :class:`~pbhw.sim.camera_renderer.CameraRenderer` path the camera mocks use (scene
 update from the current ``qpos`` + render + read-back), the world advancing one control tick
 between frames (not timed), plus the mocks' Gaussian pixel noise.
 """
@@ -15,7 +15,7 @@ import numpy as np
 from pbhw.errors import InvalidArgumentError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA
 from pbhw.rig_config import default_config_path, load_rig_config
-from pbhw.sim.mock_camera import CameraRenderer
+from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.world import SimWorld
 
 

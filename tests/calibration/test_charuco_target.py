@@ -13,8 +13,9 @@ from pbhw.calibration.charuco_board import FINGER_BOARD, TABLE_BOARD
 from pbhw.control.kinematics import ArmKinematics
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.rig import resolve_config
+from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics
+from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.charuco_target import T_flange_board, T_world_board, board_scene_extra
-from pbhw.sim.mock_camera import CameraRenderer, T_world_optical, camera_intrinsics
 from pbhw.sim.scene import arm_xml_path, scene_extras
 from pbhw.sim.world import SimWorld
 

@@ -71,7 +71,7 @@ class TiltedStage:
 
 
 def test_threshold_labels_held_out_pixels_against_depth_truth(tmp_path: Path) -> None:
-    from pbhw.sim.mock_camera import CameraRenderer
+    from pbhw.sim.camera_renderer import CameraRenderer
 
     config = surface_floor_config(resolve_config("sim", task="open_cap", seed=5), 0.0)
     with open_rig(config=config) as rig:

@@ -279,7 +279,7 @@ def led_frames(gap_m: np.ndarray, scene: np.ndarray, seed: int) -> tuple[ImageSa
     light of a surface ``gap_m`` (H, W) from the skin (pure exponential, sim gain and
     falloff; 12 % of it in green and blue, as the mock renders it), with the sim camera's
     2-count pixel noise."""
-    from pbhw.sim.mock_camera import LED_GREEN_BLUE_FRACTION
+    from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION
 
     rng = np.random.default_rng(seed)
     config = ProximityConfig()
@@ -381,7 +381,7 @@ def _edge_frames(edges_px: tuple[int, int, int], gap_on_m: np.ndarray | None, se
     a brown table, its end moving left between the exposures as the camera closes in; the on
     frame carries the LED light of ``gap_on_m`` (H, W) (sim gain, falloff and 12 % green and
     blue) on the bar, or none; 2-count pixel noise."""
-    from pbhw.sim.mock_camera import LED_GREEN_BLUE_FRACTION
+    from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION
 
     rng = np.random.default_rng(seed)
     config = ProximityConfig()

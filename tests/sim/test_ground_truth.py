@@ -14,6 +14,7 @@ from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import ConfigError
 from pbhw.rig_config import default_config_path, load_rig_config
 from pbhw.samples import CameraIntrinsics
+from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics
 from pbhw.sim.ground_truth import (
     TASK_PARTS,
     SegmentationRenderer,
@@ -25,7 +26,6 @@ from pbhw.sim.ground_truth import (
     site_position_m,
     task_parts,
 )
-from pbhw.sim.mock_camera import T_world_optical, camera_intrinsics
 from pbhw.sim.world import SimWorld
 from pbhw.tasks import TASKS
 

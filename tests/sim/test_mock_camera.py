@@ -22,14 +22,9 @@ from pbhw.errors import (
 from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera
 from pbhw.rig_config import CameraConfig, FaultConfig, RigConfig, default_config_path, load_rig_config
 from pbhw.samples import ImageSample
-from pbhw.sim.mock_camera import (
-    CameraRenderer,
-    MockRgbCamera,
-    MockRgbdCamera,
-    T_world_optical,
-    camera_intrinsics,
-    intrinsics_from_fovy,
-)
+from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics, intrinsics_from_fovy
+from pbhw.sim.camera_renderer import CameraRenderer
+from pbhw.sim.mock_camera import MockRgbCamera, MockRgbdCamera
 from pbhw.sim.scene import build_scene_spec
 from pbhw.sim.world import SimWorld
 
@@ -476,7 +471,7 @@ def test_frame_jitter_perturbs_intervals_within_the_fraction_and_is_seeded() -> 
 
 
 def test_led_light_is_a_depth_falloff_reaching_zero_by_1p5cm() -> None:
-    from pbhw.sim.mock_camera import led_light_counts
+    from pbhw.sim.finger_led_light import led_light_counts
 
     d = np.array([0.0, 0.005, 0.010, 0.0149, 0.0151, 0.03], np.float32)
     light = led_light_counts(d[None, :] + np.float32(0.01), 0.01, 150.0, 0.0035, 0.015)[0]
