@@ -5,11 +5,11 @@ the finger LED toggled in the MuJoCo model (the wire-level board is
 The board has its own clock, ``board_time_s = world_time_s * (1 + clock_drift_ppm * 1e-6) +
 clock_offset_s``; reward samples are taken every ``1 / sample_rate_Hz`` of board time and go
 stale on the host clock. Only the task object is measured; the breaker's ``breaker_on`` is a
-debounced Schmitt trigger on its volts (:class:`BreakerDebouncer`). LED blink patterns are
-scheduled on the board clock (optionally pseudo-random, :func:`lfsr16_bits`) and reported as
-:class:`~pbhw.samples.LedEdge`; :func:`led_on_fraction` gives the lit fraction of any interval
-of world time, which the finger camera mock integrates. Faults: ``drop``, ``late``,
-``disconnect``.
+debounced Schmitt trigger on its volts (:mod:`pbhw.sim.breaker_debouncer`). LED blink patterns
+are scheduled on the board clock (optionally pseudo-random, :mod:`pbhw.sim.led_blink`) and
+reported as :class:`~pbhw.samples.LedEdge`; :func:`led_on_fraction` gives the lit fraction of
+any interval of world time, which the finger camera mock integrates. Faults: ``drop``,
+``late``, ``disconnect``.
 
 In full (clocks, readings, the LED schedule, faults): docs/sim.md.
 """
@@ -29,7 +29,9 @@ from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import BoardInfo, LedPattern, SensorBoard, requires_connection
 from pbhw.rig_config import BoardConfig
 from pbhw.samples import Health, LedEdge, RewardSample
+from pbhw.sim.breaker_debouncer import BREAKER_DEBOUNCE_S, BreakerDebouncer
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
+from pbhw.sim.led_blink import led_half_periods_s, lit_fraction
 from pbhw.sim.world import SimWorld
 
 FIRMWARE_VERSION = "sim-0.1"
@@ -40,97 +42,11 @@ BOARD_FAULT_KINDS = ("drop", "late", "disconnect")
 
 BREAKER_ON_VOLTS = 5.0
 """Breaker output in [V] while the rocker is past centre."""
-BREAKER_ON_THRESHOLD_V = 3.0
-"""The debounced state may switch on only at or above this voltage [V]."""
-BREAKER_OFF_THRESHOLD_V = 1.5
-"""The debounced state may switch off only at or below this voltage [V]."""
-BREAKER_DEBOUNCE_S = 0.03
-"""How long [s] the volts must stay beyond a threshold before ``breaker_on`` follows."""
-
-PRBS_STRETCH = 0.5
-"""Fraction by which a pseudo-random LED half period is lengthened when its bit is 1."""
 
 # Which RewardSample field the task object's joint drives.
 _JOINT_SENSOR = {"cap_hinge": "cap", "dial_joint": "dial", "breaker_lever": "breaker"}
 _TIME_EPS_S = 1e-9
 _LIGHT_LOG_LEN = 64  # physical switches kept for exposure queries (>> one exposure's worth)
-
-
-def lfsr16_bits(seed: int) -> Iterator[int]:
-    """Endless bits of a maximal-length 16-bit Galois LFSR (polynomial x^16+x^14+x^13+x^11+1,
-    taps 0xB400, period 65535), the sequence the board firmware uses.
-
-    The state starts at ``seed & 0xFFFF`` (1 if that is 0); each step yields the low bit and
-    shifts.
-    """
-    state = seed & 0xFFFF or 1
-    while True:
-        bit = state & 1
-        state >>= 1
-        if bit:
-            state ^= 0xB400
-        yield bit
-
-
-def led_half_periods_s(pattern: LedPattern) -> Iterator[float]:
-    """Durations in [s] of the LED's half periods, on first: on, off, on, ..."""
-    on_s = pattern.duty * pattern.period_s
-    off_s = pattern.period_s - on_s
-    bits = lfsr16_bits(pattern.seed) if pattern.pseudo_random else None
-    on = True
-    while True:
-        half_s = on_s if on else off_s
-        if bits is not None and next(bits):
-            half_s *= 1.0 + PRBS_STRETCH
-        yield half_s
-        on = not on
-
-
-class BreakerDebouncer:
-    """Schmitt trigger with debounce on the breaker voltage.
-
-    The state switches on after ``count`` consecutive samples at or above ``on_threshold_V``
-    and off after ``count`` consecutive samples at or below ``off_threshold_V``; samples in
-    between, or back on the current side, restart the count. The first sample sets the state
-    directly (the board reads the breaker at power-up).
-
-    Args:
-        count: Consecutive samples needed to switch (>= 1).
-        on_threshold_V, off_threshold_V: Thresholds in [V], ``off < on``.
-    """
-
-    def __init__(
-        self,
-        count: int,
-        on_threshold_V: float = BREAKER_ON_THRESHOLD_V,
-        off_threshold_V: float = BREAKER_OFF_THRESHOLD_V,
-    ) -> None:
-        if count < 1:
-            raise InvalidArgumentError(f"count must be >= 1, got {count}")
-        if not off_threshold_V < on_threshold_V:
-            raise InvalidArgumentError(f"off_threshold_V {off_threshold_V} must be < on_threshold_V {on_threshold_V}")
-        self.count = count
-        self.on_threshold_V = on_threshold_V
-        self.off_threshold_V = off_threshold_V
-        self.state: bool | None = None
-        self._run = 0
-
-    def update(self, volts: float) -> bool:
-        """Feed one sample in [V]; returns the debounced state."""
-        if self.state is None:
-            self.state = volts >= self.on_threshold_V
-            return self.state
-        towards_other = volts <= self.off_threshold_V if self.state else volts >= self.on_threshold_V
-        self._run = self._run + 1 if towards_other else 0
-        if self._run >= self.count:
-            self.state = not self.state
-            self._run = 0
-        return self.state
-
-    def reset(self) -> None:
-        """Forget the state (as at power-up)."""
-        self.state = None
-        self._run = 0
 
 
 def _check_pattern(pattern: LedPattern) -> None:
@@ -393,7 +309,7 @@ class MockSensorBoard(SensorBoard):
                 if edge_on != on:
                     switches.append((max(w_s, now_s), edge_on))
                     on = edge_on
-        return _on_fraction(switches, t0_s, t1_s)
+        return lit_fraction(switches, t0_s, t1_s)
 
     def _switch_led(self, on: bool, now_s: float) -> None:
         """Set the LED and report the edge if it changed state."""
@@ -478,31 +394,6 @@ class MockSensorBoard(SensorBoard):
 
 _BOARDS: weakref.WeakKeyDictionary[SimWorld, MockSensorBoard] = weakref.WeakKeyDictionary()
 """The connected board of each world (the one that drives its finger LED)."""
-
-
-def _on_fraction(switches: list[tuple[float, bool]], t0_s: float, t1_s: float) -> float:
-    """Lit fraction of ``[t0_s, t1_s]`` [s] for a light switching at ``switches`` ((time [s],
-    on), sorted by time; off before the first)."""
-    on = False
-    for t_s, state in switches:
-        if t_s > t0_s:
-            break
-        on = state
-    if t1_s <= t0_s:
-        return 1.0 if on else 0.0
-    lit_s = 0.0
-    t_prev = t0_s
-    for t_s, state in switches:
-        if t_s <= t0_s:
-            continue
-        if t_s >= t1_s:
-            break
-        if on:
-            lit_s += t_s - t_prev
-        t_prev, on = t_s, state
-    if on:
-        lit_s += t1_s - t_prev
-    return min(1.0, max(0.0, lit_s / (t1_s - t0_s)))
 
 
 def led_on_fraction(world: SimWorld, t0_s: float, t1_s: float) -> float:

@@ -18,14 +18,9 @@ from pbhw.errors import ConfigError, DeviceDisconnectedError, InvalidCommandErro
 from pbhw.interfaces import LedPattern, SensorBoard
 from pbhw.rig_config import FaultConfig, RigConfig, default_config_path, load_rig_config
 from pbhw.samples import ImageSample, LedEdge, RewardSample
-from pbhw.sim.mock_board import (
-    BREAKER_ON_VOLTS,
-    FIRMWARE_VERSION,
-    PRBS_STRETCH,
-    BreakerDebouncer,
-    MockSensorBoard,
-    lfsr16_bits,
-)
+from pbhw.sim.breaker_debouncer import BreakerDebouncer
+from pbhw.sim.led_blink import PRBS_STRETCH, lfsr16_bits
+from pbhw.sim.mock_board import BREAKER_ON_VOLTS, FIRMWARE_VERSION, MockSensorBoard
 from pbhw.sim.mock_camera import MockRgbCamera
 from pbhw.sim.scene import build_scene_spec
 from pbhw.sim.world import SimWorld
