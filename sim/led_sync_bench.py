@@ -10,12 +10,18 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from pbhw.samples import ImageSample, LedEdge
-from pbhw.sensing.led_sync import ClockMap, FrameLabel, LedTimeline, label_frames
+from pbhw.sensing.led_sync import ClockMap, FrameLabel, LabelledFrame, LedTimeline, label_frames
+
+if TYPE_CHECKING:
+    from pbhw.rig_config import BoardConfig, RigConfig
+    from pbhw.sim.mock_board import MockSensorBoard
+    from pbhw.sim.mock_camera import MockRgbCamera
+    from pbhw.sim.world import SimWorld
 
 
 def sim_benchmark(
@@ -33,14 +39,44 @@ def sim_benchmark(
     ``mixed_flagged`` / ``mixed_truth``, ``unknown``, ``inconsistent``), the clock-map
     error, and wall time.
     """
+    from pbhw.sim.mock_board import MockSensorBoard
+    from pbhw.sim.mock_camera import MockRgbCamera
+
+    config, world = _world_resting_on_table(jitter_frac, seed, task)
+    board = MockSensorBoard(world, config.board)
+    camera = MockRgbCamera(world, config.finger_camera, "finger_cam", "finger_camera")
+    t_wall = time.perf_counter()
+    frames, truth, edges = _record_blinking(world, camera, board, config.board, seconds)
+    wall_s = time.perf_counter() - t_wall
+    given = ClockMap(config.board.clock_offset_s, config.board.clock_drift_ppm)
+    t_label = time.perf_counter()
+    labelled, phase = label_frames(frames, edges, None if estimate_map else given)
+    label_s = time.perf_counter() - t_label
+    timeline = LedTimeline(None)
+    timeline.add_edges(edges)
+    est = timeline.clock_map
+    map_err_s = 0.0 if est is None else abs(est.to_host_s(edges[-1].time) - given.to_host_s(edges[-1].time))
+    return {
+        "seconds_s": seconds,
+        "jitter_frac": jitter_frac,
+        "frames": len(labelled),
+        **_score_labels(labelled, truth),
+        "phase_contrast_counts": phase.contrast_counts,
+        "phase_significant": phase.significant,
+        "clock_map_error_s": map_err_s,
+        "sim_wall_s": wall_s,
+        "label_wall_s": label_s,
+    }
+
+
+def _world_resting_on_table(jitter_frac: float, seed: int, task: str) -> tuple[RigConfig, SimWorld]:
+    """The sim rig's config with ``jitter_frac`` on frames and LED, and its world with the
+    fingertip held 4 mm above the table (a tick hook pins the arm's joints there)."""
     import dataclasses
 
     from pbhw.control.kinematics import ArmKinematics
     from pbhw.control.workspace import R_O_EE_DOWN
-    from pbhw.interfaces import LedPattern
     from pbhw.rig import resolve_config
-    from pbhw.sim.mock_board import MockSensorBoard
-    from pbhw.sim.mock_camera import MockRgbCamera
     from pbhw.sim.scene import arm_xml_path
     from pbhw.sim.world import SimWorld
 
@@ -61,13 +97,20 @@ def sim_benchmark(
         world.data.qvel[:] = 0.0
 
     world.add_tick_hook(pin)
-    board = MockSensorBoard(world, config.board)
-    camera = MockRgbCamera(world, config.finger_camera, "finger_cam", "finger_camera")
+    return config, world
+
+
+def _record_blinking(
+    world: SimWorld, camera: MockRgbCamera, board: MockSensorBoard, led: BoardConfig, seconds: float
+) -> tuple[list[ImageSample], dict[int, float], list[LedEdge]]:
+    """Blink the LED with ``led``'s period and duty for ``seconds`` [s] of sim time: the
+    distinct frames, each frame's true lit fraction by ``seq`` (NaN if unknown), the edges."""
+    from pbhw.interfaces import LedPattern
+
     frames: list[ImageSample] = []
     truth: dict[int, float] = {}
-    t_wall = time.perf_counter()
     with camera, board:  # camera first: the LED model must not depend on hook order
-        board.set_led_pattern(LedPattern(period_s=config.board.led_period_s, duty=config.board.led_duty))
+        board.set_led_pattern(LedPattern(period_s=led.led_period_s, duty=led.led_duty))
         edges: list[LedEdge] = []
         for _ in range(round(seconds / world.clock.tick_s)):
             world.step()
@@ -80,15 +123,12 @@ def sim_benchmark(
         for _ in range(10):  # cover the last exposure
             world.step()
         edges += board.led_edges()
-    wall_s = time.perf_counter() - t_wall
-    given = ClockMap(config.board.clock_offset_s, config.board.clock_drift_ppm)
-    t_label = time.perf_counter()
-    labelled, phase = label_frames(frames, edges, None if estimate_map else given)
-    label_s = time.perf_counter() - t_label
-    timeline = LedTimeline(None)
-    timeline.add_edges(edges)
-    est = timeline.clock_map
-    map_err_s = 0.0 if est is None else abs(est.to_host_s(edges[-1].time) - given.to_host_s(edges[-1].time))
+    return frames, truth, edges
+
+
+def _score_labels(labelled: Sequence[LabelledFrame], truth: dict[int, float]) -> dict[str, int]:
+    """Counts of each label, then ``mislabelled``, ``mixed_truth``, ``mixed_flagged`` and
+    ``clean_not_labelled`` of the labelled frames against their true lit fractions."""
     counts = dict.fromkeys(("on", "off", "mixed", "unknown", "inconsistent"), 0)
     mislabelled = mixed_truth = mixed_flagged = clean_flagged = 0
     for lf in labelled:
@@ -104,19 +144,11 @@ def sim_benchmark(
         else:
             clean_flagged += 1
     return {
-        "seconds_s": seconds,
-        "jitter_frac": jitter_frac,
-        "frames": len(labelled),
         **counts,
         "mislabelled": mislabelled,
         "mixed_truth": mixed_truth,
         "mixed_flagged": mixed_flagged,
         "clean_not_labelled": clean_flagged,
-        "phase_contrast_counts": phase.contrast_counts,
-        "phase_significant": phase.significant,
-        "clock_map_error_s": map_err_s,
-        "sim_wall_s": wall_s,
-        "label_wall_s": label_s,
     }
 
 
