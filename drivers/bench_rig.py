@@ -34,8 +34,10 @@ import numpy as np
 
 from pbhw.clock import MonotonicClock
 from pbhw.control.kinematics import ArmKinematics
-from pbhw.drivers.azure_kinect import COLOR_MODES, AzureKinectCamera, K4aPlaybackCamera, helper_problem
+from pbhw.drivers.azure_kinect import AzureKinectCamera, K4aPlaybackCamera
 from pbhw.drivers.franka_arm import VENDOR_PACKAGES, FrankaArm
+from pbhw.drivers.k4a_calibration import COLOR_MODES
+from pbhw.drivers.k4a_helper import helper_problem
 from pbhw.drivers.uvc_camera import UvcCamera, camera_intrinsics_file
 from pbhw.errors import ConfigError, DeviceError
 from pbhw.franka_constants import EE_SITE, FLANGE_SITE, Q_READY_RAD, arm_model_path

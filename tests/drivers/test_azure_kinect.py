@@ -21,16 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pbhw.drivers.azure_kinect import (
-    AzureKinectCamera,
-    DepthRegistration,
-    K4aCalibration,
-    K4aPlaybackCamera,
-    K4aRecording,
-    decode_jpeg_rgb,
-    helper_problem,
-    read_helper_message,
-)
+from pbhw.drivers.azure_kinect import AzureKinectCamera, K4aPlaybackCamera, decode_jpeg_rgb
+from pbhw.drivers.k4a_calibration import DepthRegistration, K4aCalibration
+from pbhw.drivers.k4a_helper import helper_problem, read_helper_message
+from pbhw.drivers.k4a_recording import K4aRecording
 from pbhw.errors import DeviceError
 from pbhw.interfaces import ExposureSettings
 
