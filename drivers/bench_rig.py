@@ -35,7 +35,8 @@ import numpy as np
 from pbhw.clock import MonotonicClock
 from pbhw.control.kinematics import ArmKinematics
 from pbhw.drivers.azure_kinect import AzureKinectCamera, K4aPlaybackCamera
-from pbhw.drivers.franka_arm import VENDOR_PACKAGES, FrankaArm
+from pbhw.drivers.franka_arm import FrankaArm
+from pbhw.drivers.franka_backends import VENDOR_PACKAGES
 from pbhw.drivers.k4a_calibration import COLOR_MODES
 from pbhw.drivers.k4a_helper import helper_problem
 from pbhw.drivers.uvc_camera import UvcCamera, camera_intrinsics_file

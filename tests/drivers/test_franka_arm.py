@@ -23,6 +23,9 @@ import numpy as np
 import pytest
 
 from pbhw.drivers import franka_arm as fa
+from pbhw.drivers import franka_backends as fb
+from pbhw.drivers import libfranka_errors as fe
+from pbhw.drivers import libfranka_state as fs
 from pbhw.errors import (
     ArmError,
     CommunicationError,
@@ -62,7 +65,7 @@ class Errors:
     """franka::Errors: one bool per name (pylibfranka spells tau_J_range_violation in lower case)."""
 
     def __init__(self, *names: str) -> None:
-        for n in fa.FRANKA_ERROR_NAMES:
+        for n in fe.FRANKA_ERROR_NAMES:
             setattr(self, n.lower(), n in names)
         self._names = names
 
@@ -279,7 +282,7 @@ BENCH = BenchArmConfig(robot_ip="172.16.0.2", realtime=False, load_mass_kg=0.12,
 
 def fr3_arm() -> tuple[fa.FrankaArm, FakePylibfranka]:
     fake = FakePylibfranka()
-    backend = fa.PylibfrankaBackend(BENCH.robot_ip, realtime=False, module=fake)
+    backend = fb.PylibfrankaBackend(BENCH.robot_ip, realtime=False, module=fake)
     return fa.FrankaArm(ArmConfig(), BENCH, F_T_EE=F_T_EE_MODEL, backend=backend), fake
 
 
@@ -294,18 +297,18 @@ def test_column_major_transform_matches_libfranka_layout() -> None:
     # libfranka: O_T_EE is column-major; elements 12, 13, 14 are the position. A rotation of
     # +90 deg about z has first column (0, 1, 0) and second column (-1, 0, 0).
     values = [0, 1, 0, 0, -1, 0, 0, 0, 0, 0, 1, 0, 0.4, -0.1, 0.55, 1]
-    T = fa.matrix_from_column_major(values)
+    T = fs.matrix_from_column_major(values)
     np.testing.assert_array_equal(T[:3, 3], [0.4, -0.1, 0.55])
     np.testing.assert_array_equal(T[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
-    assert fa.column_major_from_matrix(T) == [float(v) for v in values]
+    assert fs.column_major_from_matrix(T) == [float(v) for v in values]
     with pytest.raises(DeviceError, match="16-value"):
-        fa.matrix_from_column_major(values[:12])
+        fs.matrix_from_column_major(values[:12])
 
 
 def test_state_conversion_units_time_and_modes() -> None:
     robot = SimRobot()
     robot.tau_cmd = np.full(7, 0.5)
-    s = fa.robot_state_from_libfranka(robot.state(), host_time=12.0)
+    s = fs.robot_state_from_libfranka(robot.state(), host_time=12.0)
     assert s.time == pytest.approx(4711.25) and s.host_time == 12.0
     np.testing.assert_allclose(s.q, robot.q)
     np.testing.assert_allclose(s.tau_J, 0.5 + GRAVITY_NM)  # measured torque includes gravity
@@ -313,10 +316,10 @@ def test_state_conversion_units_time_and_modes() -> None:
     np.testing.assert_allclose(s.O_T_EE, O_T_FLANGE)
     assert s.robot_mode == RobotMode.IDLE and s.last_error == ""
     robot.mode, robot.errors = "Reflex", ("joint_reflex",)
-    s = fa.robot_state_from_libfranka(robot.state(), host_time=12.0)
+    s = fs.robot_state_from_libfranka(robot.state(), host_time=12.0)
     assert s.robot_mode == RobotMode.REFLEX and s.last_error == "joint_reflex"
     robot.mode = "Move"
-    assert fa.robot_state_from_libfranka(robot.state(), 0.0).robot_mode == RobotMode.MOVE
+    assert fs.robot_state_from_libfranka(robot.state(), 0.0).robot_mode == RobotMode.MOVE
 
 
 @pytest.mark.parametrize(
@@ -334,31 +337,31 @@ def test_state_conversion_units_time_and_modes() -> None:
 )
 def test_libfranka_errors_map_by_name(name: str, cls: type[ArmError]) -> None:
     for exc in (ControlException(reflex_message(name)), RuntimeError(reflex_message(name))):  # pylibfranka, panda-py
-        err = fa.device_error_from_libfranka(exc, "172.16.0.2")
+        err = fe.device_error_from_libfranka(exc, "172.16.0.2")
         assert type(err) is cls and err.franka_error == name
         assert "172.16.0.2" in str(err) and name in str(err)
-    assert fa.franka_error_names(Errors(name)) == (name,)
-    assert fa.franka_error_names(str(Errors(name, "joint_reflex"))) == tuple(dict.fromkeys((name, "joint_reflex")))
+    assert fe.franka_error_names(Errors(name)) == (name,)
+    assert fe.franka_error_names(str(Errors(name, "joint_reflex"))) == tuple(dict.fromkeys((name, "joint_reflex")))
 
 
 def test_network_version_and_realtime_failures_say_what_to_do() -> None:
-    err = fa.device_error_from_libfranka(NetworkException("libfranka: Connection error: Host not found"), "10.1.2.3")
+    err = fe.device_error_from_libfranka(NetworkException("libfranka: Connection error: Host not found"), "10.1.2.3")
     assert isinstance(err, DeviceDisconnectedError) and "10.1.2.3" in str(err) and "FCI" in str(err)
-    err = fa.device_error_from_libfranka(
+    err = fe.device_error_from_libfranka(
         RuntimeError("libfranka: Incompatible library version (server version: 5, library version: 9)"), "h"
     )
     assert "panda-python" in str(err)
-    err = fa.device_error_from_libfranka(RuntimeError("libfranka: unable to set realtime scheduling"), "h")
+    err = fe.device_error_from_libfranka(RuntimeError("libfranka: unable to set realtime scheduling"), "h")
     assert "realtime = false" in str(err)
 
 
 def test_missing_vendor_package_names_the_pip_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "pylibfranka", None)  # import fails as if not installed
     with pytest.raises(DeviceError, match=r"pip install 'pbhw\[bench-fr3\]'"):
-        fa.import_vendor("pylibfranka")
+        fb.import_vendor("pylibfranka")
     monkeypatch.setitem(sys.modules, "panda_py", None)
     with pytest.raises(DeviceError, match=r"pip install 'pbhw\[bench-panda\]'"):
-        fa.PandaPyBackend("172.16.0.2")
+        fb.PandaPyBackend("172.16.0.2")
 
 
 # -- the double itself refuses what the robot refuses ------------------------------------------
@@ -369,7 +372,7 @@ def test_double_refuses_a_torque_jump_as_libfranka_does() -> None:
     ctl.writeOnce(fake.Torques([1.0] + [0.0] * 6))
     with pytest.raises(ControlException, match="controller_torque_discontinuity") as info:
         ctl.writeOnce(fake.Torques([2.5] + [0.0] * 6))
-    err = fa.device_error_from_libfranka(info.value, "172.16.0.2")
+    err = fe.device_error_from_libfranka(info.value, "172.16.0.2")
     assert isinstance(err, TorqueDiscontinuityError)
     with pytest.raises(CommandException, match="Reflex"):
         fake.Robot("172.16.0.2", "kIgnore").start_torque_control()
@@ -483,7 +486,7 @@ def test_missing_commands_reuse_the_last_and_twenty_stop_the_arm() -> None:
 def test_unreachable_robot_is_a_clear_connect_error() -> None:
     fake = FakePylibfranka()
     bench = BenchArmConfig(robot_ip="10.0.0.99")
-    arm = fa.FrankaArm(ArmConfig(), bench, backend=fa.PylibfrankaBackend("10.0.0.99", module=fake))
+    arm = fa.FrankaArm(ArmConfig(), bench, backend=fb.PylibfrankaBackend("10.0.0.99", module=fake))
     with pytest.raises(DeviceDisconnectedError, match=r"cannot connect to the Franka at 10\.0\.0\.99.*FCI"):
         arm.connect()
     assert not arm.is_connected
@@ -493,7 +496,7 @@ def test_unreachable_robot_is_a_clear_connect_error() -> None:
 # -- the arm over panda-python's libfranka 0.9 callback loop ---------------------------------
 def panda_arm() -> tuple[fa.FrankaArm, FakePandaLibfranka]:
     fake = FakePandaLibfranka()
-    backend = fa.PandaPyBackend(BENCH.robot_ip, realtime=False, command_deadline_s=0.05, module=fake)
+    backend = fb.PandaPyBackend(BENCH.robot_ip, realtime=False, command_deadline_s=0.05, module=fake)
     bench = BenchArmConfig(robot_ip=BENCH.robot_ip, backend="panda-python", realtime=False, state_timeout_s=2.0)
     return fa.FrankaArm(ArmConfig(), bench, F_T_EE=F_T_EE_MODEL, backend=backend), fake
 
@@ -505,7 +508,7 @@ def test_panda_backend_gives_the_same_loop_around_the_callback() -> None:
         ramp(arm, target, 4)
         s = arm.read_state()
         np.testing.assert_allclose(s.tau_J_d, target)
-        assert fake.control_args == (False, fa.PANDA_CUTOFF_HZ)  # no rate limiter, no filter
+        assert fake.control_args == (False, fb.PANDA_CUTOFF_HZ)  # no rate limiter, no filter
         np.testing.assert_allclose(s.O_T_EE, O_T_FLANGE @ F_T_EE_MODEL, atol=1e-12)
         with pytest.raises(TorqueDiscontinuityError):
             arm.write_torque(target + 3.0)
@@ -532,8 +535,8 @@ def test_pylibfranka_has_the_api_the_driver_uses() -> None:
     for field in ("time", "q", "dq", "tau_J", "tau_J_d", "tau_ext_hat_filtered", "O_T_EE", "F_T_NE", "F_T_EE"):
         assert hasattr(fr.RobotState, field), field
     errors = fr.Errors()
-    assert not fa.franka_error_names(errors)
-    assert {n.lower() for n in fa.FRANKA_ERROR_NAMES} >= {n for n in dir(errors) if not n.startswith("_")}
+    assert not fe.franka_error_names(errors)
+    assert {n.lower() for n in fe.FRANKA_ERROR_NAMES} >= {n for n in dir(errors) if not n.startswith("_")}
 
 
 def test_panda_python_has_the_api_the_driver_uses() -> None:
