@@ -34,7 +34,8 @@ from cantools.database.can import Database, Message, Signal
 from pbhw.clock import Clock
 from pbhw.drivers import board_protocol as bp
 from pbhw.drivers.board_calibration import RewardCalibration, load_reward_calibration
-from pbhw.drivers.sensor_board_link import FrameTransport, LinkedSensorBoard
+from pbhw.drivers.frame_transport import FrameTransport
+from pbhw.drivers.sensor_board_link import LinkedSensorBoard
 from pbhw.errors import DeviceDisconnectedError
 from pbhw.interfaces import LedPattern
 

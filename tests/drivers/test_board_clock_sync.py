@@ -21,7 +21,7 @@ from pbhw.drivers.board_calibration import (
     volts_to_counts,
 )
 from pbhw.drivers.board_clock_sync import ClockSync
-from pbhw.drivers.sensor_board_link import led_config_payload
+from pbhw.drivers.board_session import led_config_payload
 from pbhw.errors import CalibrationError, InvalidCommandError
 from pbhw.interfaces import LedPattern
 
