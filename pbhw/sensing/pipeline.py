@@ -37,7 +37,7 @@ from pbhw.interfaces import LedPattern
 from pbhw.rig import Rig
 from pbhw.samples import FloatArray, ImageSample, RobotState
 from pbhw.sensing.blending_state import ENTRIES, BlendingState, Entry
-from pbhw.sensing.detection import BoundingBox, DetectorPair, color_detectors
+from pbhw.sensing.detection import BoundingBox, DetectorPair
 from pbhw.sensing.led_sync import LabelledFrame, LedSync
 from pbhw.sensing.object_tracker import ObjectTracker, PlaneTrackers, TrackEstimate
 from pbhw.sensing.proximity import (
@@ -47,6 +47,7 @@ from pbhw.sensing.proximity import (
     ProximityTracker,
     proximity_config_for_task,
 )
+from pbhw.sensing.task_cues import color_detectors
 from pbhw.sensing.triangulation import TriangulationResult, TwoViewTriangulator
 
 PLANES = ("far", "near")

@@ -26,17 +26,10 @@ import torch
 from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import ConfigError
 from pbhw.rig_config import RigConfig, default_config_path, load_rig_config
-from pbhw.sensing.detection import (
-    DEFAULT_CUES,
-    PLANES,
-    BoundingBox,
-    ColorCueDetector,
-    ColorCueParams,
-    HsvRange,
-    color_detectors,
-    cue_params_from_dict,
-)
+from pbhw.sensing.color_cue_detector import ColorCueDetector, ColorCueParams, HsvRange
+from pbhw.sensing.detection import PLANES, BoundingBox
 from pbhw.sensing.learned_detector import BoxNetMeta, LearnedDetector, train_box_net
+from pbhw.sensing.task_cues import DEFAULT_CUES, color_detectors, cue_params_from_dict
 from pbhw.sim.ground_truth import GroundTruthView, SegmentationRenderer, place_fingertip, site_position_m
 from pbhw.sim.world import SimWorld
 from pbhw.tasks import TASKS
