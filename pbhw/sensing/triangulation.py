@@ -1,150 +1,41 @@
 """Two-view triangulation of the object's 3-D position [m, base frame "O"] from box centres
 [px, OpenCV pixel-centre coordinates], with quality gates.
 
-A :class:`CameraView` is one camera at one instant: its intrinsics ``K`` / ``dist`` (OpenCV
-order) and ``T_base_optical`` (4, 4) of its OpenCV optical frame; the finger camera's comes from
-the arm's forward kinematics and the hand-eye calibration, the fixed camera's from its
-extrinsics (:func:`load_camera_calibration`). :func:`triangulate` undistorts both centres,
-triangulates linearly (``cv2.triangulatePoints``), refines on the pixel reprojection error and
-gates the point (depth in both views, ray angle, ray gap [m], reprojection error [px]); it
-always returns a :class:`TriangulationResult` (``accepted=False`` with a :class:`Rejection`
-reason on bad input or degenerate geometry), with a first-order covariance per 1 px² of
-box-centre noise. Views are paired by timestamp with :func:`match_by_time`.
+A :class:`~pbhw.sensing.camera_view.CameraView` is one camera at one instant (its intrinsics
+and the pose of its OpenCV optical frame, :mod:`pbhw.sensing.camera_view`). :func:`triangulate`
+undistorts both centres, triangulates linearly (``cv2.triangulatePoints``), refines on the pixel
+reprojection error and gates the point (depth in both views, ray angle, ray gap [m],
+reprojection error [px]); it always returns a :class:`TriangulationResult` (``accepted=False``
+with a :class:`Rejection` reason on bad input or degenerate geometry), with a first-order
+covariance per 1 px² of box-centre noise. Views are paired by timestamp with
+:func:`~pbhw.sensing.time_matching.match_by_time`.
 
 The pipeline in full and its limits: docs/triangulation.md.
 """
 
 from __future__ import annotations
 
-import bisect
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import Generic, Protocol, TypeVar
 
 import cv2
 import numpy as np
 
-from pbhw.calibration.calibration_file import CameraCalibration, camera_from_file, load_calibration
+from pbhw.calibration.calibration_file import CameraCalibration
 from pbhw.control.kinematics import ArmKinematics
-from pbhw.errors import CalibrationError, InvalidArgumentError
+from pbhw.errors import CalibrationError
 from pbhw.franka_constants import FLANGE_SITE
-from pbhw.samples import CameraIntrinsics, FloatArray
-
-# -- calibration ------------------------------------------------------------------------------
-
-
-def load_camera_calibration(
-    path: str | Path,
-    device: str,
-    *,
-    rig: str | None = None,
-    width_px: int | None = None,
-    height_px: int | None = None,
-    max_age_days: float | None = None,
-    mount: str | None = None,
-) -> CameraCalibration:
-    """Load and check the camera calibration of ``device`` from ``path``.
-
-    Raises :class:`~pbhw.errors.CalibrationError` (with what to do) for a missing, malformed,
-    non-finite (NaN/Inf), stale or mismatched file (device, rig, image size, or ``mount`` when
-    given).
-    """
-    calib = camera_from_file(
-        load_calibration(path, kind="camera", device=device, rig=rig, max_age_days=max_age_days),
-        width_px=width_px,
-        height_px=height_px,
-    )
-    if mount is not None and calib.mount != mount:
-        raise CalibrationError(f"{path}: {device} is mounted on {calib.mount!r}, expected {mount!r}")
-    return calib
-
-
-# -- camera geometry --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class CameraView:
-    """One camera at one instant.
-
-    Attributes:
-        intrinsics: Camera matrix ``K`` [px] and distortion at the image size used.
-        T_base_optical: Pose (4, 4) of the OpenCV optical frame in the base frame, [m].
-    """
-
-    intrinsics: CameraIntrinsics
-    T_base_optical: FloatArray
-
-    @property
-    def T_optical_base(self) -> FloatArray:
-        """Inverse pose (4, 4): base-frame points into the optical frame."""
-        T = np.eye(4)
-        R = self.T_base_optical[:3, :3]
-        T[:3, :3] = R.T
-        T[:3, 3] = -R.T @ self.T_base_optical[:3, 3]
-        return T
-
-    @property
-    def center_base_m(self) -> FloatArray:
-        """The camera's centre of projection in the base frame (3,), [m]."""
-        return np.array(self.T_base_optical[:3, 3])
-
-    def projection_matrix_px(self) -> FloatArray:
-        """``P = K [R_optical_base | t_optical_base]`` (3, 4): base-frame points to pixels
-        (undistorted)."""
-        return np.asarray(self.intrinsics.K, dtype=float) @ self.T_optical_base[:3]
-
-    def project_px(self, p_base_m: FloatArray) -> FloatArray:
-        """Pixels (N, 2) of base-frame points (N, 3) or (3,), with the distortion model (the
-        formula of ``cv2.projectPoints``: k1, k2, p1, p2, k3); NaN/Inf for points at z = 0."""
-        p = np.asarray(p_base_m, dtype=float).reshape(-1, 3)
-        T = self.T_optical_base
-        p_opt = p @ T[:3, :3].T + T[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x, y = p_opt[:, 0] / p_opt[:, 2], p_opt[:, 1] / p_opt[:, 2]
-        k1, k2, p1, p2, k3 = (float(c) for c in self.intrinsics.dist)
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        K = self.intrinsics.K
-        return np.column_stack((K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]))
-
-    def depth_m(self, p_base_m: FloatArray) -> float:
-        """z of a base-frame point (3,) in the optical frame, [m] (> 0 in front)."""
-        T = self.T_optical_base
-        return float(T[2, :3] @ p_base_m + T[2, 3])
-
-
-def finger_camera_view(
-    kinematics: ArmKinematics, q_rad: FloatArray, camera: CameraCalibration, flange_frame: str = FLANGE_SITE
-) -> CameraView:
-    """The finger camera's view at joint positions ``q_rad`` (7,), [rad]:
-    ``T_base_optical = FK(q, flange) @ T_flange_optical``."""
-    if camera.mount != "flange":
-        raise CalibrationError(
-            f"the finger camera must be mounted on the flange, its calibration says {camera.mount!r}"
-        )
-    T_base_flange = kinematics.pose(np.asarray(q_rad, dtype=float), flange_frame)
-    return CameraView(camera.intrinsics, T_base_flange @ camera.T_mount_optical)
-
-
-def fixed_camera_view(camera: CameraCalibration) -> CameraView:
-    """The fixed camera's view (its extrinsics, mount ``"base"``)."""
-    if camera.mount != "base":
-        raise CalibrationError(f"the fixed camera must be mounted on the base, its calibration says {camera.mount!r}")
-    return CameraView(camera.intrinsics, np.array(camera.T_mount_optical))
-
-
-def undistort_normalized(uv_px: FloatArray, intrinsics: CameraIntrinsics) -> FloatArray:
-    """Normalized, undistorted image coordinates (N, 2) of pixels (N, 2) or (2,)
-    (``cv2.undistortPoints`` without ``P``: ``(x, y)`` with ``p_optical ~ (x, y, 1)``)."""
-    src = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
-    dst = cv2.undistortPoints(src, np.asarray(intrinsics.K, dtype=np.float64), np.asarray(intrinsics.dist))
-    return np.asarray(dst, dtype=float).reshape(-1, 2)
-
+from pbhw.samples import FloatArray
+from pbhw.sensing.camera_view import (
+    CameraView,
+    finger_camera_view,
+    fixed_camera_view,
+    load_camera_calibration,
+    undistort_normalized,
+)
 
 # -- triangulation ----------------------------------------------------------------------------
 
@@ -372,90 +263,6 @@ def triangulate(
         ray_angle_deg=ray_angle_deg,
         cov_per_px2_m2=cov,
         time_s=time_s,
-    )
-
-
-# -- timestamp matching -----------------------------------------------------------------------
-
-
-class Timestamped(Protocol):
-    """Anything with a timestamp ``time`` in [s] (every pbhw sample)."""
-
-    @property
-    def time(self) -> float: ...
-
-
-A = TypeVar("A", bound=Timestamped)
-B = TypeVar("B", bound=Timestamped)
-
-
-@dataclass(frozen=True, slots=True)
-class TimeMatch(Generic[A, B]):
-    """A finger-camera observation and the fixed-camera observation paired with it.
-
-    Attributes:
-        dt_s: ``fixed.time - finger.time``, [s].
-    """
-
-    finger: A
-    fixed: B
-    dt_s: float
-
-
-@dataclass(frozen=True, slots=True)
-class MatchResult(Generic[A, B]):
-    """Pairs (in finger-time order) and the observations left without a partner."""
-
-    pairs: list[TimeMatch[A, B]]
-    unmatched_finger: list[A]
-    unmatched_fixed: list[B]
-
-
-def default_match_tolerance_s(rate_Hz: float) -> float:
-    """Half a frame period at ``rate_Hz``, [s]: the default pairing tolerance."""
-    if not rate_Hz > 0.0:
-        raise InvalidArgumentError(f"rate_Hz must be > 0, got {rate_Hz}")
-    return 0.5 / rate_Hz
-
-
-def match_by_time(
-    finger: Sequence[A],
-    fixed: Sequence[B],
-    tolerance_s: float,
-    time_of_finger: Callable[[A], float] | None = None,
-    time_of_fixed: Callable[[B], float] | None = None,
-) -> MatchResult[A, B]:
-    """Pair each finger-camera observation with the fixed-camera observation closest in time,
-    one to one, within ``tolerance_s`` [s] (closest pairs first); report the rest as unmatched.
-
-    Times are ``obs.time`` unless ``time_of_*`` say otherwise (e.g. host receive time when the
-    two cameras' clocks differ). Observations with a non-finite time are unmatched.
-    """
-    t_a = [float(time_of_finger(o)) if time_of_finger else float(o.time) for o in finger]
-    t_b = [float(time_of_fixed(o)) if time_of_fixed else float(o.time) for o in fixed]
-    order_b = sorted((j for j in range(len(t_b)) if math.isfinite(t_b[j])), key=lambda j: t_b[j])
-    sorted_t_b = [t_b[j] for j in order_b]
-    candidates: list[tuple[float, int, int]] = []
-    for i, ta in enumerate(t_a):
-        if not math.isfinite(ta):
-            continue
-        lo = bisect.bisect_left(sorted_t_b, ta - tolerance_s)
-        hi = bisect.bisect_right(sorted_t_b, ta + tolerance_s)
-        candidates.extend((abs(sorted_t_b[k] - ta), i, order_b[k]) for k in range(lo, hi))
-    candidates.sort()
-    used_a: set[int] = set()
-    used_b: set[int] = set()
-    chosen: list[tuple[int, int]] = []
-    for _, i, j in candidates:
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            chosen.append((i, j))
-    chosen.sort(key=lambda ij: t_a[ij[0]])
-    return MatchResult(
-        pairs=[TimeMatch(finger[i], fixed[j], t_b[j] - t_a[i]) for i, j in chosen],
-        unmatched_finger=[o for i, o in enumerate(finger) if i not in used_a],
-        unmatched_fixed=[o for j, o in enumerate(fixed) if j not in used_b],
     )
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from pbhw.calibration.camera_calibration_io import load_intrinsics_file
 from pbhw.errors import CalibrationError
-from pbhw.sensing.triangulation import load_camera_calibration
+from pbhw.sensing.camera_view import load_camera_calibration
 
 W, H = 320, 240
 

@@ -8,7 +8,7 @@ import mujoco
 from camera_calibration_runs import camera_run, ground_truth, pose_error
 
 from pbhw.calibration.hand_eye import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
-from pbhw.sensing.triangulation import load_camera_calibration
+from pbhw.sensing.camera_view import load_camera_calibration
 from pbhw.sim.charuco_target import T_flange_board, board_scene_extra
 from pbhw.sim.scene import build_scene, scene_extras
 

@@ -15,7 +15,7 @@ from pbhw.calibration.camera_procedures import CAMERAS, ProcedureOptions, genera
 from pbhw.calibration.hand_eye import HAND_EYE_METHODS, solve_hand_eye
 from pbhw.calibration.intrinsics import board_poses
 from pbhw.errors import CalibrationError
-from pbhw.sensing.triangulation import load_camera_calibration
+from pbhw.sensing.camera_view import load_camera_calibration
 
 
 def test_hand_eye_matches_ground_truth() -> None:

@@ -17,7 +17,7 @@ from pbhw.calibration.charuco_board import FINGER_BOARD
 from pbhw.calibration.intrinsics import calibrate_intrinsics
 from pbhw.calibration.view_collection import CollectionCriteria, ConsoleFeedback, collect_views
 from pbhw.errors import CalibrationError
-from pbhw.sensing.triangulation import load_camera_calibration
+from pbhw.sensing.camera_view import load_camera_calibration
 from pbhw.sim.charuco_target import board_scene_extra
 
 DEVICES = {"finger": "finger_camera", "fixed": "fixed_camera"}

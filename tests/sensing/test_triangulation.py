@@ -15,15 +15,9 @@ from pbhw.control.workspace import R_O_EE_DOWN
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.rig import resolve_config
 from pbhw.samples import CameraIntrinsics, FloatArray
-from pbhw.sensing.triangulation import (
-    BoxCentre,
-    CameraView,
-    Rejection,
-    TwoViewTriangulator,
-    default_match_tolerance_s,
-    match_by_time,
-    triangulate,
-)
+from pbhw.sensing.camera_view import CameraView
+from pbhw.sensing.time_matching import default_match_tolerance_s, match_by_time
+from pbhw.sensing.triangulation import BoxCentre, Rejection, TwoViewTriangulator, triangulate
 from pbhw.sim.ground_truth_calibration import write_ground_truth_calibrations
 from pbhw.sim.world import SimWorld
 

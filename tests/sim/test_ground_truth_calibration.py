@@ -14,7 +14,8 @@ from pbhw.control.kinematics import ArmKinematics
 from pbhw.errors import CalibrationError
 from pbhw.franka_constants import FINGER_CAMERA, FIXED_CAMERA, FLANGE_SITE, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.rig import resolve_config
-from pbhw.sensing.triangulation import TwoViewTriangulator, load_camera_calibration
+from pbhw.sensing.camera_view import load_camera_calibration
+from pbhw.sensing.triangulation import TwoViewTriangulator
 from pbhw.sim.ground_truth_calibration import METHOD, calibration_path, write_ground_truth_calibrations
 from pbhw.sim.mock_camera import T_world_optical, camera_intrinsics
 from pbhw.sim.world import SimWorld
