@@ -182,6 +182,65 @@ def _refine_px(
     return p
 
 
+def _dlt_point(view_a: CameraView, xy_a: FloatArray, view_b: CameraView, xy_b: FloatArray) -> FloatArray | None:
+    """The linear (DLT, ``cv2.triangulatePoints``) point (3,) [m, base frame] of the normalized,
+    undistorted image points ``xy_a``, ``xy_b`` (2,); None when it is at infinity (parallel
+    rays) or not finite."""
+    P_a = np.ascontiguousarray(view_a.T_optical_base[:3])
+    P_b = np.ascontiguousarray(view_b.T_optical_base[:3])
+    X_h: FloatArray = np.asarray(
+        cv2.triangulatePoints(P_a, P_b, xy_a.reshape(2, 1), xy_b.reshape(2, 1)), dtype=np.float64
+    ).reshape(4)
+    w = float(X_h[3])
+    if not np.isfinite(X_h).all() or abs(w) < 1e-12 * max(1.0, float(np.abs(X_h[:3]).max())):
+        return None
+    p_base_m: FloatArray = X_h[:3] / w
+    return p_base_m
+
+
+def _viewing_ray_gap_and_angle(
+    view_a: CameraView, xy_a: FloatArray, view_b: CameraView, xy_b: FloatArray
+) -> tuple[float, float]:
+    """Ray gap [m] and ray angle [deg] of the two viewing rays (in the base frame) through the
+    normalized, undistorted image points ``xy_a``, ``xy_b`` (2,)."""
+    R_a, R_b = view_a.T_base_optical[:3, :3], view_b.T_base_optical[:3, :3]
+    d_a = R_a @ np.array([xy_a[0], xy_a[1], 1.0])
+    d_b = R_b @ np.array([xy_b[0], xy_b[1], 1.0])
+    return _ray_gap_and_angle(
+        view_a.center_base_m, d_a / np.linalg.norm(d_a), view_b.center_base_m, d_b / np.linalg.norm(d_b)
+    )
+
+
+def _covariance_per_px2(view_a: CameraView, view_b: CameraView, p_base_m: FloatArray, min_depth_m: float) -> FloatArray:
+    """First-order covariance (3, 3) of ``p_base_m`` per 1 px^2 of box-centre noise in both
+    views, [m^2/px^2]: ``(J^T J)^-1``; inf when the point is not in front of both cameras
+    (``min_depth_m`` <= 0) or ``J^T J`` is ill-conditioned."""
+    cov = np.full((3, 3), np.inf)
+    if min_depth_m > 0.0:
+        J = np.vstack((_projection_jacobian_px(view_a, p_base_m), _projection_jacobian_px(view_b, p_base_m)))
+        JtJ = J.T @ J
+        if np.linalg.cond(JtJ) < 1e12:
+            cov = np.linalg.inv(JtJ)
+    return cov
+
+
+def _failed_gates(
+    gates: TriangulationGates, min_depth_m: float, ray_angle_deg: float, ray_gap_m: float, max_reprojection_px: float
+) -> list[Rejection]:
+    """The gates a point fails, in check order: depth [m], ray angle [deg], ray gap [m],
+    reprojection error [px] (the larger of the two views; NaN fails)."""
+    failed: list[Rejection] = []
+    if min_depth_m < gates.min_depth_m:
+        failed.append(Rejection.BEHIND_CAMERA)
+    if ray_angle_deg < gates.min_ray_angle_deg:
+        failed.append(Rejection.RAY_ANGLE)
+    if ray_gap_m > gates.max_ray_gap_m:
+        failed.append(Rejection.RAY_GAP)
+    if not max_reprojection_px <= gates.max_reprojection_px:
+        failed.append(Rejection.REPROJECTION)
+    return failed
+
+
 def triangulate(
     view_a: CameraView,
     uv_a_px: FloatArray,
@@ -211,45 +270,18 @@ def triangulate(
 
     xy_a = undistort_normalized(uv_a, view_a.intrinsics)[0]
     xy_b = undistort_normalized(uv_b, view_b.intrinsics)[0]
-    P_a = np.ascontiguousarray(view_a.T_optical_base[:3])
-    P_b = np.ascontiguousarray(view_b.T_optical_base[:3])
-    X_h: FloatArray = np.asarray(
-        cv2.triangulatePoints(P_a, P_b, xy_a.reshape(2, 1), xy_b.reshape(2, 1)), dtype=np.float64
-    ).reshape(4)
-    w = float(X_h[3])
-    if not np.isfinite(X_h).all() or abs(w) < 1e-12 * max(1.0, float(np.abs(X_h[:3]).max())):
+    p_base_m = _dlt_point(view_a, xy_a, view_b, xy_b)
+    if p_base_m is None:
         return _rejected(Rejection.DEGENERATE, time_s)
-    p_base_m: FloatArray = X_h[:3] / w
     if refine_iterations > 0:
         p_base_m = _refine_px(p_base_m, (view_a, view_b), (xy_a, xy_b), refine_iterations)
 
-    # Viewing rays in the base frame.
-    R_a, R_b = view_a.T_base_optical[:3, :3], view_b.T_base_optical[:3, :3]
-    d_a = R_a @ np.array([xy_a[0], xy_a[1], 1.0])
-    d_b = R_b @ np.array([xy_b[0], xy_b[1], 1.0])
-    ray_gap_m, ray_angle_deg = _ray_gap_and_angle(
-        view_a.center_base_m, d_a / np.linalg.norm(d_a), view_b.center_base_m, d_b / np.linalg.norm(d_b)
-    )
+    ray_gap_m, ray_angle_deg = _viewing_ray_gap_and_angle(view_a, xy_a, view_b, xy_b)
     depth_a_m, depth_b_m = view_a.depth_m(p_base_m), view_b.depth_m(p_base_m)
     reproj_a = float(np.linalg.norm(view_a.project_px(p_base_m)[0] - uv_a))
     reproj_b = float(np.linalg.norm(view_b.project_px(p_base_m)[0] - uv_b))
-
-    cov = np.full((3, 3), np.inf)
-    if min(depth_a_m, depth_b_m) > 0.0:
-        J = np.vstack((_projection_jacobian_px(view_a, p_base_m), _projection_jacobian_px(view_b, p_base_m)))
-        JtJ = J.T @ J
-        if np.linalg.cond(JtJ) < 1e12:
-            cov = np.linalg.inv(JtJ)
-
-    failed: list[Rejection] = []
-    if min(depth_a_m, depth_b_m) < gates.min_depth_m:
-        failed.append(Rejection.BEHIND_CAMERA)
-    if ray_angle_deg < gates.min_ray_angle_deg:
-        failed.append(Rejection.RAY_ANGLE)
-    if ray_gap_m > gates.max_ray_gap_m:
-        failed.append(Rejection.RAY_GAP)
-    if not max(reproj_a, reproj_b) <= gates.max_reprojection_px:
-        failed.append(Rejection.REPROJECTION)
+    cov = _covariance_per_px2(view_a, view_b, p_base_m, min(depth_a_m, depth_b_m))
+    failed = _failed_gates(gates, min(depth_a_m, depth_b_m), ray_angle_deg, ray_gap_m, max(reproj_a, reproj_b))
     return TriangulationResult(
         p_base_m=p_base_m,
         accepted=not failed,
