@@ -2,7 +2,7 @@
 and written to the LED calibration file (:mod:`pbhw.calibration.led_threshold_file`).
 
 The calibration's stations (:mod:`pbhw.calibration.led_stations`) give two populations of pixel
-scores (:func:`pbhw.sensing.proximity.proximity_score`): **near**, surfaces at most
+scores (:func:`pbhw.sensing.proximity_score.proximity_score`): **near**, surfaces at most
 ``near_max_m`` (1 cm) from the skin, and **far**, surfaces at least ``far_min_m`` (2 cm) away
 or nothing at all. :func:`choose_threshold` takes the threshold that minimises the largest
 error rate of any station; its **margin** is the distance to the nearer tail (0.1 % / 99.9 %
@@ -46,7 +46,7 @@ def on_frame_scores(
 ) -> list[tuple[ImageSample, NDArray[np.float32]]]:
     """The smoothed score image of every LED-on frame of a run taken with nothing moving,
     against the nearest LED-off frames before and after it (as
-    :class:`~pbhw.sensing.proximity.ProximityTracker` pairs them; frames not labelled ON or OFF are
+    :class:`~pbhw.sensing.proximity_tracker.ProximityTracker` pairs them; frames not labelled ON or OFF are
     never used). Frames that the proximity code rejects (black, saturated, neighbours too far
     in time) are left out."""
     ordered = sorted(frames, key=lambda f: f.seq)

@@ -40,13 +40,8 @@ from pbhw.sensing.blending_state import ENTRIES, BlendingState, Entry
 from pbhw.sensing.detection import BoundingBox, DetectorPair
 from pbhw.sensing.led_sync import LabelledFrame, LedSync
 from pbhw.sensing.object_tracker import ObjectTracker, PlaneTrackers, TrackEstimate
-from pbhw.sensing.proximity import (
-    ProximityConfig,
-    ProximityResult,
-    ProximityStatus,
-    ProximityTracker,
-    proximity_config_for_task,
-)
+from pbhw.sensing.proximity import ProximityConfig, ProximityResult, ProximityStatus, proximity_config_for_task
+from pbhw.sensing.proximity_tracker import ProximityTracker
 from pbhw.sensing.task_cues import color_detectors
 from pbhw.sensing.triangulation import TriangulationResult, TwoViewTriangulator
 

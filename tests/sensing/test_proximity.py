@@ -24,9 +24,9 @@ from pbhw.sensing.proximity import (
     ProximityConfig,
     ProximityResult,
     ProximityStatus,
-    ProximityTracker,
     contact_position,
 )
+from pbhw.sensing.proximity_tracker import ProximityTracker
 from pbhw.sim.ground_truth import ContactTruth, ContactTruthProbe, site_position_m
 
 
@@ -317,7 +317,7 @@ def test_score_is_unbiased_when_static_and_rejects_motion() -> None:
     about -0.4 noise; an edge that moved between the off frames scores as its smaller
     difference (no proximity), a thin bright line that crossed a pixel does not pass the
     opening."""
-    from pbhw.sensing.proximity import raw_score
+    from pbhw.sensing.proximity_score import raw_score
 
     gap = np.full((240, 320), np.inf)
     gap[80:160, 100:220] = 0.0
