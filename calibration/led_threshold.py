@@ -284,6 +284,96 @@ def _class_correct(
     return (ok_near + ok_far) / max(1, n_near + n_far)
 
 
+def _check_stations_held(stations: Sequence[Any]) -> None:
+    """CalibrationError for a station measured more than STATION_TOLERANCE_M [m] from its
+    nominal distance (the stage did not reach it)."""
+    for st in stations:
+        if st.nominal_m is not None and abs(st.distance_m - st.nominal_m) > STATION_TOLERANCE_M:
+            raise CalibrationError(
+                f"station {st.nominal_m * 1e3:.1f} mm was held at {st.distance_m * 1e3:.2f} mm (more than "
+                f"{STATION_TOLERANCE_M * 1e3:.1f} mm off): the stage did not reach it; check the surface height"
+            )
+
+
+def _calibration_pools(
+    calib: Sequence[tuple[Any, tuple[NDArray[np.float32], ...]]], near_max_m: float, far_min_m: float
+) -> tuple[list[NDArray[np.float32]], list[NDArray[np.float32]]]:
+    """The near and far pixel scores of the calibration stations ``calib`` (station, score
+    images), one flat array per scored station; CalibrationError when either class is empty."""
+    near = [np.concatenate([s.ravel() for s in sc]) for st, sc in calib if sc and _class_distance(st) <= near_max_m]
+    far = [np.concatenate([s.ravel() for s in sc]) for st, sc in calib if sc and _class_distance(st) >= far_min_m]
+    if not near or not far:
+        missing = f"at {near_max_m * 1e3:.0f} mm or closer" if not near else f"at {far_min_m * 1e3:.0f} mm or farther"
+        raise CalibrationError(f"no scored calibration frames with the target {missing}; add such stations")
+    return near, far
+
+
+def _check_led_seen(
+    stations: Sequence[Any],
+    scores: Sequence[tuple[NDArray[np.float32], ...]],
+    calib: Sequence[tuple[Any, tuple[NDArray[np.float32], ...]]],
+    far: Sequence[NDArray[np.float32]],
+) -> None:
+    """CalibrationError unless the nearest scored calibration station's median score stands
+    LED_SEEN_SIGMAS noise sigmas (robust std of the ``far`` scores) above their mean."""
+    far_all = np.concatenate(far)
+    noise_mean = float(np.mean(far_all))
+    noise_std = float(1.4826 * np.median(np.abs(far_all - np.median(far_all))))
+    nearest = min((st for st, sc in calib if sc), key=_class_distance)
+    nearest_median = float(np.median(np.concatenate([s.ravel() for s in scores[list(stations).index(nearest)]])))
+    if nearest_median <= noise_mean + LED_SEEN_SIGMAS * noise_std:
+        raise CalibrationError(
+            f"the LED was never seen blinking: with the target at {_class_distance(nearest) * 1e3:.1f} mm the median "
+            f"score is {nearest_median:.4f}, within {LED_SEEN_SIGMAS:g} noise sigmas ({noise_std:.4f}) of the noise "
+            "floor; check that the LED lights, faces the skin, and that the target really is in front of the finger"
+        )
+
+
+def _station_summary(
+    st: Any, sc: tuple[NDArray[np.float32], ...], threshold: float, default_t: float, near: float, far: float
+) -> StationSummary:
+    """The score figures of station ``st`` from its score images ``sc``, classed by ``threshold``
+    and by the default threshold ``default_t`` (``near``, ``far``: the class limits [m])."""
+    flat = np.concatenate([s.ravel() for s in sc]) if sc else np.zeros(0, np.float32)
+    q = np.quantile(flat, [TAIL_QUANTILE, 0.5, 1.0 - TAIL_QUANTILE]) if flat.size else [math.nan] * 3
+    return StationSummary(
+        name=st.name,
+        purpose=st.purpose,
+        distance_m=_class_distance(st),
+        measured_m=st.distance_m,
+        on_frames=len(sc),
+        median=float(q[1]),
+        p_low=float(q[0]),
+        p_high=float(q[2]),
+        correct=_class_correct(sc, _class_distance(st), threshold, near, far),
+        correct_default=_class_correct(sc, _class_distance(st), default_t, near, far),
+    )
+
+
+def _validation_accuracy(
+    stations: Sequence[Any],
+    scores: Sequence[tuple[NDArray[np.float32], ...]],
+    threshold: float,
+    near: float,
+    far: float,
+) -> tuple[float, float]:
+    """Pixel accuracy (near, far) of ``threshold`` over the validation stations' score images
+    (NaN for a class without pixels; ``near``, ``far``: the class limits [m])."""
+    val = {"near": [0, 0], "far": [0, 0]}
+    for st, sc in zip(stations, scores, strict=True):
+        if st.purpose == "validation":
+            for s in sc:
+                a, b, c, d = pixel_accuracy(s, _class_distance(st), threshold, near, far)
+                val["near"][0] += a
+                val["near"][1] += b
+                val["far"][0] += c
+                val["far"][1] += d
+    return (
+        val["near"][1] / val["near"][0] if val["near"][0] else math.nan,
+        val["far"][1] / val["far"][0] if val["far"][0] else math.nan,
+    )
+
+
 def calibrate_led_threshold(
     stations: Sequence[Any],
     labels: Mapping[int, LabelledFrame],
@@ -301,12 +391,7 @@ def calibrate_led_threshold(
     ``distance_m``, ``purpose``, ``frames``, ``name``). A station measured more than 1 mm from
     its nominal distance is an error; pixels are classed by the nominal one."""
     cfg = config or ProximityConfig()
-    for st in stations:
-        if st.nominal_m is not None and abs(st.distance_m - st.nominal_m) > STATION_TOLERANCE_M:
-            raise CalibrationError(
-                f"station {st.nominal_m * 1e3:.1f} mm was held at {st.distance_m * 1e3:.2f} mm (more than "
-                f"{STATION_TOLERANCE_M * 1e3:.1f} mm off): the stage did not reach it; check the surface height"
-            )
+    _check_stations_held(stations)
     scores = [tuple(s for _, s in on_frame_scores(st.frames, labels, cfg)) for st in stations]
     if not any(scores):
         raise CalibrationError(
@@ -315,50 +400,17 @@ def calibrate_led_threshold(
             "each station for a few blink periods (--hold-s)"
         )
     calib = [(st, sc) for st, sc in zip(stations, scores, strict=True) if st.purpose == "calibration"]
-    near = [np.concatenate([s.ravel() for s in sc]) for st, sc in calib if sc and _class_distance(st) <= near_max_m]
-    far = [np.concatenate([s.ravel() for s in sc]) for st, sc in calib if sc and _class_distance(st) >= far_min_m]
-    if not near or not far:
-        missing = f"at {near_max_m * 1e3:.0f} mm or closer" if not near else f"at {far_min_m * 1e3:.0f} mm or farther"
-        raise CalibrationError(f"no scored calibration frames with the target {missing}; add such stations")
-    far_all = np.concatenate(far)
-    noise_mean = float(np.mean(far_all))
-    noise_std = float(1.4826 * np.median(np.abs(far_all - np.median(far_all))))
-    nearest = min((st for st, sc in calib if sc), key=_class_distance)
-    nearest_median = float(np.median(np.concatenate([s.ravel() for s in scores[list(stations).index(nearest)]])))
-    if nearest_median <= noise_mean + LED_SEEN_SIGMAS * noise_std:
-        raise CalibrationError(
-            f"the LED was never seen blinking: with the target at {_class_distance(nearest) * 1e3:.1f} mm the median "
-            f"score is {nearest_median:.4f}, within {LED_SEEN_SIGMAS:g} noise sigmas ({noise_std:.4f}) of the noise "
-            "floor; check that the LED lights, faces the skin, and that the target really is in front of the finger"
-        )
+    near, far = _calibration_pools(calib, near_max_m, far_min_m)
+    _check_led_seen(stations, scores, calib, far)
     choice = choose_threshold(near, far, min_accuracy)
     default_t = ProximityConfig().threshold
-    summaries = []
-    val = {"near": [0, 0], "far": [0, 0]}
-    for st, sc in zip(stations, scores, strict=True):
-        flat = np.concatenate([s.ravel() for s in sc]) if sc else np.zeros(0, np.float32)
-        q = np.quantile(flat, [TAIL_QUANTILE, 0.5, 1.0 - TAIL_QUANTILE]) if flat.size else [math.nan] * 3
-        summaries.append(
-            StationSummary(
-                name=st.name,
-                purpose=st.purpose,
-                distance_m=_class_distance(st),
-                measured_m=st.distance_m,
-                on_frames=len(sc),
-                median=float(q[1]),
-                p_low=float(q[0]),
-                p_high=float(q[2]),
-                correct=_class_correct(sc, _class_distance(st), choice.threshold, near_max_m, far_min_m),
-                correct_default=_class_correct(sc, _class_distance(st), default_t, near_max_m, far_min_m),
-            )
-        )
-        if st.purpose == "validation":
-            for s in sc:
-                a, b, c, d = pixel_accuracy(s, _class_distance(st), choice.threshold, near_max_m, far_min_m)
-                val["near"][0] += a
-                val["near"][1] += b
-                val["far"][0] += c
-                val["far"][1] += d
+    summaries = [
+        _station_summary(st, sc, choice.threshold, default_t, near_max_m, far_min_m)
+        for st, sc in zip(stations, scores, strict=True)
+    ]
+    validation_near_accuracy, validation_far_accuracy = _validation_accuracy(
+        stations, scores, choice.threshold, near_max_m, far_min_m
+    )
     threshold = LedThreshold(
         threshold=choice.threshold,
         margin=choice.margin,
@@ -376,6 +428,6 @@ def calibrate_led_threshold(
         choice=choice,
         stations=tuple(summaries),
         scores=tuple(scores),
-        validation_near_accuracy=val["near"][1] / val["near"][0] if val["near"][0] else math.nan,
-        validation_far_accuracy=val["far"][1] / val["far"][0] if val["far"][0] else math.nan,
+        validation_near_accuracy=validation_near_accuracy,
+        validation_far_accuracy=validation_far_accuracy,
     )
