@@ -235,6 +235,61 @@ class SafetyLayer:
 
         return tau
 
+    def _requested(self, state: RobotState, tau_Nm: ArrayLike | None) -> FloatArray:
+        """The controller's command (7,) [Nm], validated (zeros when there is none); an
+        invalid one is recorded and its InvalidCommandError raised."""
+        if tau_Nm is None:
+            return np.zeros(DOF)
+        try:
+            if (
+                isinstance(tau_Nm, np.ndarray)
+                and tau_Nm.dtype == np.float64
+                and tau_Nm.shape == (DOF,)
+                and all_finite(tau_Nm)
+            ):
+                return tau_Nm
+            return validate_torque(tau_Nm)
+        except InvalidCommandError as exc:
+            self._record(state.time, ["invalid"], {"invalid": str(exc)})
+            raise
+
+    def _jacobian_and_contact_force(
+        self, state: RobotState, dynamics: ArmDynamics | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """The Jacobian (6, 7) at ``state`` and the contact-force estimate (3,) [N] from
+        ``tau_ext_hat_filtered`` (through the model terms when the controller has them)."""
+        if dynamics is not None:
+            J = dynamics.J
+            # Dynamically consistent inverse of tau_ext = J^T F: F = Lambda J M^-1 tau_ext
+            # (equal to the least-squares wrench when the contact is at the end-effector).
+            return J, consistent_force(dynamics.Lambda, J, dynamics.Minv, state.tau_ext_hat_filtered)
+        J = self.kin.jacobian(state.q)
+        return J, wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
+
+    def _stop_or_watchdog(
+        self,
+        state: RobotState,
+        tau_Nm: ArrayLike | None,
+        requested: FloatArray,
+        command_time_s: float | None,
+        kinds: list[str],
+        details: dict[str, str],
+    ) -> FloatArray:
+        """Braking (joint damping) while a stop is latched, or when the command is missing or
+        older than the watchdog timeout; else ``requested`` itself (the push-back works on a
+        copy). Appends the intervention to ``kinds`` / ``details``."""
+        cfg = self.config
+        stale = tau_Nm is None or (command_time_s is not None and state.time - command_time_s > cfg.watchdog_timeout_s)
+        if self.stopped:
+            kinds.append("stopped")
+            return -cfg.stop_damping_Nm_s_per_rad * state.dq
+        if stale:
+            kinds.append("watchdog")
+            age = "none" if tau_Nm is None or command_time_s is None else f"{state.time - command_time_s:.3f} s"
+            details["watchdog"] = f"command age {age} > {cfg.watchdog_timeout_s} s"
+            return -cfg.stop_damping_Nm_s_per_rad * state.dq
+        return requested
+
     def filter(
         self,
         state: RobotState,
@@ -261,30 +316,8 @@ class SafetyLayer:
             return self._non_finite_stop(state, tau_Nm, _non_finite_detail(state, command_time_s))
         kinds: list[str] = []
         details: dict[str, str] = {}
-        if tau_Nm is None:
-            requested = np.zeros(DOF)
-        else:
-            try:
-                if (
-                    isinstance(tau_Nm, np.ndarray)
-                    and tau_Nm.dtype == np.float64
-                    and tau_Nm.shape == (DOF,)
-                    and all_finite(tau_Nm)
-                ):
-                    requested = tau_Nm
-                else:
-                    requested = validate_torque(tau_Nm)
-            except InvalidCommandError as exc:
-                self._record(state.time, ["invalid"], {"invalid": str(exc)})
-                raise
-        if dynamics is not None:
-            J = dynamics.J
-            # Dynamically consistent inverse of tau_ext = J^T F: F = Lambda J M^-1 tau_ext
-            # (equal to the least-squares wrench when the contact is at the end-effector).
-            f_c = consistent_force(dynamics.Lambda, J, dynamics.Minv, state.tau_ext_hat_filtered)
-        else:
-            J = self.kin.jacobian(state.q)
-            f_c = wrench_from_joint_torques(J, state.tau_ext_hat_filtered)[:3]
+        requested = self._requested(state, tau_Nm)
+        J, f_c = self._jacobian_and_contact_force(state, dynamics)
         f_norm = float(np.sqrt(f_c @ f_c))
         if not math.isfinite(f_norm):
             detail = f"contact-force estimate {np.round(f_c, 3).tolist()} from the model terms and tau_ext_hat_filtered"
@@ -294,18 +327,7 @@ class SafetyLayer:
             kinds.append("contact_force")
             details["contact_force"] = self.stop_cause
 
-        stale = tau_Nm is None or (command_time_s is not None and state.time - command_time_s > cfg.watchdog_timeout_s)
-        if self.stopped:
-            kinds.append("stopped")
-            tau = -cfg.stop_damping_Nm_s_per_rad * state.dq
-        elif stale:
-            kinds.append("watchdog")
-            age = "none" if tau_Nm is None or command_time_s is None else f"{state.time - command_time_s:.3f} s"
-            details["watchdog"] = f"command age {age} > {cfg.watchdog_timeout_s} s"
-            tau = -cfg.stop_damping_Nm_s_per_rad * state.dq
-        else:
-            tau = requested  # not modified in place below (the push-back works on a copy)
-
+        tau = self._stop_or_watchdog(state, tau_Nm, requested, command_time_s, kinds, details)
         if check == STATE_OUTSIDE:
             tau = self._push_back(state, J, tau.copy(), kinds, details)
         tau, torque_hit, rate_hit = self._limit(tau, state.tau_J_d)
