@@ -32,7 +32,7 @@ from pbhw.control.trajectory import min_jerk_profile
 from pbhw.control.workspace import R_O_EE_DOWN, start_configuration
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.evaluation.trial_log import TrialLogWriter, read_trial
-from pbhw.policy.dmp import Demonstration
+from pbhw.policy.demonstration import Demonstration
 from pbhw.rig import Rig, open_rig
 from pbhw.samples import FloatArray, RobotState
 from pbhw.sensing.blending_state import ENTRIES, SIZES, BlendingState

@@ -11,7 +11,7 @@ laterally the measured ÿ — with a stiffer spring (:data:`CONTACT_ALPHA_Z`) th
 lateral position (see :meth:`pbhw.learning.demonstrator.RecordedDemonstration.action` for why). Goals
 (b_g, f_g, p_g) are the mean over the demonstrations of the value at the tick that ended the
 skill (for contact the touch tick); invalid samples are held / neutralised exactly as the
-closed loop does (:class:`pbhw.policy.dmp.FeatureHold`, :meth:`pbhw.policy.dmp.DMP.demo_phi`). Reach and
+closed loop does (:class:`pbhw.policy.feature_hold.FeatureHold`, :meth:`pbhw.policy.dmp.DMP.demo_phi`). Reach and
 adjust are goal-relative: their distance feature moves the attractor to the sensed target
 (:mod:`pbhw.policy.dmp`).
 
@@ -34,7 +34,9 @@ from pbhw.learning.demonstrator import (
     RecordedDemonstration,
     task_skills,
 )
-from pbhw.policy.dmp import DMP, SKILLS, Demonstration, Skill
+from pbhw.policy.demonstration import Demonstration
+from pbhw.policy.dmp import DMP
+from pbhw.policy.skill_spec import SKILLS, Skill
 
 POLICY_PERIOD_S = 0.01
 """Default policy step [s] (the sim's force-feature rate, 100 Hz)."""
@@ -101,7 +103,7 @@ def fit_skill(
     """One DMP for ``skill`` by ridge regression over ``demos`` (see the module docstring).
 
     Args:
-        skill: Skill name (``pbhw.policy.dmp.SKILLS``) or spec.
+        skill: Skill name (``pbhw.policy.skill_spec.SKILLS``) or spec.
         demos: The skill's demonstrations (from :func:`skill_demonstrations`).
         ridge: Relative Tikhonov coefficient of :meth:`DMP.fit`.
         n_basis: Gaussian bases K.

@@ -45,7 +45,7 @@ from pbhw.errors import ConfigError
 from pbhw.learning.reps import REPS
 from pbhw.learning.training_curve import TrainingCurve, read_checkpoint, write_checkpoint
 from pbhw.learning.training_episode import EpisodeResult, EpisodeRunner
-from pbhw.policy.dmp import Demonstration
+from pbhw.policy.demonstration import Demonstration
 from pbhw.policy.interface import Policy, PolicyAction, PolicyContext
 from pbhw.policy.skill_sequence_policy import SkillSequencePolicy
 from pbhw.policy.skill_set import SkillSet

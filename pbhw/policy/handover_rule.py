@@ -18,7 +18,7 @@ Each skill hands over to the next on what s_t shows, not on the clock:
   the force: contact's DMP does not reach the touch within its demonstrated duration, so the
   final skill of every faster chain starts before the touch (see :class:`HandoverRuleConfig`).
   The breaker's press, started above the rocker this way, ends at a depth below the sensed
-  rocker (its d^n target feature, :data:`pbhw.policy.dmp.TURN_BREAKER`).
+  rocker (its d^n target feature, :data:`pbhw.policy.skill_spec.TURN_BREAKER`).
 
 The ratios move to the skill due with time constant ``ramp_s`` (per policy step), so a hand-over
 is a short blend, not a jump in the commanded acceleration. The state is read raw (a lost d^n hands

@@ -19,8 +19,9 @@ import numpy as np
 
 from pbhw.policy.blend_policy import BlendPolicy, read_policy_file
 from pbhw.policy.blending import TimeBlendingStrategy
-from pbhw.policy.dmp import D_SCALE_M, DMP, DMP_FORMAT, F_SCALE_N, HOLD_S, ONE, PX_SCALE, Feature, Skill
+from pbhw.policy.dmp import DMP, DMP_FORMAT
 from pbhw.policy.interface import PolicyArtifactError, check_artifact_metadata, register_loader
+from pbhw.policy.skill_spec import D_SCALE_M, F_SCALE_N, HOLD_S, ONE, PX_SCALE, Feature, Skill
 
 __all__ = ["METHOD", "SKILL_NAME", "load_no_blend_policy", "monolithic_skill", "no_blend_policy", "policy_state_dict"]
 
@@ -51,7 +52,7 @@ def no_blend_policy(task: str, dmp: DMP) -> BlendPolicy:
 
 def _dmp_from_state(state: Mapping[str, Any], where: str) -> DMP:
     """The monolithic DMP from :meth:`DMP.state_dict` plus its ``duration_s`` (its skill is
-    not one of the shared :data:`pbhw.policy.dmp.SKILLS`, so :meth:`DMP.from_state_dict` cannot
+    not one of the shared :data:`pbhw.policy.skill_spec.SKILLS`, so :meth:`DMP.from_state_dict` cannot
     resolve it)."""
     if state.get("format") != DMP_FORMAT or state.get("skill") != SKILL_NAME:
         raise PolicyArtifactError(f"{where}: expected a {SKILL_NAME!r} DMP, got {state.get('skill')!r}")

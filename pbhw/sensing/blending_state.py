@@ -144,7 +144,7 @@ class TargetHold:
     """s_t with each lost target held where it was last seen, as the skills see it.
 
     A DMP holds a lost d^f / d^n as the sensed target's position in the base frame
-    (:class:`pbhw.policy.dmp.FeatureHold`: the objects are static, the arm's position is known), so
+    (:class:`pbhw.policy.feature_hold.FeatureHold`: the objects are static, the arm's position is known), so
     its reach keeps driving to a knob whose centre has left the finger camera's view. A state
     strategy that saw the loss itself would learn *when* each object's far part leaves the
     view (on the cap, only after reach; on the dial, during reach), not the hand-over. Through

@@ -26,10 +26,12 @@ from pbhw.learning.skill_refinement import (
     refine_skill,
 )
 from pbhw.learning.training_episode import EpisodeResult, EpisodeRunner
-from pbhw.policy.dmp import DMP, SKILLS, Demonstration
+from pbhw.policy.demonstration import Demonstration
+from pbhw.policy.dmp import DMP
 from pbhw.policy.interface import PolicyAction, PolicyArtifactError, PolicyContext, load_policy
 from pbhw.policy.skill_sequence_policy import SkillSequencePolicy, baseline1, save_baseline
 from pbhw.policy.skill_set import SkillSet, SkillSetError, load_skills
+from pbhw.policy.skill_spec import SKILLS
 from pbhw.samples import RobotState
 from pbhw.sensing.blending_state import SIZES, BlendingState, Entry
 

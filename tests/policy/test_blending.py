@@ -405,7 +405,8 @@ def test_policy_rejects_wrong_number_of_primitives() -> None:
 def test_dmp_adapter_satisfies_protocol() -> None:
     """:class:`DMPPrimitive` over the real DMP: x / y0 go to the DMP's state, φ from s_t."""
     dmp_mod = pytest.importorskip("pbhw.policy.dmp")
-    dmp = dmp_mod.DMP(dmp_mod.SKILLS["contact"])
+    skills = pytest.importorskip("pbhw.policy.skill_spec").SKILLS
+    dmp = dmp_mod.DMP(skills["contact"])
     dmp.reset(np.zeros(3))
     prim = DMPPrimitive(dmp)
     assert isinstance(prim, BlendablePrimitive)

@@ -7,18 +7,10 @@ import pytest
 
 from pbhw.control.trajectory import min_jerk_basis
 from pbhw.errors import ConfigError
-from pbhw.policy.dmp import (
-    ATTRACTOR_GAIN,
-    CONTACT,
-    DMP,
-    REACH,
-    SKILLS,
-    TURN_BREAKER,
-    Demonstration,
-    DMPState,
-    FeatureHold,
-    Skill,
-)
+from pbhw.policy.demonstration import Demonstration
+from pbhw.policy.dmp import ATTRACTOR_GAIN, DMP, DMPState
+from pbhw.policy.feature_hold import FeatureHold
+from pbhw.policy.skill_spec import CONTACT, REACH, SKILLS, TURN_BREAKER, Skill
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import SIZES, BlendingState, Entry
 
