@@ -1,8 +1,8 @@
 """Soft Actor-Critic (Haarnoja et al. 2018, with automatic entropy temperature) for the
 state-dependent blending strategy (paper section III-D).
 
-* Actor: :class:`pbhw.policy.blending.BlendActor`, a tanh-squashed Gaussian over R^M (M primitives);
-  its deterministic mode is :class:`pbhw.policy.blending.StateBlendingStrategy`.
+* Actor: :class:`pbhw.policy.state_blending.BlendActor`, a tanh-squashed Gaussian over R^M (M primitives);
+  its deterministic mode is :class:`pbhw.policy.state_blending.StateBlendingStrategy`.
 * Critics: twin Q networks Q_i(s, a) (two hidden layers of 256, ReLU) with Polyak-averaged
   target copies; the soft target is r + γ(1 − done)(min_i Q'_i(s', a') − α log π(a'|s')).
 * Temperature: α = exp(log α), tuned so the policy's entropy tracks ``target_entropy``
@@ -37,13 +37,9 @@ import torch
 from torch import nn
 
 from pbhw.errors import InvalidArgumentError
-from pbhw.policy.blending import (
-    DEFAULT_LOGIT_SCALE,
-    BlendActor,
-    BlendingCheckpointError,
-    StateBlendingStrategy,
-    action_to_ratios,
-)
+from pbhw.policy.blending import DEFAULT_LOGIT_SCALE, action_to_ratios
+from pbhw.policy.blending_checkpoint import BlendingCheckpointError
+from pbhw.policy.state_blending import BlendActor, StateBlendingStrategy
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import AblationMask
 

@@ -31,9 +31,11 @@ from pbhw.learning.training_curve import TrainingCurve
 from pbhw.learning.training_episode import EpisodeResult, EpisodeRunner
 from pbhw.learning.trial_blend_env import TrialBlendEnv, ratios_to_action
 from pbhw.policy.blend_policy import BlendPolicy
-from pbhw.policy.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy
+from pbhw.policy.blending import BlendingStrategy
 from pbhw.policy.dmp import DMP
 from pbhw.policy.handover_rule import HandoverRuleConfig
+from pbhw.policy.state_blending import StateBlendingStrategy
+from pbhw.policy.time_blending import TimeBlendingStrategy
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import AblationMask, BlendingState
 

@@ -22,8 +22,8 @@ from pbhw.learning.blend_training import Progress, TrainedBlend, no_progress, ru
 from pbhw.learning.reps import REPS
 from pbhw.learning.training_episode import EpisodeRunner
 from pbhw.policy.blend_policy import BlendPolicy
-from pbhw.policy.blending import TimeBlendingStrategy
 from pbhw.policy.dmp import DMP
+from pbhw.policy.time_blending import TimeBlendingStrategy
 from pbhw.samples import FloatArray
 
 

@@ -3,7 +3,8 @@
 
 A :class:`BlendPolicy` holds the task's skill DMPs (reach, adjust, contact, final skill; each a
 :class:`pbhw.policy.dmp.DMP` adapted by :class:`pbhw.policy.blending.DMPPrimitive`) and a blending strategy
-(:class:`~pbhw.policy.blending.TimeBlendingStrategy` or :class:`~pbhw.policy.blending.StateBlendingStrategy`)
+(:class:`~pbhw.policy.time_blending.TimeBlendingStrategy` or
+:class:`~pbhw.policy.state_blending.StateBlendingStrategy`)
 inside a :class:`~pbhw.policy.blending.BlendedPolicy` (eq. 3 with the eq. 6–7 updates). Each policy
 step it takes the end-effector position y from ``O_T_EE`` and its velocity ẏ as the backward
 difference of y over the policy step (the runner calls :meth:`BlendPolicy.act` at a fixed
@@ -36,14 +37,7 @@ import numpy as np
 import torch
 
 from pbhw.durable_file import write_durably
-from pbhw.policy.blending import (
-    BlendActor,
-    BlendedPolicy,
-    BlendingStrategy,
-    DMPPrimitive,
-    StateBlendingStrategy,
-    TimeBlendingStrategy,
-)
+from pbhw.policy.blending import BlendedPolicy, BlendingStrategy, DMPPrimitive
 from pbhw.policy.dmp import DMP
 from pbhw.policy.interface import (
     ARTIFACT_FORMAT,
@@ -53,6 +47,8 @@ from pbhw.policy.interface import (
     check_artifact_metadata,
     register_loader,
 )
+from pbhw.policy.state_blending import BlendActor, StateBlendingStrategy
+from pbhw.policy.time_blending import TimeBlendingStrategy
 from pbhw.samples import FloatArray, RobotState
 from pbhw.sensing.blending_state import AblationMask, BlendingState
 

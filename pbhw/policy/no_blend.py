@@ -4,7 +4,7 @@ motion, with all sensor features (:func:`monolithic_skill`).
 φ = [d^f (target, 3), 1, b_g^f − b_c^f (4), b_g^n − b_c^n (4), f_g − f_c (3), p_g − p_c (2)]
 
 It is a :class:`pbhw.policy.blend_policy.BlendPolicy` with one primitive and a constant ratio (a
-one-primitive :class:`~pbhw.policy.blending.TimeBlendingStrategy`: softmax of one logit is 1), so
+one-primitive :class:`~pbhw.policy.time_blending.TimeBlendingStrategy`: softmax of one logit is 1), so
 eq. 6 advances its phase by exp(−τΔt) and eq. 7 keeps its start: a plain DMP. Artifacts have the
 blend-policy format with method ``no-blend``; its training is :mod:`pbhw.learning.no_blend_training`.
 """
@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from pbhw.policy.blend_policy import BlendPolicy, read_policy_file
-from pbhw.policy.blending import TimeBlendingStrategy
 from pbhw.policy.dmp import DMP, DMP_FORMAT
 from pbhw.policy.interface import PolicyArtifactError, check_artifact_metadata, register_loader
 from pbhw.policy.skill_spec import D_SCALE_M, F_SCALE_N, HOLD_S, ONE, PX_SCALE, Feature, Skill
+from pbhw.policy.time_blending import TimeBlendingStrategy
 
 __all__ = ["METHOD", "SKILL_NAME", "load_no_blend_policy", "monolithic_skill", "no_blend_policy", "policy_state_dict"]
 

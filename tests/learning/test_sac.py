@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from pbhw.learning.sac import SAC, ReplayBuffer, SACConfig
-from pbhw.policy.blending import BlendingCheckpointError, StateBlendingStrategy
+from pbhw.policy.blending_checkpoint import BlendingCheckpointError
+from pbhw.policy.state_blending import StateBlendingStrategy
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import AblationMask
 

@@ -20,11 +20,13 @@ from pbhw.learning.time_blend_training import TimeBlendConfig, sequential_theta,
 from pbhw.learning.training_episode import EpisodeRunner, RewardConfig
 from pbhw.learning.trial_blend_env import ratios_to_action
 from pbhw.policy.blend_policy import BlendPolicy, write_artifact
-from pbhw.policy.blending import BlendingStrategy, StateBlendingStrategy, TimeBlendingStrategy, softmax
+from pbhw.policy.blending import BlendingStrategy, softmax
 from pbhw.policy.dmp import DMP
 from pbhw.policy.interface import Policy, PolicyArtifactError, PolicyContext, load_policy
 from pbhw.policy.no_blend import monolithic_skill, no_blend_policy, policy_state_dict
 from pbhw.policy.skill_spec import SKILLS
+from pbhw.policy.state_blending import StateBlendingStrategy
+from pbhw.policy.time_blending import TimeBlendingStrategy
 from pbhw.samples import RobotState
 from pbhw.sensing.blending_state import BlendingState, Entry
 from pbhw.tasks import task_skills

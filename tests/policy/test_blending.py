@@ -14,15 +14,15 @@ from pbhw.errors import ConfigError
 from pbhw.policy.blending import (
     BlendablePrimitive,
     BlendedPolicy,
-    BlendingCheckpointError,
     BlendingStrategy,
     DMPPrimitive,
-    StateBlendingStrategy,
-    TimeBlendingStrategy,
     action_to_ratios,
     softmax,
     update_primitives,
 )
+from pbhw.policy.blending_checkpoint import BlendingCheckpointError
+from pbhw.policy.state_blending import StateBlendingStrategy
+from pbhw.policy.time_blending import TimeBlendingStrategy
 from pbhw.samples import FloatArray
 from pbhw.sensing.blending_state import AblationMask, BlendingState, BlendObservation, Entry, TargetHold
 
