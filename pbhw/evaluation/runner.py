@@ -38,14 +38,8 @@ from typing import Any, Protocol
 from pbhw.config import check
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.evaluation.manifest import MAX_TRIALS, EvalConfig, InjectedFault, RunDir
-from pbhw.evaluation.protocol import (
-    ProtocolConfig,
-    TrialInterruptedError,
-    TrialRecord,
-    TrialSpec,
-    run_sim_trial,
-    run_trial,
-)
+from pbhw.evaluation.protocol import ProtocolConfig, TrialInterruptedError, TrialRecord, TrialSpec
+from pbhw.evaluation.trial_runner import run_sim_trial, run_trial
 from pbhw.policy.interface import PAPER_METHODS, artifact_paths, check_method, default_policies_dir, load_policy
 from pbhw.provenance import source_digest
 from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, FaultConfig

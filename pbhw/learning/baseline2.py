@@ -2,7 +2,7 @@
 (:class:`pbhw.policy.skill_sequence_policy.SkillSequencePolicy`) on the episode return.
 
 Training and evaluation share one trial loop: :class:`pbhw.learning.training_episode.EpisodeRunner`
-runs :class:`pbhw.evaluation.protocol.TrialRunner` (start in the cube, reset check, policy phase,
+runs :class:`pbhw.evaluation.trial_runner.TrialRunner` (start in the cube, reset check, policy phase,
 retract) with the policy object in hand, exactly what ``pbhw eval`` runs from the artifact.
 """
 

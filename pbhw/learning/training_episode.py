@@ -2,7 +2,7 @@
 
 Every training episode of every learned method is one trial of :mod:`pbhw.evaluation.protocol`
 (seeded start in the start cube, safe move, reset check, the policy until success is held or
-the time limit, retract), run by the same :class:`~pbhw.evaluation.protocol.TrialRunner` on a fresh
+the time limit, retract), run by the same :class:`~pbhw.evaluation.trial_runner.TrialRunner` on a fresh
 sim rig seeded for it, so what is trained is exactly what is evaluated. Training starts are
 drawn with run seed ``TRAIN_SEED_OFFSET + seed``, disjoint from the evaluation's (run seed 0 by
 default): a policy is never scored on a start it was trained on.
@@ -47,9 +47,9 @@ from pbhw.evaluation.protocol import (
     ProtocolConfig,
     TrialInterruptedError,
     TrialRecord,
-    TrialRunner,
     TrialSpec,
 )
+from pbhw.evaluation.trial_runner import TrialRunner
 from pbhw.policy.interface import Policy
 from pbhw.samples import RewardSample
 from pbhw.tasks import SUCCESS_THRESHOLD, reward_progress

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from pbhw.errors import ConfigError
-from pbhw.evaluation.protocol import TrialRunner, TrialSpec
+from pbhw.evaluation.protocol import TrialSpec
+from pbhw.evaluation.trial_runner import TrialRunner
 from pbhw.learning.demonstrator import RecordedDemonstration, load_demonstrations, press_point, record_demonstrations
 from pbhw.learning.skill_fitting import (
     fit_skill,
