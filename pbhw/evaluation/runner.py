@@ -14,33 +14,35 @@ For every task x method x ablation it runs ``trials`` trials of the protocol
 * **Interrupts**: Ctrl-C (or SIGTERM) sets a stop flag every running trial checks each tick; the arm is
   braked through the safety layer, the interrupted trial is not recorded, and
   :class:`EvalInterruptedError` is raised; ``--resume DIR`` continues the run.
+
+The run's inputs and their digests: :mod:`pbhw.evaluation.run_inputs`; running the trials (in
+this process, worker processes or on Ray, and the interrupts): :mod:`pbhw.evaluation.trial_dispatch`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import json
 import logging
-import multiprocessing
 import os
-import signal
-import sys
-import threading
 import time
-from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from pbhw.config import check
 from pbhw.errors import ConfigError, PbhwError
 from pbhw.evaluation.manifest import MAX_TRIALS, EvalConfig, InjectedFault, RunDir
-from pbhw.evaluation.protocol import ProtocolConfig, TrialInterruptedError, TrialRecord, TrialSpec
-from pbhw.evaluation.trial_runner import run_sim_trial, run_trial
-from pbhw.policy.interface import PAPER_METHODS, artifact_paths, check_method, default_policies_dir, load_policy
+from pbhw.evaluation.protocol import ProtocolConfig, TrialRecord, TrialSpec
+from pbhw.evaluation.run_inputs import (
+    calibration_digests,
+    check_inputs_unchanged,
+    check_policies,
+    policy_digests,
+    resolved_rig_config,
+    rig_digest,
+)
+from pbhw.evaluation.trial_dispatch import quiet_safety_log, run_trials
+from pbhw.policy.interface import PAPER_METHODS, check_method
 from pbhw.provenance import source_digest
 from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, FaultConfig
 from pbhw.sensing.blending_state import AblationMask
@@ -84,12 +86,6 @@ class EvalSummary:
     files: dict[str, Path]
     ran: int
     wall_s: float
-
-
-class StopFlag(Protocol):
-    def is_set(self) -> bool: ...
-
-    def set(self) -> None: ...
 
 
 FAULT_SYNTAX = "TRIAL:DEVICE:KIND[:START_S[:DURATION_S]][:probability=P][:delay_s=D]"
@@ -204,264 +200,16 @@ def make_config(
         policies_dir=policies_dir,
         calibration_dir=calibration_dir,
         policy_digests=policy_digests(task_list, method_list, policies_dir),
-        rig_digest=_digest(json.dumps(rig_json, sort_keys=True).encode()),
+        rig_digest=rig_digest(rig_json),
         calibration_digests=calibration_digests(calibration_dir),
         code_digest=source_digest(),
     )
-
-
-def _digest(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()[:16]
-
-
-def resolved_rig_config(rig: str, tasks: tuple[str, ...], faults: tuple[InjectedFault, ...] = ()) -> dict[str, Any]:
-    """The rig config a run's trials use (``rig`` resolved and validated, as a JSON-able dict),
-    after checking it for every task with the injected faults applied (what each trial does)."""
-    from pbhw.rig import check_rig_config, resolve_config
-
-    config = resolve_config(rig)
-    fault_configs = tuple(f.fault for f in faults)
-    for task in tasks:
-        trial_config = config.replace(task=task, faults=tuple(config.faults) + fault_configs)
-        check_rig_config(trial_config)
-    plain: dict[str, Any] = json.loads(json.dumps(dataclasses.asdict(config)))  # as the manifest holds it
-    return plain
-
-
-def calibration_digests(calibration_dir: str | None) -> tuple[tuple[str, str], ...]:
-    """``(file name, sha256 prefix)`` of every file in the calibration folder (sorted)."""
-    if calibration_dir is None:
-        return ()
-    folder = Path(calibration_dir)
-    if not folder.is_dir():
-        raise ConfigError("calibration", f"{folder} is not a folder of calibration files")
-    return tuple((p.name, _digest(p.read_bytes())) for p in sorted(folder.iterdir()) if p.is_file())
-
-
-def policy_digests(
-    tasks: tuple[str, ...], methods: tuple[str, ...], policies_dir: str | None
-) -> tuple[tuple[str, str], ...]:
-    """``("method/task", sha256 prefix)`` of every existing policy artifact of the run (a missing
-    one is reported by :func:`check_policies`; ``scripted`` has none)."""
-    base = policies_dir or default_policies_dir()
-    out = []
-    for task in tasks:
-        for method in methods:
-            artifact, _ = artifact_paths(base, method, task)
-            if method in PAPER_METHODS and artifact.is_file():
-                out.append((f"{method}/{task}", hashlib.sha256(artifact.read_bytes()).hexdigest()[:16]))
-    return tuple(out)
-
-
-def check_inputs_unchanged(run: RunDir, where: str | Path) -> None:
-    """Refuse to resume a run whose inputs changed since it started: the rig config's contents,
-    the calibration files, the policy artifacts or the source code. The error names each."""
-    config = run.config
-    now = dataclasses.replace(
-        config,
-        policy_digests=policy_digests(config.tasks, config.methods, config.policies_dir),
-        rig_digest=_digest(json.dumps(resolved_rig_config(config.rig, ()), sort_keys=True).encode()),
-        calibration_digests=calibration_digests(config.calibration_dir),
-        code_digest=source_digest(),
-    )
-    differences = []
-    if now.rig_digest != config.rig_digest:
-        keys = _changed_keys(run.rig_config, resolved_rig_config(config.rig, ()))
-        differences.append(f"the rig config {config.rig} ({', '.join(keys) or 'contents'})")
-    for what, old, new in (
-        ("calibration files", config.calibration_digests, now.calibration_digests),
-        ("policy artifacts", config.policy_digests, now.policy_digests),
-    ):
-        before, after = dict(old), dict(new)
-        changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
-        if changed:
-            differences.append(f"the {what} ({', '.join(changed)})")
-    if now.code_digest != config.code_digest:
-        differences.append(f"the pbhw source code (the run started at commit {run.commit})")
-    if differences:
-        raise ConfigError(
-            "resume",
-            f"{where}: changed since the run started: {'; '.join(differences)}. Its finished trials belong to "
-            "the old inputs: start a new run (another --out), or restore them to resume",
-        )
-
-
-def _changed_keys(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested dicts, with old -> new values."""
-    out = []
-    for key in sorted(old.keys() | new.keys()):
-        a, b = old.get(key), new.get(key)
-        path = f"{prefix}{key}"
-        if isinstance(a, dict) and isinstance(b, dict):
-            out.extend(_changed_keys(a, b, path + "."))
-        elif a != b:
-            out.append(f"{path} {a!r} -> {b!r}")
-    return out
-
-
-def check_policies(config: EvalConfig) -> None:
-    """Load every (method, task) policy once, so a missing or mismatched artifact is reported
-    before any trial runs."""
-    for task in config.tasks:
-        for method in config.methods:
-            load_policy(method, task, config.policies_dir)
 
 
 def _rig_kind(config: EvalConfig) -> str:
     from pbhw.rig import resolve_config
 
     return resolve_config(config.rig).kind
-
-
-def _quiet_safety_log() -> None:
-    """Safety interventions go to the trial logs; keep them off the terminal during a run."""
-    logging.getLogger("pbhw.control.safety").setLevel(logging.ERROR)
-
-
-# -- workers ----------------------------------------------------------------------------------
-
-_WORKER_STOP: Any = None
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Linux: SIGKILL this worker when the main process dies (e.g. it was SIGKILLed), so an
-    orphaned worker never finishes a trial behind the back of the run that resumes it."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    PR_SET_PDEATHSIG = 1
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-    if os.getppid() != parent_pid:  # the parent died before the request took effect
-        os._exit(1)
-
-
-def _worker_init(stop: Any, parent_pid: int) -> None:
-    """Worker process setup: the main process decides about Ctrl-C and sets ``stop``."""
-    global _WORKER_STOP
-    _die_with_parent(parent_pid)
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
-    _quiet_safety_log()
-    _WORKER_STOP = stop
-
-
-def _worker_trial(spec: TrialSpec) -> TrialRecord | None:
-    """The trial function in a worker: None when interrupted (nothing recorded)."""
-    try:
-        return run_sim_trial(spec, _WORKER_STOP)
-    except TrialInterruptedError:
-        return None
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""Signals that stop a run as Ctrl-C does: braking the arm, the interrupted trial not recorded."""
-
-
-@contextmanager
-def _sigint_sets(stop: StopFlag) -> Iterator[None]:
-    """While inside, Ctrl-C or SIGTERM sets ``stop`` (a second one raises KeyboardInterrupt)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        if stop.is_set():
-            raise KeyboardInterrupt
-        stop.set()
-        name = signal.Signals(signum).name
-        print(f"\npbhw eval: {name}: stopping (braking the arm); Ctrl-C again to force", file=sys.stderr)
-
-    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
-ProgressFn = Callable[[TrialRecord], None]
-
-
-def _run_local(specs: list[TrialSpec], stop: threading.Event, on_done: ProgressFn, bench: bool,
-               config: EvalConfig) -> bool:  # fmt: skip
-    """In this process; returns False when interrupted."""
-    if not bench:
-        for spec in specs:
-            try:
-                on_done(run_sim_trial(spec, stop))
-            except TrialInterruptedError:
-                return False
-        return True
-    from pbhw.rig import open_rig
-
-    with open_rig(config.rig) as rig:
-        for spec in specs:
-            rig_task = rig.config.task
-            if rig_task != spec.task:
-                raise PbhwError(f"the bench rig is set up for task {rig_task!r}; run --task {rig_task} on it")
-            try:
-                record = run_trial(rig, spec, None, stop)
-            except TrialInterruptedError:
-                return False
-            on_done(record)
-            if not record.arm_recovered:
-                raise PbhwError(
-                    f"trial {spec.key}: the arm could not be recovered ({record.detail}); bring it back by hand "
-                    f"(Desk: unlock, clear the error, free it from contact), then continue with "
-                    f"`pbhw eval --resume {Path(spec.log_path).parents[4]}`"
-                )
-    return True
-
-
-def _run_pool(specs: list[TrialSpec], workers: int, on_done: ProgressFn) -> bool:
-    ctx = multiprocessing.get_context("spawn")
-    stop = ctx.Event()
-    interrupted = False
-    with _sigint_sets(stop), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                                 initargs=(stop, os.getpid())) as pool:  # fmt: skip
-        pending: set[Future[TrialRecord | None]] = set()
-        queue = list(specs)
-        while queue or pending:
-            while queue and len(pending) < workers and not stop.is_set():
-                pending.add(pool.submit(_worker_trial, queue.pop(0)))
-            if not pending:
-                break
-            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            for fut in done:
-                record = fut.result()
-                if record is None:
-                    interrupted = True
-                else:
-                    on_done(record)
-            if stop.is_set():
-                queue.clear()
-                interrupted = True
-    return not interrupted
-
-
-def _run_ray(specs: list[TrialSpec], address: str, on_done: ProgressFn) -> bool:
-    try:
-        import ray
-    except ImportError:
-        raise PbhwError("--ray needs Ray, which is not installed: pip install 'ray[default]'") from None
-    ray.init(address=address, ignore_reinit_error=True)
-    remote = ray.remote(_worker_trial)
-    refs = [remote.remote(spec) for spec in specs]
-    interrupted = False
-    try:
-        while refs:
-            done, refs = ray.wait(refs, num_returns=1)
-            record = ray.get(done[0])
-            if record is None:
-                interrupted = True
-            else:
-                on_done(record)
-    except KeyboardInterrupt:
-        for ref in refs:
-            ray.cancel(ref)
-        return False
-    return not interrupted
 
 
 class _Progress:
@@ -520,6 +268,64 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def _reopen(resume: str | Path, config: EvalConfig | None) -> RunDir:
+    """The run directory ``resume`` to continue; ``config``, if given, must be its run, and the
+    run's inputs must not have changed since it started."""
+    from pbhw.evaluation.manifest import RunDirError
+
+    run = RunDir.open(Path(resume))
+    if config is not None and config.fingerprint != run.config.fingerprint:
+        raise RunDirError(f"{resume} holds a different run than the options given; resume it without them")
+    check_inputs_unchanged(run, resume)
+    return run
+
+
+def _placement(config: EvalConfig, workers: int | None, ray_address: str | None) -> tuple[bool, int]:
+    """Whether the run is on the bench rig, and the worker processes it runs its trials in
+    (``workers`` None: one per CPU on the sim rig; the bench runs one trial at a time)."""
+    bench = _rig_kind(config) != "sim"
+    if workers is None:
+        workers = 1 if bench else default_workers()
+    if bench and (workers > 1 or ray_address):
+        raise ConfigError("workers", "the bench rig runs one trial at a time (no --workers/--ray)")
+    return bench, workers
+
+
+def _trials_left(
+    run: RunDir, config: EvalConfig, quiet: bool, print_fn: Callable[[str], None]
+) -> tuple[list[TrialSpec], set[str], list[TrialSpec], int]:
+    """The run's trials, the keys of those finished before (a log that fails its check is set
+    aside, reported, and redone), those still to run, and the successes among the finished."""
+    from pbhw.evaluation.trial_log import read_trial
+
+    before = len(run.set_aside)
+    done = run.completed()
+    for aside in run.set_aside[before:]:
+        print_fn(f"pbhw eval: {aside.key}: {aside.reason}; moved to {aside.moved_to}, to be redone")
+    specs = config.specs(run.path)
+    todo = [s for s in specs if s.key not in done]
+    successes = sum(bool(read_trial(s.log_path)["attrs"]["success"]) for s in specs if s.key in done)
+    if done and not quiet:
+        print_fn(f"pbhw eval: resuming {run.path}: {len(done)}/{len(specs)} trials kept, {len(todo)} to run")
+    return specs, done, todo, successes
+
+
+def _print_rows(
+    rows: list[dict[str, Any]], files: dict[str, Path], wall_s: float, print_fn: Callable[[str], None]
+) -> None:
+    """The terminal summary: each results.json row (successes, Wilson interval, durations [s]),
+    then the files written and the wall time ``wall_s`` [s]."""
+    for r in rows:
+        lo, hi = r["wilson95"]
+        ok_s = r["success_duration_mean_s"]
+        print_fn(
+            f"{r['task']:>12} {r['method']:>11} {r['ablation']:>8}: {r['successes']}/{r['trials']} "
+            f"[{lo:.2f}, {hi:.2f}]  duration {r['duration_mean_s']:.2f} ± {r['duration_std_s']:.2f} s"
+            + ("" if ok_s is None else f", {ok_s:.2f} s over successes")
+        )
+    print_fn(f"wrote {files['results']}, {files['report']} and {len(files) - 2} plots ({wall_s:.1f} s)")
+
+
 def run_evaluation(
     config: EvalConfig | None = None,
     out_dir: str | Path | None = None,
@@ -546,43 +352,26 @@ def run_evaluation(
     Raises:
         EvalInterruptedError: Ctrl-C; the run directory can be resumed.
     """
-    from pbhw.evaluation.manifest import RunDirError
     from pbhw.evaluation.report import write_all
-    from pbhw.evaluation.trial_log import read_trial
 
     if workers is not None and workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {workers}")
     if not logging.getLogger().isEnabledFor(logging.DEBUG):
-        _quiet_safety_log()
+        quiet_safety_log()
     created = False
     if resume is not None:
-        run = RunDir.open(Path(resume))
-        if config is not None and config.fingerprint != run.config.fingerprint:
-            raise RunDirError(f"{resume} holds a different run than the options given; resume it without them")
-        check_inputs_unchanged(run, resume)
+        run = _reopen(resume, config)
         config = run.config
     else:
         if config is None or out_dir is None:
             raise ConfigError("out", "a new run needs a config and an output directory")
     check_policies(config)
-    bench = _rig_kind(config) != "sim"
-    if workers is None:
-        workers = 1 if bench else default_workers()
-    if bench and (workers > 1 or ray_address):
-        raise ConfigError("workers", "the bench rig runs one trial at a time (no --workers/--ray)")
+    bench, workers = _placement(config, workers, ray_address)
     if resume is None:
         assert out_dir is not None
         run = RunDir.create(Path(out_dir), config, rig_config=resolved_rig_config(config.rig, ()))
         created = True
-    before = len(run.set_aside)
-    done = run.completed()
-    for aside in run.set_aside[before:]:
-        print_fn(f"pbhw eval: {aside.key}: {aside.reason}; moved to {aside.moved_to}, to be redone")
-    specs = config.specs(run.path)
-    todo = [s for s in specs if s.key not in done]
-    successes = sum(bool(read_trial(s.log_path)["attrs"]["success"]) for s in specs if s.key in done)
-    if done and not quiet:
-        print_fn(f"pbhw eval: resuming {run.path}: {len(done)}/{len(specs)} trials kept, {len(todo)} to run")
+    specs, done, todo, successes = _trials_left(run, config, quiet, print_fn)
     wall0 = time.perf_counter()
     progress = _Progress(len(specs), len(done), successes, quiet)
 
@@ -592,16 +381,7 @@ def run_evaluation(
 
     try:
         with progress:
-            if not todo:
-                completed = True
-            elif ray_address:
-                completed = _run_ray(todo, ray_address, on_done)
-            elif workers > 1 and not bench:
-                completed = _run_pool(todo, min(workers, len(todo)), on_done)
-            else:
-                stop = threading.Event()
-                with _sigint_sets(stop):
-                    completed = _run_local(todo, stop, on_done, bench, config)
+            completed = run_trials(todo, config, on_done, bench=bench, workers=workers, ray_address=ray_address)
     except BaseException as exc:
         _close_failed_run(run, created, f"failed: {type(exc).__name__}: {exc}")
         raise
@@ -616,13 +396,5 @@ def run_evaluation(
 
     rows = results_rows(run)
     if not quiet:
-        for r in rows:
-            lo, hi = r["wilson95"]
-            ok_s = r["success_duration_mean_s"]
-            print_fn(
-                f"{r['task']:>12} {r['method']:>11} {r['ablation']:>8}: {r['successes']}/{r['trials']} "
-                f"[{lo:.2f}, {hi:.2f}]  duration {r['duration_mean_s']:.2f} ± {r['duration_std_s']:.2f} s"
-                + ("" if ok_s is None else f", {ok_s:.2f} s over successes")
-            )
-        print_fn(f"wrote {files['results']}, {files['report']} and {len(files) - 2} plots ({wall:.1f} s)")
+        _print_rows(rows, files, wall, print_fn)
     return EvalSummary(run.path, rows, files, len(todo), wall)

@@ -259,7 +259,7 @@ its imports, costs seconds; a REPS update's batch takes tens)."""
 
 
 def _pool_init(parent_pid: int) -> None:
-    from pbhw.evaluation.runner import _worker_init
+    from pbhw.evaluation.trial_dispatch import _worker_init
 
     _worker_init(None, parent_pid)  # dies with the trainer; Ctrl-C is the trainer's to handle
 

@@ -22,13 +22,15 @@ import h5py
 import numpy as np
 import pytest
 
-import pbhw.evaluation.runner
+import pbhw.evaluation.run_inputs
+import pbhw.evaluation.trial_dispatch
 from pbhw.cli.main import main
 from pbhw.durable_file import write_text_durably
 from pbhw.errors import ConfigError, StaleDataError
 from pbhw.evaluation.manifest import SET_ASIDE, RunDir, RunDirError
 from pbhw.evaluation.protocol import ProtocolConfig
-from pbhw.evaluation.runner import make_config, parse_fault, resolved_rig_config, run_evaluation
+from pbhw.evaluation.run_inputs import resolved_rig_config
+from pbhw.evaluation.runner import make_config, parse_fault, run_evaluation
 from pbhw.evaluation.trial_log import TrialLogError, read_trial
 from pbhw.rig_config import default_config_path
 
@@ -88,7 +90,7 @@ def test_resume_refuses_edited_calibration_files_and_changed_code(
     with pytest.raises(ConfigError, match=r"the calibration files \(finger_camera\.json\)"):
         run_evaluation(resume=tmp_path / "run", quiet=True)
     (calib / "finger_camera.json").write_text('{"fx": 1}')
-    monkeypatch.setattr(pbhw.evaluation.runner, "source_digest", lambda: "0" * 16)
+    monkeypatch.setattr(pbhw.evaluation.run_inputs, "source_digest", lambda: "0" * 16)
     with pytest.raises(ConfigError, match="the pbhw source code"):
         run_evaluation(resume=tmp_path / "run", quiet=True)
 
@@ -285,7 +287,7 @@ def test_no_run_folder_is_left_by_a_rig_that_does_not_load_or_a_run_that_fails_a
     def fail(*args: object, **kw: object) -> object:
         raise ConfigError("bench.arm.robot_ip", "no robot answers")
 
-    monkeypatch.setattr(pbhw.evaluation.runner, "run_sim_trial", fail)
+    monkeypatch.setattr(pbhw.evaluation.trial_dispatch, "run_sim_trial", fail)
     assert main(["eval", *FAST_ARGS, "--workers", "1", "--out", str(tmp_path / "y")]) == 2
     assert "no robot answers" in capsys.readouterr().err
     assert not (tmp_path / "y").exists()
