@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pbhw.evaluation.manifest import RunDir, ablation_slug, write_json_atomic
+from pbhw.evaluation.manifest import EvalConfig, RunDir, ablation_slug, write_json_atomic
 from pbhw.evaluation.metrics import TrialOutcome, summarize
 from pbhw.evaluation.protocol import PHASES
 from pbhw.evaluation.trial_log import read_trial
@@ -195,20 +195,9 @@ def write_report(run: RunDir, rows: list[dict[str, Any]], plots: list[Path], wal
     return report_path
 
 
-def write_plots(run: RunDir, rows: list[dict[str, Any]], max_trials_plotted: int = 3) -> list[Path]:
-    """The report's figures (PNG, matplotlib's Agg backend); returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out = run.path / "plots"
-    out.mkdir(exist_ok=True)
-    paths: list[Path] = []
-    cfg = run.config
-
-    # Fig. 6 style: success bars per task and method (first ablation), with Wilson intervals.
-    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(cfg.tasks) * max(1, len(cfg.methods)) / 2), 3.2))
+def _success_bars(ax: Any, cfg: EvalConfig, rows: list[dict[str, Any]]) -> None:
+    """Fig. 6 style on ``ax``: success rate bars per task and method (the first ablation), with
+    their 95 % Wilson intervals."""
     width = 0.8 / max(1, len(cfg.methods))
     for j, method in enumerate(cfg.methods):
         xs, ys, err_lo, err_hi = [], [], [], []
@@ -226,6 +215,70 @@ def write_plots(run: RunDir, rows: list[dict[str, Any]], max_trials_plotted: int
     ax.set_ylabel("success rate")
     ax.legend(fontsize=7)
     ax.set_title("success per task and method (95 % Wilson)")
+
+
+def _sensors_ratios(top: Any, bottom: Any, log: dict[str, Any], task: str) -> None:
+    """Fig. 4 style, one trial's column: its sensor values (|f_c| [N], |d^n|, |d^f| [cm], the
+    reward reading) on ``top`` and its blending ratios on ``bottom``, against policy time [s]."""
+    pol, reward = log.get("policy"), log.get("reward")
+    if pol is not None and len(pol["time_s"]):
+        t = pol["time_s"] - pol["time_s"][0]
+        s = pol["s_t"]
+        top.plot(t, np.linalg.norm(s[:, 8:11], axis=1), label="|f_c| [N]")
+        top.plot(t, 100 * np.linalg.norm(s[:, 16:19], axis=1), label="|d^n| [cm]")
+        top.plot(t, 100 * np.linalg.norm(s[:, 13:16], axis=1), label="|d^f| [cm]", alpha=0.7)
+        if reward is not None and len(reward["time_s"]):
+            tr = reward["time_s"] - pol["time_s"][0]
+            sel = tr >= 0
+            top.plot(tr[sel], np.degrees(reward["value"][sel]) / 10 if task != "turn_breaker"
+                     else 10 * reward["value"][sel], label="reward [10 deg]" if task != "turn_breaker"
+                     else "breaker on [x10]")  # fmt: skip
+        names = log["attrs"].get("primitives", [])
+        ratios = pol["ratios"]
+        if ratios.ndim == 2 and ratios.shape[1]:
+            for c in range(ratios.shape[1]):
+                bottom.plot(t, ratios[:, c], label=str(names[c]) if c < len(names) else f"r{c}")
+    a = log["attrs"]
+    top.set_title(f"trial {a['trial']}: {'success' if a['success'] else a['cause']}", fontsize=9)
+    bottom.set_xlabel("policy time [s]")
+    bottom.set_ylim(-0.05, 1.05)
+    top.legend(fontsize=6)
+    bottom.legend(fontsize=6)
+
+
+def _accel_profile(axes: Any, log: dict[str, Any], policy_phase: int) -> None:
+    """One trial's end-effector acceleration [m/s^2] over the policy phase on ``axes`` (x, y, z):
+    finite differences of the measured velocity, low-passed at 10 Hz (none if too short)."""
+    from pbhw.evaluation.metrics import lowpass
+
+    robot = log.get("robot")
+    if robot is None:
+        return
+    sel = robot["phase"] == policy_phase
+    if sel.sum() < 3:
+        return
+    t = robot["time_s"][sel]
+    dt = float(np.median(np.diff(t)))
+    acc = lowpass(np.gradient(lowpass(robot["v_ee_m_s"][sel], dt, 10.0), dt, axis=0), dt, 10.0)
+    for ax_i, axis in enumerate("xyz"):
+        axes[ax_i].plot(t - t[0], acc[:, ax_i], label=f"trial {log['attrs']['trial']}")
+        axes[ax_i].set_ylabel(f"a_{axis} [m/s²]")
+
+
+def write_plots(run: RunDir, rows: list[dict[str, Any]], max_trials_plotted: int = 3) -> list[Path]:
+    """The report's figures (PNG, matplotlib's Agg backend); returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = run.path / "plots"
+    out.mkdir(exist_ok=True)
+    paths: list[Path] = []
+    cfg = run.config
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(cfg.tasks) * max(1, len(cfg.methods)) / 2), 3.2))
+    _success_bars(ax, cfg, rows)
     fig.tight_layout()
     paths.append(out / "success_bars.png")
     fig.savefig(paths[-1], dpi=100)
@@ -238,31 +291,7 @@ def write_plots(run: RunDir, rows: list[dict[str, Any]], max_trials_plotted: int
         # Fig. 4 style: sensor values against blending ratios, per trial.
         fig, axes = plt.subplots(2, len(logs), figsize=(4.0 * len(logs), 5.0), squeeze=False, sharex="col")
         for k, log in enumerate(logs):
-            top, bottom = axes[0][k], axes[1][k]
-            pol, reward = log.get("policy"), log.get("reward")
-            if pol is not None and len(pol["time_s"]):
-                t = pol["time_s"] - pol["time_s"][0]
-                s = pol["s_t"]
-                top.plot(t, np.linalg.norm(s[:, 8:11], axis=1), label="|f_c| [N]")
-                top.plot(t, 100 * np.linalg.norm(s[:, 16:19], axis=1), label="|d^n| [cm]")
-                top.plot(t, 100 * np.linalg.norm(s[:, 13:16], axis=1), label="|d^f| [cm]", alpha=0.7)
-                if reward is not None and len(reward["time_s"]):
-                    tr = reward["time_s"] - pol["time_s"][0]
-                    sel = tr >= 0
-                    top.plot(tr[sel], np.degrees(reward["value"][sel]) / 10 if task != "turn_breaker"
-                             else 10 * reward["value"][sel], label="reward [10 deg]" if task != "turn_breaker"
-                             else "breaker on [x10]")  # fmt: skip
-                names = log["attrs"].get("primitives", [])
-                ratios = pol["ratios"]
-                if ratios.ndim == 2 and ratios.shape[1]:
-                    for c in range(ratios.shape[1]):
-                        bottom.plot(t, ratios[:, c], label=str(names[c]) if c < len(names) else f"r{c}")
-            a = log["attrs"]
-            top.set_title(f"trial {a['trial']}: {'success' if a['success'] else a['cause']}", fontsize=9)
-            bottom.set_xlabel("policy time [s]")
-            bottom.set_ylim(-0.05, 1.05)
-            top.legend(fontsize=6)
-            bottom.legend(fontsize=6)
+            _sensors_ratios(axes[0][k], axes[1][k], log, task)
         axes[0][0].set_ylabel("sensor values")
         axes[1][0].set_ylabel("blending ratio")
         fig.suptitle(f"{task} / {method} / {ablation}: sensors vs blending ratios", fontsize=10)
@@ -272,22 +301,9 @@ def write_plots(run: RunDir, rows: list[dict[str, Any]], max_trials_plotted: int
         plt.close(fig)
 
         # Acceleration profiles of the policy phase (finite differences of the measured velocity).
-        from pbhw.evaluation.metrics import lowpass
-
         fig, axes2 = plt.subplots(3, 1, figsize=(6.0, 5.0), sharex=True)
         for log in logs:
-            robot = log.get("robot")
-            if robot is None:
-                continue
-            sel = robot["phase"] == policy_phase
-            if sel.sum() < 3:
-                continue
-            t = robot["time_s"][sel]
-            dt = float(np.median(np.diff(t)))
-            acc = lowpass(np.gradient(lowpass(robot["v_ee_m_s"][sel], dt, 10.0), dt, axis=0), dt, 10.0)
-            for ax_i, axis in enumerate("xyz"):
-                axes2[ax_i].plot(t - t[0], acc[:, ax_i], label=f"trial {log['attrs']['trial']}")
-                axes2[ax_i].set_ylabel(f"a_{axis} [m/s²]")
+            _accel_profile(axes2, log, policy_phase)
         axes2[-1].set_xlabel("policy time [s]")
         axes2[0].legend(fontsize=6)
         fig.suptitle(f"{task} / {method} / {ablation}: end-effector acceleration", fontsize=10)
