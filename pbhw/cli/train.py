@@ -335,7 +335,8 @@ def _finish(
 def _demonstrations(task: str, args: argparse.Namespace, who: str) -> Any:
     """The task's successful demonstrations in ``out/demonstrations/<task>``, recorded first
     (10, seeded) when there are none."""
-    from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
+    from pbhw.learning.demonstrator import record_demonstrations
+    from pbhw.learning.recorded_demonstration import load_demonstrations
 
     demos_dir = DEMOS_DIR / task
     if not sorted(demos_dir.glob("demo_*.h5")):

@@ -22,7 +22,7 @@ import numpy as np
 
 from pbhw.errors import ConfigError
 from pbhw.learning.blend_training import Progress, TrainedBlend, no_progress, run_reps
-from pbhw.learning.demonstrator import ActionKind, RecordedDemonstration
+from pbhw.learning.recorded_demonstration import ActionKind, RecordedDemonstration
 from pbhw.learning.reps import REPS
 from pbhw.learning.training_episode import EpisodeRunner
 from pbhw.policy.dmp import DMP

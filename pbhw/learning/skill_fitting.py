@@ -8,7 +8,7 @@ acceleration to command (the DMP's output is the desired acceleration handed to 
 in free space the measured ÿ; for the contact skills (contact and the final skill) the
 ``"press"`` action — along z the free-drive equivalent ÿ − Λ⁻¹ f_c (what pushes into the part),
 laterally the measured ÿ — with a stiffer spring (:data:`CONTACT_ALPHA_Z`) that holds the
-lateral position (see :meth:`pbhw.learning.demonstrator.RecordedDemonstration.action` for why). Goals
+lateral position (see :meth:`pbhw.learning.recorded_demonstration.RecordedDemonstration.action` for why). Goals
 (b_g, f_g, p_g) are the mean over the demonstrations of the value at the tick that ended the
 skill (for contact the touch tick); invalid samples are held / neutralised exactly as the
 closed loop does (:class:`pbhw.policy.dmp.FeatureHold`, :meth:`pbhw.policy.dmp.DMP.demo_phi`). Reach and
@@ -29,12 +29,9 @@ from typing import Any
 import numpy as np
 
 from pbhw.errors import ConfigError
-from pbhw.learning.demonstrator import (
-    ActionKind,
-    RecordedDemonstration,
-    task_skills,
-)
+from pbhw.learning.recorded_demonstration import ActionKind, RecordedDemonstration
 from pbhw.policy.dmp import DMP, SKILLS, Demonstration, Skill
+from pbhw.tasks import task_skills
 
 POLICY_PERIOD_S = 0.01
 """Default policy step [s] (the sim's force-feature rate, 100 Hz)."""

@@ -64,7 +64,8 @@ def train_skills(
     """
     import tempfile
 
-    from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
+    from pbhw.learning.demonstrator import record_demonstrations
+    from pbhw.learning.recorded_demonstration import load_demonstrations
     from pbhw.learning.skill_fitting import (
         fit_skill,
         mean_durations,

@@ -12,20 +12,13 @@ import pytest
 
 from pbhw.errors import ConfigError
 from pbhw.evaluation.trial_log import read_trial
-from pbhw.learning.demonstrator import (
-    DemoResult,
-    FreeDriveOperator,
-    PressScript,
-    RecordedDemonstration,
-    Segment,
-    Variation,
-    load_demonstration,
-    record_demonstration,
-    record_demonstrations,
-    task_skills,
-)
+from pbhw.learning.demonstration_operator import FreeDriveOperator
+from pbhw.learning.demonstrator import DemoResult, record_demonstration, record_demonstrations
+from pbhw.learning.recorded_demonstration import RecordedDemonstration, load_demonstration
+from pbhw.learning.scripted_operator import PressScript, Segment, Variation
 from pbhw.rig import open_rig
 from pbhw.sensing.blending_state import ENTRIES, SIZES
+from pbhw.tasks import task_skills
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,9 @@ import pytest
 
 from pbhw.errors import ConfigError
 from pbhw.evaluation.protocol import TrialRunner, TrialSpec
-from pbhw.learning.demonstrator import RecordedDemonstration, load_demonstrations, press_point, record_demonstrations
+from pbhw.learning.demonstrator import record_demonstrations
+from pbhw.learning.recorded_demonstration import RecordedDemonstration, load_demonstrations
+from pbhw.learning.scripted_operator import press_point
 from pbhw.learning.skill_fitting import (
     fit_skill,
     fit_skills,

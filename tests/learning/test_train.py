@@ -287,7 +287,8 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
     faster = functools.partial(TimeBlendConfig, adjust_scale=0.5, contact_scale=0.25)
     monkeypatch.setattr(time_blend_training, "TimeBlendConfig", faster)
     from pbhw.cli import train as train_cli
-    from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
+    from pbhw.learning.demonstrator import record_demonstrations
+    from pbhw.learning.recorded_demonstration import load_demonstrations
     from pbhw.learning.skill_fitting import mean_path_time_s
 
     record_demonstrations(TASK, n=1, seed=11, out_dir=tmp_path / "demos")
