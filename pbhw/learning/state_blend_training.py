@@ -7,19 +7,18 @@ which then drives the teacher's trials), the critics are warmed up on those tran
 the actor held, then SAC runs on its own episodes, each update followed by an imitation step on
 the teacher's data (a behaviour-cloning anchor). The imitation data are the teacher's states
 and copies of them with the object's geometry varied plane by plane
-(:func:`geometry_augmented`), so that what the network learns on the cap is the hand-overs, not
-the cap's shape. Checkpointed after every episode (a ``weights_only`` torch file), resumed bit
-for bit. How and why: docs/training.md and docs/experiments.md.
+(:func:`pbhw.learning.state_blend_imitation.geometry_augmented`), so that what the network
+learns on the cap is the hand-overs, not the cap's shape. Checkpointed after every episode (a
+``weights_only`` torch file), resumed bit for bit. How and why: docs/training.md and
+docs/experiments.md.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +26,7 @@ import torch
 from pbhw.errors import ConfigError
 from pbhw.learning.blend_training import Progress, TrainedBlend, no_progress
 from pbhw.learning.sac import SAC, SACConfig
+from pbhw.learning.state_blend_imitation import Imitation, geometry_augmented, warm_start
 from pbhw.learning.training_curve import TrainingCurve
 from pbhw.learning.training_episode import EpisodeResult, EpisodeRunner
 from pbhw.learning.trial_blend_env import TrialBlendEnv, ratios_to_action
@@ -35,7 +35,7 @@ from pbhw.policy.blending import BlendingStrategy, StateBlendingStrategy, TimeBl
 from pbhw.policy.dmp import DMP
 from pbhw.policy.handover_rule import HandoverRuleConfig
 from pbhw.samples import FloatArray
-from pbhw.sensing.blending_state import AblationMask, BlendingState
+from pbhw.sensing.blending_state import AblationMask
 
 TEACHERS = ("schedule", "rule")
 """The state blend's imitation teachers (:attr:`StateBlendConfig.teacher`)."""
@@ -85,7 +85,7 @@ class StateBlendConfig:
             contact early (above), so its teacher holds contact longer.
         rule: The hand-over rule's thresholds (:class:`pbhw.policy.handover_rule.HandoverRuleConfig`).
         geometry_copies: Copies of the teacher's states in the imitation data with the object's
-            shape varied (:func:`geometry_augmented`; 0: none).
+            shape varied (:func:`pbhw.learning.state_blend_imitation.geometry_augmented`; 0: none).
         geometry_offset_m: Largest offset [m] per axis added to a plane's d entry in a copy.
         geometry_box_px: Largest shift [px] of a plane's box centre in a copy.
         hold_targets: The network sees a lost d^f / d^n held where it was last seen, as the
@@ -103,10 +103,10 @@ class StateBlendConfig:
             transfer; with them it keeps its teacher's schedule, contact included, hence
             ``teacher_contact_scale``.
         vary_unread: Vary in the imitation copies what the hand-over rule does not read
-            (:func:`geometry_augmented`): f_c in the final skill, reach's phase after reach.
-            Without it the network keys on what the cap happens to
-            show there (|f_c| small until the final skill) and goes back to reach during the
-            dial's final turn.
+            (:func:`pbhw.learning.state_blend_imitation.geometry_augmented`): f_c in the final
+            skill, reach's phase after reach. Without it the network keys on what the cap
+            happens to show there (|f_c| small until the final skill) and goes back to reach
+            during the dial's final turn.
         closing_window_s: The network also sees how fast |d^n| closed over this window [s]
             (:class:`pbhw.sensing.blending_state.BlendObservation`; 0: not), what the hand-over rule
             ends adjust on (``pbhw train --teacher rule`` sets the rule's window). Without it the
@@ -163,140 +163,12 @@ class StateBlendConfig:
         AblationMask.parse(self.mask)  # a bad mask names the entry and the valid ones
 
 
-class _Imitation:
-    """Cross-entropy of the actor's deterministic blend to the teacher's ratios on the teacher's
-    states (its own Adam over the trunk and the mean head, batches of 256, seeded)."""
-
-    def __init__(self, agent: SAC, states: FloatArray, ratios: FloatArray, lr: float, seed: int) -> None:
-        self.actor = agent.actor
-        self.obs = torch.as_tensor(states, dtype=torch.float32)
-        self.target = torch.as_tensor(ratios, dtype=torch.float32)
-        self.gen = torch.Generator().manual_seed(seed)
-        self.opt = torch.optim.Adam([*self.actor.trunk.parameters(), *self.actor.mean.parameters()], lr=lr)
-
-    def step(self) -> None:
-        idx = torch.randint(0, len(self.obs), (min(256, len(self.obs)),), generator=self.gen)
-        logits = self.actor.logit_scale * self.actor.deterministic(self.obs[idx])
-        loss = -(self.target[idx] * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
-
-    def distance(self) -> float:
-        """Mean total-variation distance between the actor's blend and the teacher's."""
-        with torch.no_grad():
-            return float(0.5 * (self.actor.blend(self.obs) - self.target).abs().sum(-1).mean())
-
-
-def geometry_augmented(
-    states: FloatArray, ratios: FloatArray, cfg: StateBlendConfig, rng: np.random.Generator
-) -> tuple[FloatArray, FloatArray]:
-    """The teacher's (states, ratios) and ``cfg.geometry_copies`` copies of them as if the
-    object were shaped otherwise, each copy with its own draw:
-
-    * where the teacher ran reach (primitive 0), the *near*-plane entries move: d^n by an offset
-      (uniform within ``geometry_offset_m`` per axis), b^n's centre by up to
-      ``geometry_box_px`` and its size by a factor in [0.5, 1.5];
-    * everywhere else the *far*-plane entries move the same way (d^f, b^f), or, in half the
-      copies, are lost (invalid, as when the far part leaves the finger camera's view), and
-      b^n's size is scaled (b^n's centre and d^n, which end adjust, stay exact);
-    * with ``cfg.hold_targets`` (d^f held once seen, :class:`pbhw.sensing.blending_state.TargetHold`),
-      in half the copies b^f is also lost where the teacher ran reach: the far part may leave
-      the view during reach (the dial's knob does), and only its held d^f then goes on;
-    * with ``cfg.farther_offset_m``, where the teacher ran adjust, d^n moves farther from where
-      adjust handed over (see :class:`StateBlendConfig`);
-    * with ``cfg.vary_unread``, what the hand-over rule does not read changes: where the
-      teacher ran the final skill, f_c turns by a random rotation, scales by a factor in
-      [1/3, 3] and gains noise of up to 8 N per axis and row; past reach, reach's phase (frozen
-      there) drops to a draw in [0.4, 1] where it was higher.
-
-    Columns past the validity flags (the primitives' phases, :attr:`StateBlendConfig.phases`)
-    stay exact. The entries that decide a hand-over (d^f ends reach, d^n ends adjust, f_c / p_c end
-    contact) so stay exact, but the network cannot key on what one object has and another has
-    not: the fixed offset between its far and near parts, the size of its near part, the moment
-    its far part leaves the view (the causes of a transferred state blend that never left
-    reach, or never left adjust). Invalid (zeroed) entries stay zero."""
-    out_s, out_r = [states], [ratios]
-    running = np.argmax(ratios, axis=1)
-    reach = running == 0
-
-    # d^n where the teacher handed over from adjust (1) to contact (2)
-    dns, dn_flag = BlendingState.vector_slice("d_n")
-    adjust = running == 1
-    handed = np.flatnonzero(adjust[:-1] & (running[1:] == 2)) + 1
-    handed = handed[states[handed, dn_flag] > 0]
-    handover_n = states[handed, dns].mean(axis=0) if len(handed) else None
-
-    def farther(s: FloatArray) -> None:
-        # In adjust, d^n pushed away from its hand-over point: farther off, still adjust.
-        if handover_n is None or cfg.farther_offset_m <= 0:
-            return
-        on = adjust & (s[:, dn_flag] > 0)
-        o = rng.uniform(-cfg.farther_offset_m, cfg.farther_offset_m, (int(on.sum()), 3))
-        a = s[on, dns] - handover_n
-        sign = np.where(((a + o) ** 2).sum(1) >= ((a - o) ** 2).sum(1), 1.0, -1.0)
-        s[on, dns] += sign[:, None] * o
-
-    def move(s: FloatArray, rows: Any, box: str, dist: str | None) -> None:
-        bs, bflag = BlendingState.vector_slice(box)
-        on_b = rows & (s[:, bflag] > 0)
-        s[on_b, bs.start + 2 : bs.stop] *= rng.uniform(0.5, 1.5)
-        if dist is None:
-            return
-        ds, dflag = BlendingState.vector_slice(dist)
-        s[on_b, bs.start : bs.start + 2] += rng.uniform(-cfg.geometry_box_px, cfg.geometry_box_px, 2)
-        s[rows & (s[:, dflag] > 0), ds] += rng.uniform(-cfg.geometry_offset_m, cfg.geometry_offset_m, 3)
-
-    def lose(s: FloatArray, rows: Any, names: tuple[str, ...]) -> None:
-        for name in names:
-            values, flag = BlendingState.vector_slice(name)
-            s[rows, values] = 0.0
-            s[rows, flag] = 0.0
-
-    final = running == ratios.shape[1] - 1
-    n_entries = BlendingState.size()
-
-    def vary_unread(s: FloatArray) -> None:
-        # What the hand-over rule does not read: f_c in the final skill, reach's phase after it.
-        fs, f_flag = BlendingState.vector_slice("f_c")
-        on = final & (s[:, f_flag] > 0)
-        q, r = np.linalg.qr(rng.normal(size=(3, 3)))
-        scale = math.exp(rng.uniform(-math.log(3.0), math.log(3.0)))
-        s[on, fs] = s[on, fs] @ (q * np.sign(np.diag(r))).T * scale + rng.uniform(-8.0, 8.0, (int(on.sum()), 3))
-        if s.shape[1] > n_entries:  # the primitives' phases; reach's is frozen once it is past
-            s[~reach, n_entries] = np.minimum(s[~reach, n_entries], rng.uniform(0.4, 1.0))
-
-    for _ in range(cfg.geometry_copies):
-        s = states.copy()
-        move(s, reach, "b_n", "d_n")
-        if cfg.hold_targets and rng.random() < 0.5:
-            lose(s, reach, ("b_f",))
-        if rng.random() < 0.5:
-            move(s, ~reach, "b_f", "d_f")
-        else:
-            lose(s, ~reach, ("b_f", "d_f"))
-        move(s, ~reach, "b_n", None)
-        farther(s)
-        if cfg.vary_unread:
-            vary_unread(s)
-        out_s.append(s)
-        out_r.append(ratios)
-    return np.concatenate(out_s), np.concatenate(out_r)
-
-
-def _imitate(imitation: _Imitation, cfg: StateBlendConfig) -> float:
-    """Fit the actor to the teacher (``cfg.bc_steps``), set its exploration σ; returns the
-    final total-variation distance."""
-    for _ in range(cfg.bc_steps):
-        imitation.step()
-    with torch.no_grad():
-        torch.nn.init.zeros_(imitation.actor.log_std.weight)
-        torch.nn.init.constant_(imitation.actor.log_std.bias, cfg.bc_log_std)
-    return imitation.distance()
+Choice = Callable[[FloatArray], tuple[FloatArray, FloatArray]]
+"""One decision of an episode: ``choose(obs) -> (action, ratios)``."""
 
 
 def _run_sac_episode(
-    env: TrialBlendEnv, agent: SAC, choose: Callable[[FloatArray], tuple[FloatArray, FloatArray]]
+    env: TrialBlendEnv, agent: SAC, choose: Choice
 ) -> tuple[EpisodeResult, int, list[FloatArray], list[FloatArray]]:
     """One episode: ``choose(obs) -> (action, ratios)`` each decision; transitions go to the
     buffer. Returns the result, the decisions taken and the (states, ratios) visited."""
@@ -314,6 +186,116 @@ def _run_sac_episode(
         if done:
             assert env.last_result is not None
             return env.last_result, n, states, chosen
+
+
+@dataclass
+class _StateBlendRun:
+    """Where a state-blend training is, resumable: the teacher's (states, ratios), the phase
+    (``"teacher"`` until imitation and the critics' warm-up are done, then ``"sac"``), the
+    episodes done and the curve; written as a ``weights_only`` torch checkpoint with the agent and
+    its replay buffer after every episode (:meth:`save`), read back by :meth:`resume`."""
+
+    task: str
+    agent: SAC
+    observe_size: int
+    n_primitives: int
+    checkpoint: str | Path | None
+    curve: TrainingCurve
+    teacher_states: list[FloatArray] = field(default_factory=list)
+    teacher_ratios: list[FloatArray] = field(default_factory=list)
+    phase: str = "teacher"
+    done_eps: int = 0
+    wall_before: float = 0.0
+    bc_tv: float = float("nan")
+    wall0: float = 0.0
+    """``time.perf_counter()`` when this session's training started [s]."""
+
+    def resume(self) -> None:
+        """Continue from the checkpoint (agent, buffer, curve, teacher data, phase, counts)."""
+        assert self.checkpoint is not None
+        checkpoint, task, agent = self.checkpoint, self.task, self.agent
+        ck = torch.load(Path(checkpoint), map_location="cpu", weights_only=True)
+        if ck.get("kind") != "blend-state" or ck.get("task") != task:
+            raise ConfigError("train.resume", f"{checkpoint} is not a blend-state checkpoint for {task!r}")
+        agent.load_state_dict(ck["sac"], source=str(checkpoint))
+        agent.buffer.load_state_dict(ck["buffer"])
+        self.curve = TrainingCurve.from_json(ck["curve"])
+        self.teacher_states = list(np.asarray(ck["teacher_states"]))
+        self.teacher_ratios = list(np.asarray(ck["teacher_ratios"]))
+        self.phase, self.done_eps, self.wall_before, self.bc_tv = (
+            ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"],
+        )  # fmt: skip
+
+    def wall_s(self) -> float:
+        """Training wall time so far, earlier sessions included [s]."""
+        return self.wall_before + time.perf_counter() - self.wall0
+
+    def save(self) -> None:
+        """Write the checkpoint (atomically: a temporary file renamed); nothing without one."""
+        if self.checkpoint is None:
+            return
+        checkpoint, agent = self.checkpoint, self.agent
+        Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(checkpoint).with_suffix(".tmp")
+        torch.save(
+            {
+                "kind": "blend-state", "task": self.task, "phase": self.phase, "episodes_done": self.done_eps,
+                "sac": agent.state_dict(), "buffer": agent.buffer.state_dict(), "curve": self.curve.to_json(),
+                "teacher_states": torch.as_tensor(np.asarray(self.teacher_states).reshape(-1, self.observe_size)),
+                "teacher_ratios": torch.as_tensor(np.asarray(self.teacher_ratios).reshape(-1, self.n_primitives)),
+                "wall_s": self.wall_s(), "bc_tv": self.bc_tv,
+            },
+            tmp,
+        )  # fmt: skip
+        tmp.replace(checkpoint)
+
+    def finish_episode(self, group: int, result: EpisodeResult, progress: Progress, total: int) -> None:
+        """Count an episode of curve group ``group`` (0: teacher, 1: SAC), checkpoint, report."""
+        self.curve.add(group, result)
+        self.done_eps += 1
+        self.save()
+        progress(self.done_eps, total, result)
+
+
+def _teacher_choice(teacher: BlendingStrategy, per_step: bool, env: TrialBlendEnv, agent: SAC) -> Choice:
+    """The teacher's decisions: with ``per_step`` the ratios the teacher drove the last policy
+    step with (it drives the trial at every step), else the time strategy's ratios at the
+    decision's time (held until the next)."""
+
+    def teacher_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        if per_step:
+            assert env.last_taught is not None
+            r = np.asarray(env.last_taught, dtype=float)
+        else:
+            r = teacher.ratios(env.last_t_s)
+        return ratios_to_action(r, agent.actor.logit_scale), r
+
+    return teacher_choice
+
+
+def _sac_episodes(
+    run: _StateBlendRun,
+    env: TrialBlendEnv,
+    anchor: Imitation,
+    cfg: StateBlendConfig,
+    progress: Progress,
+    total: int,
+) -> None:
+    """SAC's own episodes until ``total`` are done, each followed by ``cfg.updates_per_step``
+    updates per decision, each update by ``cfg.anchor_steps`` imitation steps of ``anchor``."""
+    agent = run.agent
+
+    def agent_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
+        a = agent.act(obs)
+        return a, agent.ratios(a)
+
+    while run.done_eps < total:
+        result, n, _, _ = _run_sac_episode(env, agent, agent_choice)
+        for _ in range(n * cfg.updates_per_step):
+            agent.update()
+            for _ in range(cfg.anchor_steps):
+                anchor.step()
+        run.finish_episode(1, result, progress, total)
 
 
 def train_state_blending(
@@ -339,91 +321,33 @@ def train_state_blending(
         closing_window_s=cfg.closing_window_s,
     )
     agent = SAC(env.observe.size(), len(dmps), sac_cfg, mask)
-    curve = TrainingCurve("blend-state", task)
-    teacher_states: list[FloatArray] = []
-    teacher_ratios: list[FloatArray] = []
-    phase, done_eps, wall_before, bc_tv = "teacher", 0, 0.0, float("nan")
+    run = _StateBlendRun(task, agent, env.observe.size(), len(dmps), checkpoint, TrainingCurve("blend-state", task))
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        ck = torch.load(Path(checkpoint), map_location="cpu", weights_only=True)
-        if ck.get("kind") != "blend-state" or ck.get("task") != task:
-            raise ConfigError("train.resume", f"{checkpoint} is not a blend-state checkpoint for {task!r}")
-        agent.load_state_dict(ck["sac"], source=str(checkpoint))
-        agent.buffer.load_state_dict(ck["buffer"])
-        curve = TrainingCurve.from_json(ck["curve"])
-        teacher_states = list(np.asarray(ck["teacher_states"]))
-        teacher_ratios = list(np.asarray(ck["teacher_ratios"]))
-        phase, done_eps, wall_before, bc_tv = ck["phase"], int(ck["episodes_done"]), float(ck["wall_s"]), ck["bc_tv"]
-    wall0 = time.perf_counter()
+        run.resume()
+    run.wall0 = time.perf_counter()
     total = cfg.teacher_episodes + cfg.episodes
-    env.next_index = done_eps
-
-    def save() -> None:
-        if checkpoint is None:
-            return
-        Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(checkpoint).with_suffix(".tmp")
-        torch.save(
-            {
-                "kind": "blend-state", "task": task, "phase": phase, "episodes_done": done_eps,
-                "sac": agent.state_dict(), "buffer": agent.buffer.state_dict(), "curve": curve.to_json(),
-                "teacher_states": torch.as_tensor(np.asarray(teacher_states).reshape(-1, env.observe.size())),
-                "teacher_ratios": torch.as_tensor(np.asarray(teacher_ratios).reshape(-1, len(dmps))),
-                "wall_s": wall_before + time.perf_counter() - wall0, "bc_tv": bc_tv,
-            },
-            tmp,
-        )  # fmt: skip
-        tmp.replace(checkpoint)
-
+    env.next_index = run.done_eps
     # A time strategy is asked at each decision and held; any other teacher (it reads s_t)
     # drives the trial at every policy step.
     per_step = not isinstance(teacher, TimeBlendingStrategy)
-
-    def teacher_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
-        if per_step:
-            assert env.last_taught is not None
-            r = np.asarray(env.last_taught, dtype=float)
-        else:
-            r = teacher.ratios(env.last_t_s)
-        return ratios_to_action(r, agent.actor.logit_scale), r
-
-    def agent_choice(obs: FloatArray) -> tuple[FloatArray, FloatArray]:
-        a = agent.act(obs)
-        return a, agent.ratios(a)
-
-    progress(done_eps, total, None)
+    teacher_choice = _teacher_choice(teacher, per_step, env, agent)
+    progress(run.done_eps, total, None)
     try:
         env.teacher = teacher if per_step else None
-        while done_eps < cfg.teacher_episodes:
+        while run.done_eps < cfg.teacher_episodes:
             result, _, states, ratios = _run_sac_episode(env, agent, teacher_choice)
-            teacher_states += states
-            teacher_ratios += ratios
-            curve.add(0, result)
-            done_eps += 1
-            save()
-            progress(done_eps, total, result)
+            run.teacher_states += states
+            run.teacher_ratios += ratios
+            run.finish_episode(0, result, progress, total)
         imitated = geometry_augmented(
-            np.asarray(teacher_states), np.asarray(teacher_ratios), cfg, np.random.default_rng(seed)
+            np.asarray(run.teacher_states), np.asarray(run.teacher_ratios), cfg, np.random.default_rng(seed)
         )
-        if phase == "teacher":
-            st = imitated[0]
-            agent.set_normalization(st.mean(axis=0), np.maximum(st.std(axis=0), 1e-2))
-            bc_tv = _imitate(_Imitation(agent, *imitated, cfg.bc_lr, seed), cfg)
-            for _ in range(cfg.critic_warmup):
-                agent.update(update_actor=False)
-            phase = "sac"
-            save()
+        if run.phase == "teacher":
+            run.bc_tv = warm_start(agent, imitated, cfg, seed)
+            run.phase = "sac"
+            run.save()
         env.teacher = None
-        anchor = _Imitation(agent, *imitated, cfg.bc_lr, seed + 1)
-        while done_eps < total:
-            result, n, _, _ = _run_sac_episode(env, agent, agent_choice)
-            for _ in range(n * cfg.updates_per_step):
-                agent.update()
-                for _ in range(cfg.anchor_steps):
-                    anchor.step()
-            curve.add(1, result)
-            done_eps += 1
-            save()
-            progress(done_eps, total, result)
+        _sac_episodes(run, env, Imitation(agent, *imitated, cfg.bc_lr, seed + 1), cfg, progress, total)
     finally:
         env.close()
     strategy = agent.strategy()
@@ -432,6 +356,6 @@ def train_state_blending(
         StateBlendingStrategy(strategy.actor, strategy.mask, cfg.hold_targets, cfg.phases, cfg.closing_window_s),
     )  # fmt: skip
     return TrainedBlend(
-        policy, curve, done_eps, wall_before + time.perf_counter() - wall0,
-        {"imitation_tv": bc_tv, "sac_updates": agent.updates, "alpha": agent.alpha},
+        policy, run.curve, run.done_eps, run.wall_s(),
+        {"imitation_tv": run.bc_tv, "sac_updates": agent.updates, "alpha": agent.alpha},
     )  # fmt: skip

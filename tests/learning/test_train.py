@@ -15,7 +15,8 @@ import torch
 
 from pbhw.errors import ConfigError
 from pbhw.evaluation.protocol import ProtocolConfig
-from pbhw.learning.state_blend_training import StateBlendConfig, geometry_augmented, train_state_blending
+from pbhw.learning.state_blend_imitation import geometry_augmented
+from pbhw.learning.state_blend_training import StateBlendConfig, train_state_blending
 from pbhw.learning.time_blend_training import TimeBlendConfig, sequential_theta, time_strategy, train_time_blending
 from pbhw.learning.training_episode import EpisodeRunner, RewardConfig
 from pbhw.learning.trial_blend_env import ratios_to_action
