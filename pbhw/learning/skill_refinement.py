@@ -32,6 +32,7 @@ A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_s
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -240,6 +241,132 @@ class Refinement:
     iteration ``len(mean_returns)``)."""
 
 
+@dataclass
+class _Search:
+    """Where one skill's REPS search is, resumable: the search, the current batch and its
+    returns, the best search mean so far (for ``keep="best"``) and the outcome so far; a JSON
+    checkpoint after every episode (:meth:`save`), continued from by :meth:`resume`."""
+
+    kind: str
+    task: str
+    cfg: RefineConfig
+    reps: REPS
+    out: Refinement
+    checkpoint: str | Path | None
+    best: dict[str, Any]
+    batch: list[list[float]] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
+    wall_before: float = 0.0
+    wall0: float = field(default_factory=time.perf_counter)
+    """``time.perf_counter()`` when this session's search started [s]."""
+
+    def resume(self) -> None:
+        """Continue from the checkpoint (search, curve, batch, returns, KL, mean returns, best)."""
+        assert self.checkpoint is not None
+        doc = read_checkpoint(self.checkpoint, self.kind, self.task)
+        self.reps = REPS.from_state_dict(doc["reps"])
+        self.out.curve = TrainingCurve.from_json(doc["curve"])
+        self.batch, self.returns, self.out.kl, self.out.mean_returns = (
+            doc["batch"], doc["returns"], doc["kl"], doc["mean_returns"],
+        )  # fmt: skip
+        self.wall_before = float(doc["wall_s"])
+        self.best = doc.get("best", self.best)
+
+    def wall_s(self) -> float:
+        """Search wall time so far, earlier sessions included [s]."""
+        return self.wall_before + time.perf_counter() - self.wall0
+
+    def save(self) -> None:
+        """Write the JSON checkpoint (nothing without one)."""
+        if self.checkpoint is not None:
+            out = self.out
+            write_checkpoint(
+                self.checkpoint,
+                {
+                    "kind": self.kind, "task": self.task, "config": asdict(self.cfg), "reps": self.reps.state_dict(),
+                    "curve": out.curve.to_json(), "batch": self.batch, "returns": self.returns, "kl": out.kl,
+                    "mean_returns": out.mean_returns, "best": self.best,
+                    "wall_s": self.wall_s(),
+                },
+            )  # fmt: skip
+
+    def run(
+        self,
+        runner: EpisodeRunner,
+        sample: Callable[[Sequence[float]], _Probed],
+        final: bool,
+        progress: Callable[[int, int, EpisodeResult | None], None] | None,
+    ) -> None:
+        """The search's remaining iterations: episode ``i·samples + j`` (iteration i, sample j)
+        is trial ``i·samples + j`` of ``runner``, its policy ``sample(w)``; each scored by
+        :func:`_episode_return` (the ``final`` skill's or another's), checkpointed, reported."""
+        cfg, out = self.cfg, self.out
+        total = cfg.iterations * cfg.samples
+        while self.reps.iteration < cfg.iterations:
+            if not self.batch:
+                self.batch = self.reps.ask(cfg.samples).tolist()
+                self.returns = []
+            first = self.reps.iteration * cfg.samples
+            todo = [(first + j, self.batch[j]) for j in range(len(self.returns), cfg.samples)]
+            for result, ran in runner.run_batch(todo, sample):
+                probe = ran.probe  # type: ignore[attr-defined]
+                self.returns.append(_episode_return(result, probe, final, cfg))
+                out.curve.add(self.reps.iteration, replace(result, ret=self.returns[-1]))
+                self.save()
+                if progress is not None:
+                    progress(len(out.curve.rows), total, result)
+            self.tell()
+
+    def tell(self) -> None:
+        """End of an iteration: update the search on the batch's returns, note the best mean
+        (the mean the batch was drawn from), start a new batch, checkpoint."""
+        searched = {"iteration": self.reps.iteration, "mean": self.reps.mean.tolist()}
+        upd = self.reps.tell(np.asarray(self.batch), np.asarray(self.returns))
+        self.out.kl.append(upd.kl)
+        self.out.mean_returns.append(upd.mean_return)
+        if upd.mean_return > self.best["mean_return"]:
+            self.best = {**searched, "mean_return": upd.mean_return}
+        self.batch, self.returns = [], []
+        self.save()
+
+
+def _check_refinable(skills: SkillSet, skill: str, chain: Callable[[SkillSet], Policy] | None) -> None:
+    """Raise :class:`ConfigError` unless ``skill`` is one of the set's (and, with a ``chain``, its final one)."""
+    order = skills.skills
+    if skill not in order:
+        raise ConfigError("refine.skill", f"{skill!r} is not a skill of {skills.task}: {list(order)}")
+    if chain is not None and skill != order[-1]:
+        raise ConfigError(
+            "refine.chain", f"only the final skill ({order[-1]}) is refined in another chain, not {skill}"
+        )
+
+
+def _probe_maker(
+    skills: SkillSet, skill: str, demos: Sequence[Demonstration], press_cap: float
+) -> Callable[[], SkillProbe]:
+    """A fresh :class:`SkillProbe` per episode for ``skill``: the demonstrated end offset (reach /
+    adjust), the goal force |f_g| [N], the demonstrated press (final skill) and the touch force,
+    half the contact skill's goal force [N] (1 N without one)."""
+    order = skills.skills
+    dmp = skills.dmps[skill]
+    offset = demonstrated_offset(demos, TARGET_OF[skill]) if skill in TARGET_OF else None
+    goal_force = float(np.linalg.norm(dmp.goals["f_c"])) if "f_c" in dmp.goals else 0.0
+    press = demonstrated_press(demos) if skill == order[-1] else None
+    contact_goals = skills.dmps[order[-2]].goals
+    touch_force = 0.5 * float(np.linalg.norm(contact_goals["f_c"])) if "f_c" in contact_goals else 1.0
+    return functools.partial(SkillProbe, skill, goal_force, offset, press, touch_force, press_cap)
+
+
+def _episode_return(result: EpisodeResult, probe: SkillProbe, final: bool, cfg: RefineConfig) -> float:
+    """What the search maximises for one episode: the final skill's episode return plus its press
+    term, another skill's :meth:`SkillProbe.reward`; less ``failure_cost`` after a failure
+    (:data:`FAILURE_CAUSES`); −1000 where not finite."""
+    r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
+    if result.cause in FAILURE_CAUSES:
+        r -= cfg.failure_cost
+    return float(r) if math.isfinite(r) else -1e3
+
+
 def refine_skill(
     skills: SkillSet,
     skill: str,
@@ -270,90 +397,37 @@ def refine_skill(
     """
     cfg = cfg or RefineConfig()
     order = skills.skills
-    if skill not in order:
-        raise ConfigError("refine.skill", f"{skill!r} is not a skill of {skills.task}: {list(order)}")
-    if chain is not None and skill != order[-1]:
-        raise ConfigError(
-            "refine.chain", f"only the final skill ({order[-1]}) is refined in another chain, not {skill}"
-        )
+    _check_refinable(skills, skill, chain)
     dmp = skills.dmps[skill]
     final = skill == order[-1]
     k = order.index(skill)
     switch = {n: skills.durations_s[n] for n in order[:-1]}
     limit = runner.protocol.time_limit_s if final else sum(switch[n] for n in order[: k + 1]) + cfg.margin_s
     run = replace(runner, protocol=replace(runner.protocol, time_limit_s=limit))
-    offset = demonstrated_offset(demos, TARGET_OF[skill]) if skill in TARGET_OF else None
-    goal_force = float(np.linalg.norm(dmp.goals["f_c"])) if "f_c" in dmp.goals else 0.0
-    press = demonstrated_press(demos) if final else None
-    contact_goals = skills.dmps[order[-2]].goals
-    touch_force = 0.5 * float(np.linalg.norm(contact_goals["f_c"])) if "f_c" in contact_goals else 1.0
+    new_probe = _probe_maker(skills, skill, demos, cfg.press_cap)
     w0 = dmp.get_params()
     std = cfg.rel_std * np.abs(w0) + cfg.abs_std
     reps = REPS(w0, std, cfg.epsilon, min_std=1e-3 * std, seed=seed)
-    curve = TrainingCurve(f"refine-{skill}", skills.task)
-    out = Refinement(skill, curve)
-    batch: list[list[float]] = []
-    returns: list[float] = []
-    wall0, wall_before = time.perf_counter(), 0.0
-    kind = f"refine-{skill}"
     best: dict[str, Any] = {"iteration": -1, "mean_return": -math.inf, "mean": list(w0)}
+    out = Refinement(skill, TrainingCurve(f"refine-{skill}", skills.task))
+    search = _Search(f"refine-{skill}", skills.task, cfg, reps, out, checkpoint, best)
     if resume and checkpoint is not None and Path(checkpoint).exists():
-        doc = read_checkpoint(checkpoint, kind, skills.task)
-        reps = REPS.from_state_dict(doc["reps"])
-        out.curve = curve = TrainingCurve.from_json(doc["curve"])
-        batch, returns, out.kl, out.mean_returns = doc["batch"], doc["returns"], doc["kl"], doc["mean_returns"]
-        wall_before = float(doc["wall_s"])
-        best = doc.get("best", best)
-
-    def save() -> None:
-        if checkpoint is not None:
-            write_checkpoint(
-                checkpoint,
-                {
-                    "kind": kind, "task": skills.task, "config": asdict(cfg), "reps": reps.state_dict(),
-                    "curve": curve.to_json(), "batch": batch, "returns": returns, "kl": out.kl,
-                    "mean_returns": out.mean_returns, "best": best,
-                    "wall_s": wall_before + time.perf_counter() - wall0,
-                },
-            )  # fmt: skip
+        search.resume()
 
     def sample(w: Sequence[float]) -> _Probed:
         dmp.set_params(np.asarray(w))
-        probe = SkillProbe(skill, goal_force, offset, press, touch_force, cfg.press_cap)
+        probe = new_probe()
         inner = SkillSequencePolicy("baseline1", skills, switch) if chain is None else chain(skills)
         return _Probed(inner, probe)
 
-    total = cfg.iterations * cfg.samples
-    while reps.iteration < cfg.iterations:
-        if not batch:
-            batch = reps.ask(cfg.samples).tolist()
-            returns = []
-        first = reps.iteration * cfg.samples
-        for result, ran in run.run_batch([(first + j, batch[j]) for j in range(len(returns), cfg.samples)], sample):
-            probe = ran.probe  # type: ignore[attr-defined]
-            r = result.ret + cfg.press_weight * probe.pressed if final else probe.reward()
-            if result.cause in FAILURE_CAUSES:
-                r -= cfg.failure_cost
-            returns.append(float(r) if math.isfinite(r) else -1e3)
-            curve.add(reps.iteration, replace(result, ret=returns[-1]))
-            save()
-            if progress is not None:
-                progress(len(curve.rows), total, result)
-        searched = {"iteration": reps.iteration, "mean": reps.mean.tolist()}
-        upd = reps.tell(np.asarray(batch), np.asarray(returns))
-        out.kl.append(upd.kl)
-        out.mean_returns.append(upd.mean_return)
-        if upd.mean_return > best["mean_return"]:
-            best = {**searched, "mean_return": upd.mean_return}
-        batch, returns = [], []
-        save()
+    search.run(run, sample, final, progress)
     if cfg.keep == "best":
-        dmp.set_params(np.asarray(best["mean"]))
-        out.kept_iteration = int(best["iteration"])
+        dmp.set_params(np.asarray(search.best["mean"]))
+        out.kept_iteration = int(search.best["iteration"])
     else:
-        dmp.set_params(reps.mean)
-        out.kept_iteration = reps.iteration
-    out.wall_s = wall_before + time.perf_counter() - wall0
+        dmp.set_params(search.reps.mean)
+        out.kept_iteration = search.reps.iteration
+    out.wall_s = search.wall_s()
     return out
 
 
