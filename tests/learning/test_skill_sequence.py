@@ -13,7 +13,9 @@ import pytest
 from pbhw.errors import ConfigError
 from pbhw.evaluation.protocol import TrialSpec
 from pbhw.evaluation.trial_runner import TrialRunner
-from pbhw.learning.demonstrator import RecordedDemonstration, load_demonstrations, press_point, record_demonstrations
+from pbhw.learning.demonstrator import record_demonstrations
+from pbhw.learning.recorded_demonstration import RecordedDemonstration, load_demonstrations
+from pbhw.learning.scripted_operator import press_point
 from pbhw.learning.skill_fitting import (
     fit_skill,
     fit_skills,

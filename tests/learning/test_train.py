@@ -15,7 +15,8 @@ import torch
 
 from pbhw.errors import ConfigError
 from pbhw.evaluation.protocol import ProtocolConfig
-from pbhw.learning.state_blend_training import StateBlendConfig, geometry_augmented, train_state_blending
+from pbhw.learning.state_blend_imitation import geometry_augmented
+from pbhw.learning.state_blend_training import StateBlendConfig, train_state_blending
 from pbhw.learning.time_blend_training import TimeBlendConfig, sequential_theta, time_strategy, train_time_blending
 from pbhw.learning.training_episode import EpisodeRunner, RewardConfig
 from pbhw.learning.training_run import TrainingRun
@@ -290,7 +291,8 @@ def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.Mon
 
     faster = functools.partial(TimeBlendConfig, adjust_scale=0.5, contact_scale=0.25)
     monkeypatch.setattr(time_blend_training, "TimeBlendConfig", faster)
-    from pbhw.learning.demonstrator import load_demonstrations, record_demonstrations
+    from pbhw.learning.demonstrator import record_demonstrations
+    from pbhw.learning.recorded_demonstration import load_demonstrations
     from pbhw.learning.skill_fitting import mean_path_time_s
 
     record_demonstrations(TASK, n=1, seed=11, out_dir=tmp_path / "demos")
