@@ -5,6 +5,7 @@ root (``make lint`` checks the import contracts themselves)."""
 from __future__ import annotations
 
 import ast
+import builtins
 import json
 import subprocess
 import sys
@@ -64,6 +65,23 @@ def _plain_raises() -> list[str]:
 
 def test_no_plain_value_or_runtime_errors_are_raised() -> None:
     assert _plain_raises() == []
+
+
+BUILTIN_EXCEPTIONS = {n for n, v in vars(builtins).items() if isinstance(v, type) and issubclass(v, BaseException)}
+
+
+def test_no_exception_class_outside_the_root() -> None:
+    """Every exception class the project defines has a base other than Python's own (all of
+    which derive from ``PbhwError``, checked below for pbhw.errors)."""
+    found = []
+    for top in SOURCE:
+        for path in sorted((ROOT / top).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.ClassDef) and node.bases and path.name != "errors.py":
+                    names = {b.id for b in node.bases if isinstance(b, ast.Name)}
+                    if names and names <= BUILTIN_EXCEPTIONS and len(names) == len(node.bases):
+                        found.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}")
+    assert found == []
 
 
 def test_every_project_error_derives_from_the_root() -> None:

@@ -41,7 +41,7 @@ class TrialInterruptedError(PbhwError):
     """The trial was stopped by an interrupt (Ctrl-C); the arm was braked; nothing recorded."""
 
 
-class TrialAbortError(Exception):
+class TrialAbortError(PbhwError):
     """Ends the trial as a failure with one of :data:`CAUSES` (internal to the protocol: the
     trial runner raises and catches it)."""
 

@@ -215,18 +215,6 @@ class RefineConfig:
             raise ConfigError("refine.keep", f"must be one of {KEEP}, got {self.keep!r}")
 
 
-TRANSFER_REFINE: dict[str, RefineConfig] = {
-    # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
-    # updates.
-    "turn_breaker": RefineConfig(iterations=16, samples=8),
-    # The fitted dial skill turns the dial just past its 60 deg in baseline 1's chain (8/8 on
-    # seed-7 starts, the one traced ending at 60.1 deg); the search is for margin.
-    "turn_dial": RefineConfig(iterations=16, samples=8),
-}
-"""The default refinement of a transferred task's final skill, per task (regression only where
-there is no entry)."""
-
-
 @dataclass
 class Refinement:
     """Outcome of one skill's refinement: the curve, returns per iteration, KL per update."""
@@ -393,7 +381,7 @@ def refine_skill(
         progress: Called with (episodes done, total, last result).
         chain: The final skill only: the policy its episodes run, built from the skill set with
             the sampled weights (default: baseline 1's sequence). The press is learnt for the
-            chain that hands over to it (:data:`TRANSFER_REFINE`).
+            chain that hands over to it (:data:`pbhw.learning.presets.REFINED_IN_CHAIN`).
     """
     cfg = cfg or RefineConfig()
     order = skills.skills

@@ -57,7 +57,7 @@ def train_skills(
             (default ``<out_dir>/demonstrations/<task>``, or a temporary one).
         base: Transfer: reach / adjust / contact unchanged from this set; fit only the final skill.
         refine_config: REPS refinement of the trained skills (None: regression only;
-            :data:`pbhw.learning.skill_refinement.TRANSFER_REFINE` holds the transferred tasks' defaults).
+            :data:`pbhw.learning.presets.TRANSFER_REFINE` holds the transferred tasks' defaults).
         refine: Which of the trained skills REPS refines (default all of them), in order.
         checkpoint_dir: REPS checkpoints (resume from them when present).
         progress: Progress bars on stderr.

@@ -279,11 +279,11 @@ def test_train_check_scores_the_shipped_artifact_on_the_evaluations_starts(tmp_p
 
 def test_train_cli_trains_then_transfers(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from pbhw.cli.main import main
-    from pbhw.learning import skill_refinement
+    from pbhw.learning import presets
 
     # The transfer alone: the dial's default REPS refinement in the chain (16 x 8 trials on
     # recorded demonstrations) is a training run, not a test.
-    monkeypatch.delitem(skill_refinement.TRANSFER_REFINE, "turn_dial")
+    monkeypatch.delitem(presets.TRANSFER_REFINE, "turn_dial")
     # The prior's reach is cut where the demonstrations' reach covered reach_path_fraction of
     # its path (one demonstration here, where the CLI records ten); adjust and contact are
     # scaled from their demonstrated durations (here by other scales than the defaults').
@@ -351,12 +351,12 @@ def test_train_writes_under_out_by_default_and_reads_the_shipped_inputs(
     """With no --out, ``pbhw train`` writes under ./out/policies, reading the skill sets and the
     open_cap strategy a transfer reuses from the shipped policies, which stay as they were."""
     from pbhw.cli.main import main
-    from pbhw.learning import skill_refinement
+    from pbhw.learning import presets
     from pbhw.policy.interface import default_policies_dir
 
     monkeypatch.chdir(tmp_path)
     # The transfer alone: the dial's REPS refinement in the chain is a training run, not a test.
-    monkeypatch.delitem(skill_refinement.TRANSFER_REFINE, "turn_dial")
+    monkeypatch.delitem(presets.TRANSFER_REFINE, "turn_dial")
     shipped = default_policies_dir()
     before = {p: p.read_bytes() for p in shipped.rglob("*") if p.is_file()}
     assert main(["train", "--method", "baseline1", "--task", TASK, "--check-trials", "0"]) == 0

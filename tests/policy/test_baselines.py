@@ -17,8 +17,8 @@ import pytest
 
 from pbhw.errors import ConfigError
 from pbhw.learning.baseline2 import Baseline2Config, train_baseline2
+from pbhw.learning.presets import TRANSFER_REFINE
 from pbhw.learning.skill_refinement import (
-    TRANSFER_REFINE,
     RefineConfig,
     SkillProbe,
     demonstrated_offset,
