@@ -100,7 +100,7 @@ def train_no_blend(
     progress: Progress = no_progress,
 ) -> TrainedBlend:
     """REPS on the monolithic DMP's weights from their regressed values (module docstring);
-    checkpointed after every episode, resumable like :func:`pbhw.learning.blend_training.train_time_blending`."""
+    checkpointed after every episode, resumable like :func:`pbhw.learning.time_blend_training.train_time_blending`."""
     cfg = cfg or NoBlendConfig()
     policy = no_blend_policy(task, dmp)
     w0 = dmp.get_params()

@@ -23,7 +23,7 @@ is read by a :class:`SkillProbe` from what the policy sees when the skill ends:
 
 The press is learnt for the chain it is refined in (a chain that hands over lower and sooner
 makes the same press bear into the breaker's rocker stop), so each blend's transfer refines it
-once more in that blend's own chain (``chain``, :data:`pbhw.cli.train.REFINED_IN_CHAIN`).
+once more in that blend's own chain (``chain``, :data:`pbhw.learning.presets.REFINED_IN_CHAIN`).
 Measured figures: docs/experiments.md, section "Training the shipped policies: what was tried".
 
 A safety stop or an arm reflex costs ``failure_cost``. The search std is ``rel_std`` × |w| +
