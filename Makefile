@@ -28,6 +28,7 @@ demo: setup
 # sim/, drivers/ and calibration/ under pbhw/, as the build maps them.
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(PY) .ci/sizes.py
 	rm -rf build/importlint && mkdir -p build/importlint/pbhw
 	cp -r pbhw/. build/importlint/pbhw/ && cp -r sim build/importlint/pbhw/sim
 	cp -r drivers build/importlint/pbhw/drivers && cp -r calibration build/importlint/pbhw/calibration
