@@ -155,8 +155,19 @@ def bench_render(frames: int = 200, task: str = "open_cap") -> dict[str, float]:
     return render_benchmark(task=task, frames=frames)
 
 
+def bench_breakdown(task: str = "open_cap", method: str = "blend-state") -> dict[str, float]:
+    """One sim trial's wall time per simulated second, split by component (physics, mock
+    devices, kinematics, control, safety, rendering, noise, sensing, policy, logging, other)."""
+    from pbhw.evaluation.trial_dispatch import quiet_safety_log
+    from pbhw.sim.loop_breakdown import trial_breakdown
+
+    quiet_safety_log()
+    return trial_breakdown(task=task, method=method)
+
+
 BENCHMARKS: dict[str, Callable[..., dict[str, float]]] = {
     "control": bench_control,
     "sim": bench_sim,
     "render": bench_render,
+    "breakdown": bench_breakdown,
 }

@@ -162,7 +162,9 @@ def _add_sensing_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]
 def _add_bench_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """``pbhw bench``."""
     bench = sub.add_parser("bench", help="benchmarks (medians and ratios to a same-run baseline)")
-    bench.add_argument("which", choices=("control", "sim", "render"))
+    bench.add_argument("which", choices=("control", "sim", "render", "breakdown"),
+                       help="control: the inner tick; sim: closed-loop throughput; render: camera frames; "
+                       "breakdown: one trial's simulated second by component")  # fmt: skip
     bench.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     bench.set_defaults(func=_cmd_bench)
 
