@@ -63,8 +63,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--seed", type=int, default=0, metavar="N", help="seed of demonstrations, starts, learners (default 0)"
     )
     train.add_argument("--episodes", type=int, default=None, metavar="N",
-                       help="the method's training episodes (default: its own; REPS: whole batches; blend-state: "
-                       "after the teacher's)")  # fmt: skip
+                       help="training episodes (default: the method's; REPS: whole batches)")  # fmt: skip
     train.add_argument("--batch", type=int, default=8, metavar="N", help="episodes per REPS update (default 8)")
     train.add_argument("--check-trials", type=int, default=10, metavar="N",
                        help="check episodes, held-out training starts (default 10)")  # fmt: skip
@@ -72,20 +71,16 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--time-limit", type=float, default=10.0, metavar="S", help="policy time limit per episode [s] (default 10)"
     )
     train.add_argument("--ablation", dest="mask", default=None, metavar="MASK",
-                       help="blend-state: the s_t entries its network sees, as pbhw eval --ablation: all, "
-                       "'b^f,f_c,p_c' or '-p_c' (default: the StateBlendConfig's)")  # fmt: skip
+                       help="blend-state: the s_t entries it sees, as in pbhw eval (default all)")  # fmt: skip
     train.add_argument("--teacher", default=None, choices=TEACHERS,
-                       help="blend-state: imitate the hand-over rule (default) or the time strategy at the "
-                       "demonstrated schedule")  # fmt: skip
+                       help="blend-state: imitate the hand-over rule (default) or the demo schedule")  # fmt: skip
     train.add_argument("--out", default=str(DEFAULT_OUT), metavar="DIR",
-                       help=f"where skills and artifacts are written (default {DEFAULT_OUT}; the shipped "
-                       "pbhw/policies only when named)")  # fmt: skip
+                       help=f"skills and artifacts written here (default {DEFAULT_OUT})")  # fmt: skip
     train.add_argument("--work", default=str(DEFAULT_WORK), metavar="DIR",
                        help=f"checkpoints (default {DEFAULT_WORK})")  # fmt: skip
     train.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
     train.add_argument("--workers", type=int, default=None, metavar="N",
-                       help="processes for REPS batches and the check (default: one per CPU; the artifacts "
-                       "do not depend on it)")  # fmt: skip
+                       help="episode processes (default one per CPU; same artifacts for any N)")  # fmt: skip
     train.add_argument("--threads", type=int, default=1, metavar="N", help="torch CPU threads (default 1)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)
