@@ -12,15 +12,11 @@ from typing import Any
 from pbhw.learning.skill_refinement import RefineConfig
 
 TRANSFER_REFINE: dict[str, RefineConfig] = {
-    # 16 x 8 episodes (~13 min on one core): the search's mean return levels off after ~10
-    # updates.
     "turn_breaker": RefineConfig(iterations=16, samples=8),
-    # The fitted dial skill turns the dial just past its 60 deg in baseline 1's chain (8/8 on
-    # seed-7 starts, the one traced ending at 60.1 deg); the search is for margin.
     "turn_dial": RefineConfig(iterations=16, samples=8),
 }
 """The default refinement of a transferred task's final skill, per task (regression only where
-there is no entry)."""
+there is no entry); why 16 x 8: docs/experiments.md, "In-chain refinement of the transfers"."""
 
 
 REFINED_IN_CHAIN: dict[str, dict[str, Any]] = {
