@@ -23,13 +23,13 @@ from numpy.typing import NDArray
 
 from pbhw.control.kinematics import ArmKinematics
 from pbhw.control.workspace import R_O_EE_DOWN
-from pbhw.errors import ConfigError, InvalidArgumentError
+from pbhw.errors import ConfigError, DeviceError, InvalidArgumentError
 from pbhw.franka_constants import Q_READY_RAD
 from pbhw.samples import CameraIntrinsics, FloatArray
 from pbhw.sensing.detection import BoundingBox
 from pbhw.sensing.proximity import DEFAULT_CONTACT_BAND_M
 from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics
-from pbhw.sim.camera_renderer import CameraRenderer
+from pbhw.sim.camera_renderer import CameraRenderer, offscreen_settings
 from pbhw.sim.world import SimWorld
 
 PLANES = ("far", "near")
@@ -134,16 +134,29 @@ class SegmentationRenderer(CameraRenderer):
         self.intrinsics: CameraIntrinsics = camera_intrinsics(world.model, camera, width_px, height_px)
         parts = task_parts(world.config.task)
         self._part_ids = {plane: geom_ids(world.model, parts.geoms(plane)) for plane in PLANES}
+        # Segmentation by mujoco.Renderer (its own context), on the same kinematics and option.
+        with offscreen_settings(world.model, width_px, height_px):
+            self._segmenter: mujoco.Renderer | None = mujoco.Renderer(world.model, height_px, width_px)
+        self._segmenter.enable_segmentation_rendering()
+
+    def update(self, data: mujoco.MjData) -> None:
+        super().update(data)
+        if self._segmenter is not None:
+            self._segmenter.update_scene(self.snapshot_data, self.mjv_camera, self.option)
+
+    def close(self) -> None:
+        super().close()
+        segmenter = getattr(self, "_segmenter", None)
+        if segmenter is not None:
+            segmenter.close()
+            self._segmenter = None
 
     def render_segmentation(self) -> NDArray[np.int32]:
         """Segmentation (H, W, 2) of the last :meth:`update`: [..., 0] the object id, [..., 1]
         the ``mjtObj`` type (geom ids where the type is ``mjOBJ_GEOM``), -1 for background."""
-        renderer = self._live()
-        renderer.enable_segmentation_rendering()
-        try:
-            return renderer.render()
-        finally:
-            renderer.disable_segmentation_rendering()
+        if self._segmenter is None:
+            raise DeviceError("the segmentation renderer is closed")
+        return self._segmenter.render()
 
     def boxes(self, segmentation: NDArray[np.int32] | None = None) -> dict[str, BoundingBox | None]:
         """Ground-truth box per plane ("far", "near") of the last :meth:`update` (None where the

@@ -49,12 +49,14 @@ from pbhw.interfaces import Arm, requires_connection
 from pbhw.interfaces.arm import validate_torque
 from pbhw.rig_config import ArmConfig, FaultConfig
 from pbhw.samples import FloatArray, Health, RobotMode, RobotState
+from pbhw.sim.arm_state_kernel import STATE_VALUES, arm_contacts, assemble_state, limits_exceeded
 from pbhw.sim.faults import FaultInjector
 from pbhw.sim.world import SimWorld
 
 # Numerical slack on the contract checks (commands computed to exactly 1 Nm must pass).
 _RATE_EPS_NM = 1e-9
 _LIMIT_EPS_RAD = 2e-3
+_NOISE_BLOCK_TICKS = 1024  # sensor noise is drawn for this many ticks at once (the same stream)
 ARM_FAULT_KINDS = ("reflex",)
 """The fault kinds the mock arm takes (``RigConfig.faults`` addressed to ``arm``)."""
 
@@ -86,10 +88,24 @@ class MockArm(Arm):
         self._no_ext = np.zeros(DOF)
         self._q_lo = Q_MIN_RAD - _LIMIT_EPS_RAD
         self._q_hi = Q_MAX_RAD + _LIMIT_EPS_RAD
-        self._O_T_EE_template = np.eye(4)
         self._noise_scale = np.repeat(
             [config.q_noise_std_rad, config.tau_J_noise_std_Nm, config.tau_ext_noise_std_Nm], DOF
         )
+        self._noise_block = np.empty((0, 3 * DOF))
+        self._noise_row = 0
+        m, d = world.model, world.data
+        self._body_on_arm = np.zeros(m.nbody, dtype=np.bool_)
+        self._body_on_arm[list(world.arm_body_ids)] = True
+        # Views into the world's MjData (valid for its lifetime): no per-tick indexing.
+        q_adr, dof_adr = world.arm_qpos_adr, world.arm_dof_adr
+        if not (np.array_equal(q_adr, np.arange(q_adr[0], q_adr[0] + DOF))
+                and np.array_equal(dof_adr, np.arange(dof_adr[0], dof_adr[0] + DOF))):  # fmt: skip
+            raise ArmError("the arm's joints must be contiguous in qpos and qvel")
+        self._q_view = d.qpos[q_adr[0] : q_adr[0] + DOF]
+        self._dq_view = d.qvel[dof_adr[0] : dof_adr[0] + DOF]
+        self._gravcomp_view = d.qfrc_gravcomp[dof_adr[0] : dof_adr[0] + DOF]
+        self._ee_pos_view = d.site_xpos[world.ee_site_id]
+        self._ee_xmat_view = d.site_xmat[world.ee_site_id]
 
     # -- lifecycle -------------------------------------------------------------------------
     @property
@@ -181,23 +197,34 @@ class MockArm(Arm):
         """True external joint torques from the contacts on the arm, and the norm of the
         total contact force on it in [N]."""
         m, d, w = self.world.model, self.world.data, self.world
+        on_arm = arm_contacts(d.contact.geom, m.geom_bodyid, self._body_on_arm)
+        if on_arm.shape[0] == 0:
+            return self._no_ext, 0.0
         qfrc = self._qfrc_ext
         qfrc[:] = 0.0
         total = np.zeros(3)
-        for i in range(d.ncon):
+        for i in on_arm:
             con = d.contact[i]
             b1 = int(m.geom_bodyid[con.geom1])
-            b2 = int(m.geom_bodyid[con.geom2])
-            on1, on2 = b1 in w.arm_body_ids, b2 in w.arm_body_ids
-            if on1 == on2:
-                continue
+            on1 = bool(self._body_on_arm[b1])
             mujoco.mj_contactForce(m, d, i, self._f6)
             # Contact-frame force (normal first) to world; it acts on geom2, opposite on geom1.
             f_world = con.frame.reshape(3, 3).T @ self._f6[:3]
             f_on_arm = -f_world if on1 else f_world
             total += f_on_arm
-            mujoco.mj_applyFT(m, d, f_on_arm, np.zeros(3), con.pos, b1 if on1 else b2, qfrc)
+            body = b1 if on1 else int(m.geom_bodyid[con.geom2])
+            mujoco.mj_applyFT(m, d, f_on_arm, np.zeros(3), con.pos, body, qfrc)
         return qfrc[w.arm_dof_adr].copy(), float(np.linalg.norm(total))
+
+    def _noise(self) -> FloatArray:
+        """This tick's sensor noise (21,): q, tau_J, tau_ext. Drawn in blocks from the arm's
+        stream, which gives the very values of one draw per tick."""
+        if self._noise_row >= self._noise_block.shape[0]:
+            self._noise_block = self._rng.standard_normal((_NOISE_BLOCK_TICKS, 3 * DOF)) * self._noise_scale
+            self._noise_row = 0
+        row = self._noise_block[self._noise_row]
+        self._noise_row += 1
+        return row
 
     @requires_connection
     def read_state(self) -> RobotState:
@@ -215,35 +242,29 @@ class MockArm(Arm):
             d.qvel[w.arm_dof_adr] = 0.0
             mujoco.mj_forward(w.model, d)
 
-        q = d.qpos[w.arm_qpos_adr]
-        dq = d.qvel[w.arm_dof_adr]
-        if d.ncon:
-            tau_ext, force_N = self._external_torque()
-        else:
-            tau_ext, force_N = self._no_ext, 0.0
+        q, dq = self._q_view, self._dq_view
+        tau_ext, force_N = self._external_torque() if d.ncon else (self._no_ext, 0.0)
         now = w.clock.now()
         if self._error is None:
             self._check_limits(q, dq, tau_ext, force_N, now)
 
-        # One draw for all sensor noise: q, tau_J, tau_ext (deterministic per seed).
-        noise = self._rng.standard_normal(3 * DOF) * self._noise_scale
-        self._tau_ext_filtered += self._ext_alpha * (tau_ext + noise[2 * DOF :] - self._tau_ext_filtered)
-        tau_J = self._tau_cmd + d.qfrc_gravcomp[w.arm_dof_adr] + noise[DOF : 2 * DOF]
-        O_T_EE = self._O_T_EE_template.copy()
-        O_T_EE[:3, :3] = d.site_xmat[w.ee_site_id].reshape(3, 3)
-        O_T_EE[:3, 3] = d.site_xpos[w.ee_site_id]
-        stopped = self._error is not None
+        out = np.empty(STATE_VALUES)
+        assemble_state(
+            q, dq, self._gravcomp_view, self._ee_pos_view, self._ee_xmat_view, self._tau_cmd, tau_ext,
+            self._noise(), self._ext_alpha, self._tau_ext_filtered, out,
+        )  # fmt: skip
+        error = self._error
         return RobotState(
             time=now,
             host_time=now,
-            q=q + noise[:DOF],
-            dq=dq,
-            tau_J=tau_J,
-            tau_J_d=self._tau_cmd.copy(),
-            tau_ext_hat_filtered=self._tau_ext_filtered.copy(),
-            O_T_EE=O_T_EE,
-            robot_mode=RobotMode.REFLEX if stopped else RobotMode.MOVE,
-            last_error=self._error.franka_error if self._error is not None else "",
+            q=out[:DOF],
+            dq=out[DOF : 2 * DOF],
+            tau_J=out[2 * DOF : 3 * DOF],
+            tau_J_d=out[3 * DOF : 4 * DOF],
+            tau_ext_hat_filtered=out[4 * DOF : 5 * DOF],
+            O_T_EE=out[5 * DOF :].reshape(4, 4),
+            robot_mode=RobotMode.MOVE if error is None else RobotMode.REFLEX,
+            last_error="" if error is None else error.franka_error,
         )
 
     def _check_limits(self, q: FloatArray, dq: FloatArray, tau_ext: FloatArray, force_N: float, t: float) -> None:
@@ -251,14 +272,11 @@ class MockArm(Arm):
         if injected is not None:
             self._stop(ReflexError(f"injected reflex fault at t={t:.3f} s"))
             return
-        # One vectorised test on the nominal path; the details only when something is off.
-        bad = (
-            (q < self._q_lo)
-            | (q > self._q_hi)
-            | (np.abs(dq) > DQ_MAX_RAD_S)
-            | (np.abs(tau_ext) > self._torque_threshold)
-        )
-        if not bad.any() and force_N <= self.config.collision_force_threshold_N:
+        # One compiled test on the nominal path; the details only when something is off.
+        if not limits_exceeded(
+            q, dq, tau_ext, force_N, self._q_lo, self._q_hi, DQ_MAX_RAD_S, self._torque_threshold,
+            self.config.collision_force_threshold_N,
+        ):  # fmt: skip
             return
         over = np.abs(tau_ext) > self._torque_threshold
         if over.any():

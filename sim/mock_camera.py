@@ -9,7 +9,8 @@ tick (mid-exposure), ``host_time`` when it was delivered. The finger LED's near-
 photometric model on a depth render (``led_gain_counts``, e-folding ``led_falloff_m``, nothing
 beyond ``led_range_m``; :mod:`pbhw.sim.finger_led_light`), weighted by the fraction of the
 exposure the LED was lit. Faults: ``drop``, ``late``, ``freeze``, ``disconnect``. One offscreen
-renderer per camera; Gaussian pixel noise from the device's own stream.
+renderer per camera, one render pass per frame; Gaussian pixel noise from a bank drawn from
+the device's own stream (:mod:`pbhw.sim.image_noise`).
 
 The model in full (frames, timing, the LED's light, faults, rendering): docs/sim.md.
 """
@@ -39,7 +40,7 @@ from pbhw.sim.camera_geometry import T_world_optical, camera_id, camera_intrinsi
 from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
 from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION, led_light_counts
-from pbhw.sim.image_noise import expose_frame
+from pbhw.sim.image_noise import PixelNoise, expose_frame
 from pbhw.sim.mock_board import led_on_fraction
 from pbhw.sim.world import SimWorld
 
@@ -88,6 +89,7 @@ class MockRgbCamera(RgbCamera):
         fault_rng, jitter_rng = self._rng.spawn(2)
         self._faults = FaultInjector(world.config.faults, name, fault_rng, allowed_kinds=CAMERA_FAULT_KINDS)
         self._jitter_rng = jitter_rng
+        self._noise = PixelNoise(self._rng, config.width_px * config.height_px * 3, config.noise_std)
         self._next_due_s = 0.0  # with frame jitter: the due time of the next frame
         self._skin_z_m = skin_plane_z_m(world.model, camera)
         on_arm = int(world.model.cam_bodyid[camera_id(world.model, camera)]) in world.arm_body_ids
@@ -280,49 +282,45 @@ class MockRgbCamera(RgbCamera):
         renderer = self._renderer
         assert renderer is not None
         renderer.update(self._world.data)
-        rendered = renderer.render_rgb()
-        depth = renderer.render_depth_m() if self._with_depth else None
-        light = self._led_light(renderer, now_s, seq, depth)
+        led_counts = self._led_counts(now_s, seq)
+        # One pass; its depth buffer too when the frame has depth or the LED's light needs it.
+        rendered, depth = renderer.render(depth=self._with_depth or led_counts > 0.0)
+        light = None
+        if led_counts > 0.0 and self._skin_z_m is not None and depth is not None:
+            c = self._config
+            light = led_light_counts(depth, self._skin_z_m, led_counts, c.led_falloff_m, c.led_range_m)
+            # The LED light scales with the camera's exposure like the rest of the image. (It
+            # is not weighted by each surface's reflectance: the model is the skin's own glow
+            # near a surface, see pbhw.sim.finger_led_light.)
+            light *= np.float32(c.image_gain)
         rgb = self._add_noise(rendered, light)
         rgb.flags.writeable = False
-        if depth is not None:
+        if depth is not None and self._with_depth:
             depth.flags.writeable = False
+        else:
+            depth = None
         return _Frame(time_s=now_s, seq=seq, rgb=rgb, depth_m=depth, exposure_s=self._exposure.exposure_s)
 
-    def _led_light(
-        self, renderer: CameraRenderer, now_s: float, seq: int, depth_m: NDArray[np.float32] | None
-    ) -> NDArray[np.float32] | None:
-        """The LED light (H, W) in [8-bit counts] of a frame captured at ``now_s`` (already
-        scaled by the lit fraction of its exposure), or None when there is none."""
-        skin_z_m = self._skin_z_m
-        if not self._models_led or skin_z_m is None:
-            return None
+    def _led_counts(self, now_s: float, seq: int) -> float:
+        """The LED's light at the skin in [8-bit counts] for a frame captured at ``now_s``:
+        ``led_gain_counts`` scaled by the fraction of the exposure the LED was lit (logged
+        per frame), 0 for a camera without the LED model."""
+        if not self._models_led:
+            return 0.0
         half_s = 0.5 * self._exposure.exposure_s
         fraction = led_on_fraction(self._world, now_s - half_s, now_s + half_s)
         self._led_log[seq] = fraction
         while len(self._led_log) > _LED_LOG_LEN:
             self._led_log.popitem(last=False)
-        c = self._config
-        if fraction <= 0.0 or c.led_gain_counts <= 0.0:
-            return None
-        if depth_m is None:
-            depth_m = renderer.render_depth_m()
-        light = led_light_counts(depth_m, skin_z_m, fraction * c.led_gain_counts, c.led_falloff_m, c.led_range_m)
-        # The LED light scales with the camera's exposure like the rest of the image. (It is
-        # not weighted by each surface's reflectance: the model is the skin's own glow near a
-        # surface, see pbhw.sim.finger_led_light.)
-        light *= np.float32(c.image_gain)
-        return light
+        return max(0.0, fraction * self._config.led_gain_counts)
 
     def _add_noise(self, rgb: NDArray[np.uint8], light: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
         """Add the LED light (red, and a little green and blue) and pixel noise; round to uint8."""
-        std = self._config.noise_std
-        if std <= 0.0 and light is None and self._config.image_gain == 1.0:
+        if self._noise.noise_std <= 0.0 and light is None and self._config.image_gain == 1.0:
             return rgb
         return expose_frame(
-            rgb, self._rng, noise_std=std, gain=self._config.image_gain, light=light,
-            green_blue_fraction=LED_GREEN_BLUE_FRACTION,
-        )  # fmt: skip
+            rgb, self._noise, gain=self._config.image_gain, light=light, green_blue_fraction=LED_GREEN_BLUE_FRACTION
+        )
 
     def _publish(self, frame: _Frame, host_time_s: float) -> None:
         if self._latest_frame is not None and frame.seq <= self._latest_frame.seq:

@@ -54,14 +54,23 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _worker_init(stop: Any, parent_pid: int) -> None:
-    """Worker process setup: the main process decides about Ctrl-C and sets ``stop``."""
+def _worker_init(stop: Any, parent_pid: int, workers: int) -> None:
+    """Worker process setup: the main process decides about Ctrl-C and sets ``stop``; Mesa's
+    software renderer gets the worker's share of the cores (``LP_NUM_THREADS``, unless set)."""
     global _WORKER_STOP
     _die_with_parent(parent_pid)
+    os.environ.setdefault("LP_NUM_THREADS", str(render_threads(workers)))
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
     quiet_safety_log()
     _WORKER_STOP = stop
+
+
+def render_threads(workers: int) -> int:
+    """Threads for each worker's software renderer: the cores this process may use, shared
+    among ``workers`` processes (at least one each; a renderer with more threads than its
+    share of the cores only adds synchronisation)."""
+    return max(1, len(os.sched_getaffinity(0)) // max(1, workers))
 
 
 def _worker_trial(spec: TrialSpec) -> TrialRecord | None:
@@ -137,7 +146,7 @@ def _run_pool(specs: list[TrialSpec], workers: int, on_done: ProgressFn) -> bool
     stop = ctx.Event()
     interrupted = False
     with _sigint_sets(stop), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                                 initargs=(stop, os.getpid())) as pool:  # fmt: skip
+                                                 initargs=(stop, os.getpid(), workers)) as pool:  # fmt: skip
         pending: set[Future[TrialRecord | None]] = set()
         queue = list(specs)
         while queue or pending:

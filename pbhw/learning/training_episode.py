@@ -258,10 +258,10 @@ _POOLS: dict[int, ProcessPoolExecutor] = {}
 its imports, costs seconds; a REPS update's batch takes tens)."""
 
 
-def _pool_init(parent_pid: int) -> None:
+def _pool_init(parent_pid: int, workers: int) -> None:
     from pbhw.evaluation.trial_dispatch import _worker_init
 
-    _worker_init(None, parent_pid)  # dies with the trainer; Ctrl-C is the trainer's to handle
+    _worker_init(None, parent_pid, workers)  # dies with the trainer; Ctrl-C is the trainer's to handle
 
 
 def _episode_pool(workers: int) -> ProcessPoolExecutor:
@@ -272,7 +272,7 @@ def _episode_pool(workers: int) -> ProcessPoolExecutor:
     if pool is None:
         ctx = multiprocessing.get_context("spawn")
         pool = _POOLS[workers] = ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_pool_init, initargs=(os.getpid(),)
+            workers, mp_context=ctx, initializer=_pool_init, initargs=(os.getpid(), workers)
         )
     return pool
 

@@ -4,6 +4,7 @@ staleness, lifecycle and every fault kind."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import warnings
 from collections.abc import Callable, Iterator
@@ -23,7 +24,7 @@ from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera
 from pbhw.rig_config import CameraConfig, FaultConfig, RigConfig, default_config_path, load_rig_config
 from pbhw.samples import ImageSample
 from pbhw.sim.camera_geometry import T_world_optical, camera_intrinsics, intrinsics_from_fovy
-from pbhw.sim.camera_renderer import CameraRenderer
+from pbhw.sim.camera_renderer import SKIN_GEOM_GROUP, CameraRenderer, offscreen_settings
 from pbhw.sim.mock_camera import MockRgbCamera, MockRgbdCamera
 from pbhw.sim.scene import build_scene_spec
 from pbhw.sim.world import SimWorld
@@ -242,6 +243,63 @@ def test_finger_camera_sees_through_its_skin_and_the_fixed_camera_does_not(world
 
 
 # -- timing and content ---------------------------------------------------------------------
+def test_one_pass_colour_and_depth_are_those_of_mujocos_own_renders(world: SimWorld) -> None:
+    for _ in range(50):
+        world.step()
+    for camera in ("finger_cam", "fixed_cam"):
+        ours = CameraRenderer(world, camera, 320, 240)
+        with offscreen_settings(world.model, 320, 240):
+            plain = mujoco.Renderer(world.model, 240, 320)
+        try:
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+                plain.scene.flags[flag] = 0
+            ours.update(world.data)
+            rgb, depth = ours.render(depth=True)
+            assert depth is not None
+            plain.update_scene(ours.snapshot_data, ours.mjv_camera, ours.option)
+            np.testing.assert_array_equal(rgb, plain.render())
+            plain.enable_depth_rendering()  # MuJoCo's separate (segmentation-mode) depth pass
+            theirs = plain.render()
+            theirs[theirs >= 0.999 * world.model.vis.map.zfar * world.model.stat.extent] = 0.0
+            plain.enable_segmentation_rendering()
+            seg = plain.render()
+            skin = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(
+                seg[..., 0], np.flatnonzero(world.model.geom_group == SKIN_GEOM_GROUP)
+            )
+            # Identical, bit for bit, except through the transparent skin, which MuJoCo's
+            # segmentation pass draws opaque and the colour pass leaves out of the depth buffer.
+            np.testing.assert_array_equal(depth[~skin], theirs[~skin])
+            assert (camera == "fixed_cam") == bool(skin.any())
+            assert (depth[skin] != theirs[skin]).all()
+        finally:
+            plain.close()
+            ours.close()
+
+
+def test_frames_keep_the_exposure_and_noise_of_the_config_independent_across_frames() -> None:
+    """Against independent truth: a plain mujoco.Renderer image times the configured gain."""
+    base = load_rig_config(default_config_path("sim"))
+    world = SimWorld(base)
+    gain, std = base.finger_camera.image_gain, base.finger_camera.noise_std
+    cam = MockRgbCamera(world, base.finger_camera, "finger_cam", "finger_camera")
+    plain = mujoco.Renderer(world.model, 240, 320)
+    option = mujoco.MjvOption()
+    option.geomgroup[3] = 0
+    noise = []
+    with cam:
+        for _ in range(4):
+            frame = step_until_frame(world, cam)
+            assert cam.led_on_fraction(frame.seq) == 0.0  # far from any surface: no LED light
+            plain.update_scene(world.data, "finger_cam", option)
+            noise.append(frame.rgb.astype(float) - gain * plain.render())
+    plain.close()
+    for n in noise:
+        assert abs(n.mean()) < 0.05  # exposure: the gain, nothing more
+        assert n.std() == pytest.approx(math.hypot(std, math.sqrt(1 / 12)), rel=0.03)
+    for a, b in itertools.pairwise(noise):
+        assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.01
+
+
 def test_frames_come_at_33Hz_on_the_sim_clock(world: SimWorld, finger: MockRgbCamera) -> None:
     t_connect = world.clock.now()
     frames = frames_over(world, finger, 0.5)
