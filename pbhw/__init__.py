@@ -28,7 +28,11 @@ from pbhw.errors import (
     StaleDataError,
     TorqueDiscontinuityError,
 )
+from pbhw.render_threads import set_render_threads
 from pbhw.samples import RobotState
+
+# Mesa's software renderer: before this process's first GL context (see pbhw.render_threads).
+set_render_threads(1)
 
 if TYPE_CHECKING:
     from pbhw.rig import Rig, open_rig

@@ -207,5 +207,7 @@ class CameraRenderer:
         self._gl = None
 
     def __del__(self) -> None:
-        # The MjrContext is freed with its GL context current, before the context itself.
-        self.close()
+        # The MjrContext is freed with its GL context current, before the context itself; at
+        # interpreter exit EGL may be torn down first (the process's contexts go with it).
+        with contextlib.suppress(Exception):
+            self.close()

@@ -23,6 +23,7 @@ from pbhw.errors import PbhwError
 from pbhw.evaluation.manifest import EvalConfig
 from pbhw.evaluation.protocol import TrialInterruptedError, TrialRecord, TrialSpec
 from pbhw.evaluation.trial_runner import run_sim_trial, run_trial
+from pbhw.render_threads import set_render_threads
 
 
 class StopFlag(Protocol):
@@ -56,21 +57,14 @@ def _die_with_parent(parent_pid: int) -> None:
 
 def _worker_init(stop: Any, parent_pid: int, workers: int) -> None:
     """Worker process setup: the main process decides about Ctrl-C and sets ``stop``; Mesa's
-    software renderer gets the worker's share of the cores (``LP_NUM_THREADS``, unless set)."""
+    software renderer gets the worker's share of the cores (:mod:`pbhw.render_threads`)."""
     global _WORKER_STOP
     _die_with_parent(parent_pid)
-    os.environ.setdefault("LP_NUM_THREADS", str(render_threads(workers)))
+    set_render_threads(workers)
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
     quiet_safety_log()
     _WORKER_STOP = stop
-
-
-def render_threads(workers: int) -> int:
-    """Threads for each worker's software renderer: the cores this process may use, shared
-    among ``workers`` processes (at least one each; a renderer with more threads than its
-    share of the cores only adds synchronisation)."""
-    return max(1, len(os.sched_getaffinity(0)) // max(1, workers))
 
 
 def _worker_trial(spec: TrialSpec) -> TrialRecord | None:

@@ -10,7 +10,11 @@
   <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="5"/>
   <statistic extent="1.0" center="0.45 0 0.2"/>
   <visual>
-    <quality offsamples="0" shadowsize="0"/>
+    <!-- Cost audit (docs/sim.md): no multisampling, no shadow map; capsules and cylinders
+         tessellated with 24 slices and 12 stacks, a tenth cheaper per frame in the software
+         renderer than MuJoCo's default 28 / 16. Coarser (16 / 8, a quarter cheaper) shades the
+         dial's cylinder in facets that the finger camera's colour detector no longer matches. -->
+    <quality offsamples="0" shadowsize="0" numslices="24" numstacks="12"/>
     <map znear="0.001" zfar="20"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
   </visual>
