@@ -10,7 +10,6 @@ noise model.
 from __future__ import annotations
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from pbhw.errors import InvalidArgumentError
 from pbhw.samples import FloatArray
@@ -44,6 +43,10 @@ class ContactForceEstimator:
         if period_s <= 0:
             raise InvalidArgumentError(f"period_s must be > 0, got {period_s}")
         self.damping = damping
+        # Imported here: filterpy pulls in scipy.stats (~1.5 s), which the safety layer, a
+        # user of wrench_from_joint_torques above, does not need.
+        from filterpy.kalman import KalmanFilter
+
         kf = KalmanFilter(dim_x=3, dim_z=3)
         kf.F = np.eye(3)
         kf.H = np.eye(3)

@@ -45,6 +45,7 @@ from pbhw.control.osc_kernel import (
     limit_torque,
     state_check,
 )
+from pbhw.control.safety_kernel import nominal_tick
 from pbhw.errors import InvalidCommandError
 from pbhw.franka_constants import DOF, DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD
 from pbhw.interfaces.arm import validate_torque
@@ -308,6 +309,39 @@ class SafetyLayer:
             dynamics: Model terms at ``state`` if the controller has them (saves a Pinocchio
                 call); otherwise the Jacobian is computed here.
         """
+        cfg = self.config
+        if (
+            dynamics is not None
+            and not self.stop_cause
+            and not self._active
+            and type(tau_Nm) is np.ndarray
+            and tau_Nm.dtype == np.float64
+            and tau_Nm.shape == (DOF,)
+            and (
+                command_time_s is None
+                or (math.isfinite(command_time_s) and state.time - command_time_s <= cfg.watchdog_timeout_s)
+            )
+        ):
+            # The nominal tick in one compiled call; anything else takes the full path below.
+            f_c = np.empty(3)
+            if nominal_tick(
+                state.time, state.q, state.dq, state.tau_J_d, state.tau_ext_hat_filtered, state.O_T_EE,
+                self._nominal_lo, self._nominal_hi, tau_Nm, dynamics.Lambda, dynamics.J, dynamics.Minv,
+                self.tau_limit, cfg.rate_limit_Nm_per_tick, cfg.contact_force_limit_N, f_c,
+            ):  # fmt: skip
+                tau = tau_Nm.copy()
+                self._last_tau_Nm = tau
+                return SafetyResult(tau, tau_Nm, (), False, f_c)
+        return self._filter_full(state, tau_Nm, command_time_s, dynamics)
+
+    def _filter_full(
+        self,
+        state: RobotState,
+        tau_Nm: ArrayLike | None,
+        command_time_s: float | None,
+        dynamics: ArmDynamics | None,
+    ) -> SafetyResult:
+        """:meth:`filter` with every check in order (every tick that is not nominal)."""
         cfg = self.config
         # One compiled test of the whole state: finiteness first (every limit below is a
         # comparison that NaN passes), then the nominal box for the push-back further down.

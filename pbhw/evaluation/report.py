@@ -24,16 +24,17 @@ import numpy as np
 from pbhw.evaluation.manifest import EvalConfig, RunDir, ablation_slug, write_json_atomic
 from pbhw.evaluation.metrics import TrialOutcome, summarize
 from pbhw.evaluation.protocol import PHASES
-from pbhw.evaluation.trial_log import read_trial
+from pbhw.evaluation.trial_log import read_trial, read_trial_attrs
 
 RESULTS_FORMAT = "pbhw-eval-results"
 
 
 def load_outcomes(run: RunDir) -> dict[tuple[str, str, str], list[tuple[TrialOutcome, str]]]:
-    """Per group, each trial's outcome and log path, in trial order."""
+    """Per group, each trial's outcome and log path, in trial order (from the logs' attributes;
+    the streams are not read)."""
     groups: dict[tuple[str, str, str], list[tuple[TrialOutcome, str]]] = {g: [] for g in run.config.groups()}
     for spec in run.config.specs(run.path):
-        attrs = read_trial(spec.log_path)["attrs"]
+        attrs = read_trial_attrs(spec.log_path)
         outcome = TrialOutcome(
             success=bool(attrs["success"]),
             duration_s=float(attrs["duration_s"]),
@@ -103,7 +104,7 @@ def _calibration_line(run: RunDir) -> str:
     """Where the cameras' calibrations came from, naming the files filled in from the sim's
     ground truth because the folder lacked them."""
     filled = sorted({name for spec in run.config.specs(run.path)
-                     for name in read_trial(spec.log_path)["attrs"].get("calibration_filled", [])})  # fmt: skip
+                     for name in read_trial_attrs(spec.log_path).get("calibration_filled", [])})  # fmt: skip
     folder = run.config.calibration_dir
     if folder is None:
         return "the simulator's ground truth (no --calibration)" if filled else "none used"
@@ -182,7 +183,7 @@ def write_report(run: RunDir, rows: list[dict[str, Any]], plots: list[Path], wal
         for i, (o, path) in enumerate(trials):
             if not o.success:
                 failed = True
-                detail = read_trial(path)["attrs"].get("cause_detail", "")
+                detail = read_trial_attrs(path).get("cause_detail", "")
                 lines.append(
                     f"- {'/'.join(group)} trial {i}: **{o.cause}** {detail} (`{Path(path).relative_to(run.path)}`)"
                 )

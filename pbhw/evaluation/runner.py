@@ -296,7 +296,7 @@ def _trials_left(
 ) -> tuple[list[TrialSpec], set[str], list[TrialSpec], int]:
     """The run's trials, the keys of those finished before (a log that fails its check is set
     aside, reported, and redone), those still to run, and the successes among the finished."""
-    from pbhw.evaluation.trial_log import read_trial
+    from pbhw.evaluation.trial_log import read_trial_attrs
 
     before = len(run.set_aside)
     done = run.completed()
@@ -304,7 +304,7 @@ def _trials_left(
         print_fn(f"pbhw eval: {aside.key}: {aside.reason}; moved to {aside.moved_to}, to be redone")
     specs = config.specs(run.path)
     todo = [s for s in specs if s.key not in done]
-    successes = sum(bool(read_trial(s.log_path)["attrs"]["success"]) for s in specs if s.key in done)
+    successes = sum(bool(read_trial_attrs(s.log_path)["success"]) for s in specs if s.key in done)
     if done and not quiet:
         print_fn(f"pbhw eval: resuming {run.path}: {len(done)}/{len(specs)} trials kept, {len(todo)} to run")
     return specs, done, todo, successes

@@ -163,6 +163,22 @@ def read_trial(path: str | Path) -> dict[str, Any]:
     return out
 
 
+def read_trial_attrs(path: str | Path) -> dict[str, Any]:
+    """The attributes of a trial log (outcome, cause, seeds...) without reading its streams.
+
+    Raises:
+        TrialLogError: the file is missing, not HDF5, or not a trial log of this format.
+    """
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FORMAT:
+                raise TrialLogError(f"{path}: not a {FORMAT} file")
+            return {k: _attr(v) for k, v in f.attrs.items()}
+    except OSError as exc:
+        raise TrialLogError(f"{path}: not a readable HDF5 file ({exc})") from exc
+
+
 def _attr(value: Any) -> Any:
     if isinstance(value, str) and value[:1] in "{[":
         try:

@@ -15,6 +15,8 @@ from pbhw.control.reach import reach_targets
 from pbhw.control.safety import SafetyLayer
 from pbhw.control.trajectory import rotation_angle_deg
 from pbhw.control.workspace import sample_in_cube
+from pbhw.franka_constants import Q_READY_RAD
+from pbhw.rig_config import SafetyConfig
 from pbhw.samples import RobotState
 
 
@@ -95,8 +97,6 @@ def test_watchdog_brakes_on_stale_command(kinematics: ArmKinematics) -> None:
     """A command older than the watchdog timeout is replaced by braking (joint damping)."""
     b = make_bench(kinematics)
     safety = SafetyLayer(b.config.safety, kinematics)
-    from pbhw.franka_constants import Q_READY_RAD
-
     dq = np.full(7, 0.1)
     state = _state_at(kinematics, Q_READY_RAD, dq=dq, t=1.0)
     res = safety.filter(state, np.full(7, 0.5), command_time_s=1.0 - 0.05)
@@ -112,8 +112,6 @@ def test_contact_force_limit_latches_a_stop(kinematics: ArmKinematics) -> None:
     replaced by braking until reset(), and the event is recorded."""
     b = make_bench(kinematics)
     safety = SafetyLayer(b.config.safety, kinematics)
-    from pbhw.franka_constants import Q_READY_RAD
-
     J = kinematics.jacobian(Q_READY_RAD)
     tau_ext = J.T @ np.array([0.0, 0.0, 50.0, 0.0, 0.0, 0.0])
     res = safety.filter(_state_at(kinematics, Q_READY_RAD, tau_ext=tau_ext), np.full(7, 0.5))
@@ -208,8 +206,6 @@ def test_non_finite_state_is_a_braking_stop(
     pass, the arm is braked from the previous command at no more than the rate limit per tick,
     the torque sent is finite, and the stop is counted and logged (it used to pass the command
     unchanged: ``NaN > limit`` is false)."""
-    from pbhw.franka_constants import Q_READY_RAD
-
     b = make_bench(kinematics)
     cfg = b.config.safety
     safety = SafetyLayer(cfg, kinematics)
@@ -243,8 +239,6 @@ def test_non_finite_state_is_a_braking_stop(
 def test_non_finite_state_brakes_even_when_the_controller_command_is_nan(kinematics: ArmKinematics) -> None:
     """With NaN joint positions the controller's torque and model terms are NaN too: the layer
     brakes (finite, within the rate limit) instead of raising on the command."""
-    from pbhw.franka_constants import Q_READY_RAD
-
     b = make_bench(kinematics)
     cfg = b.config.safety
     safety = SafetyLayer(cfg, kinematics)
@@ -261,8 +255,6 @@ def test_non_finite_state_brakes_even_when_the_controller_command_is_nan(kinemat
 def test_non_finite_model_terms_are_a_stop(kinematics: ArmKinematics) -> None:
     """A finite state with NaN model terms from the controller (the contact-force estimate is
     NaN, so ``norm > limit`` is false) is a stop too."""
-    from pbhw.franka_constants import Q_READY_RAD
-
     b = make_bench(kinematics)
     safety = SafetyLayer(b.config.safety, kinematics)
     state = _state_at(kinematics, Q_READY_RAD)
@@ -272,3 +264,40 @@ def test_non_finite_model_terms_are_a_stop(kinematics: ArmKinematics) -> None:
     res = safety.filter(state, np.full(7, 0.5), dynamics=dyn._replace(Lambda=Lambda))
     assert res.stopped and "non_finite_state" in res.interventions
     np.testing.assert_allclose(res.tau_Nm, 0.0)
+
+
+def test_the_nominal_fast_path_agrees_with_every_check_in_order(kinematics: ArmKinematics) -> None:
+    """Random states and commands around every limit (soft joint zone, joint speed, workspace,
+    torque and rate limits, contact force, watchdog, NaN): ``filter`` (compiled nominal tick,
+    else the full path) returns exactly what the full path alone returns, and counts the same."""
+    rng = np.random.default_rng(11)
+    base = SafetyConfig()
+    fast, full = SafetyLayer(base, kinematics), SafetyLayer(base, kinematics)
+    took_fast = 0
+    for i in range(600):
+        q = Q_READY_RAD + rng.normal(0.0, 0.3, 7)
+        if i % 7 == 0:  # into a soft joint zone
+            q[i % 7] = fast.soft_max[i % 7] + rng.normal(0.0, 0.01)
+        dq = rng.normal(0.0, 0.5, 7) * (4.0 if i % 5 == 0 else 1.0)
+        tau_prev = rng.normal(0.0, 5.0, 7)
+        step = rng.choice([0.5, 0.98, 0.99, 0.991, 1.5])
+        tau = tau_prev + rng.uniform(-step, step, 7)
+        if i % 11 == 0:
+            tau[3] = base.torque_limit_Nm[3] + rng.normal(0.0, 0.5)
+        tau_ext = rng.normal(0.0, 1.0, 7) * (20.0 if i % 3 == 0 else 1.0)
+        if i % 97 == 0:
+            tau_ext[2] = np.nan
+        state = _state_at(kinematics, q, dq, tau_prev, tau_ext, t=1.0 + 1e-3 * i)
+        dyn = kinematics.compute(state.q, state.dq)
+        command_time = None if i % 4 else state.time - rng.choice([0.0, 0.01, 0.019999, 0.03])
+        a = fast.filter(state, tau, command_time_s=command_time, dynamics=dyn)
+        b = full._filter_full(state, tau, command_time, dyn)
+        took_fast += not a.interventions
+        np.testing.assert_array_equal(a.tau_Nm, b.tau_Nm)
+        np.testing.assert_array_equal(a.contact_force_N, b.contact_force_N)
+        assert (a.interventions, a.stopped) == (b.interventions, b.stopped), i
+        assert fast.counts == full.counts and fast.events == full.events
+        if a.stopped:  # clear the latch on both (as after a retraction) to keep exploring
+            fast.reset()
+            full.reset()
+    assert 100 < took_fast < 500  # both paths were exercised
