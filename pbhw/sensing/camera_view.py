@@ -10,7 +10,7 @@ The conventions in full: docs/triangulation.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -65,15 +65,21 @@ class CameraView:
 
     intrinsics: CameraIntrinsics
     T_base_optical: FloatArray
+    _T_optical_base: FloatArray = field(init=False, repr=False, compare=False)
 
-    @property
-    def T_optical_base(self) -> FloatArray:
-        """Inverse pose (4, 4): base-frame points into the optical frame."""
+    def __post_init__(self) -> None:
+        # Computed once: triangulation reads it a dozen times per point.
         T = np.eye(4)
         R = self.T_base_optical[:3, :3]
         T[:3, :3] = R.T
         T[:3, 3] = -R.T @ self.T_base_optical[:3, 3]
-        return T
+        T.flags.writeable = False
+        object.__setattr__(self, "_T_optical_base", T)
+
+    @property
+    def T_optical_base(self) -> FloatArray:
+        """Inverse pose (4, 4): base-frame points into the optical frame (read-only)."""
+        return self._T_optical_base
 
     @property
     def center_base_m(self) -> FloatArray:
