@@ -1,8 +1,9 @@
 """Sensor noise and exposure of a mock camera frame, in one compiled pass.
 
 A rendered RGB frame gets, per pixel and channel: the exposure gain, the finger LED's
-near-field light (red, and a fraction of it in green and blue), zero-mean Gaussian read noise,
-then clipping to [0, 255] and rounding half up to uint8, all in one loop.
+near-field light from the frame's depth (red, and a fraction of it in green and blue;
+:mod:`pbhw.sim.finger_led_light`), zero-mean Gaussian read noise, then clipping to [0, 255]
+and rounding half up to uint8, all in one loop.
 
 The noise comes from a :class:`PixelNoise` bank: Gaussian values drawn once per camera from its
 seeded stream, of which each frame reads a window starting at an offset drawn from the same
@@ -22,6 +23,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from pbhw.errors import InvalidArgumentError
+from pbhw.sim.finger_led_light import LedGlow, glow_counts
 
 _SPARE_VALUES = 1 << 20
 """Window offsets a bank offers beyond one frame's values."""
@@ -58,8 +60,12 @@ class PixelNoise:
 @njit(cache=True)
 def _expose(
     rgb: NDArray[np.uint8],
-    light: NDArray[np.float32],
-    with_light: bool,
+    depth_m: NDArray[np.float32],
+    lit: bool,
+    skin_z_m: float,
+    led_counts: float,
+    falloff_m: float,
+    range_m: float,
     gain: float,
     green_blue_fraction: float,
     bank: NDArray[np.float32],
@@ -70,18 +76,21 @@ def _expose(
     n = offset
     for i in range(h):
         for j in range(w):
-            extra = float(light[i, j]) if with_light else 0.0
+            extra = 0.0
+            if lit:
+                light = np.float32(glow_counts(float(depth_m[i, j]), skin_z_m, led_counts, falloff_m, range_m))
+                extra = gain * float(light)  # the LED's light scales with the exposure too
             for k in range(c):
                 v = gain * rgb[i, j, k] + bank[n]
                 n += 1
-                if with_light:
+                if lit:
                     v += extra if k == 0 else green_blue_fraction * extra
                 v = min(255.0, max(0.0, v))
                 out[i, j, k] = math.floor(v + 0.5)
     return out
 
 
-_NO_LIGHT = np.zeros((1, 1), dtype=np.float32)
+_NO_DEPTH = np.zeros((1, 1), dtype=np.float32)
 
 
 def expose_frame(
@@ -89,22 +98,27 @@ def expose_frame(
     noise: PixelNoise,
     *,
     gain: float = 1.0,
-    light: NDArray[np.float32] | None = None,
+    glow: LedGlow | None = None,
     green_blue_fraction: float = 0.0,
 ) -> NDArray[np.uint8]:
-    """``rgb`` (H, W, 3) uint8 with gain, LED light (H, W) in counts, and the next frame of
-    ``noise``; a new uint8 array."""
+    """``rgb`` (H, W, 3) uint8 with gain, the LED's light (``glow``: red, and
+    ``green_blue_fraction`` of it in green and blue, scaled by ``gain`` as the image is) and the
+    next frame of ``noise``; a new uint8 array."""
     if rgb.ndim != 3 or rgb.dtype != np.uint8:
         raise InvalidArgumentError(f"expected an (H, W, C) uint8 frame, got {rgb.shape} {rgb.dtype}")
     if rgb.size != noise.frame_values:
         raise InvalidArgumentError(f"the noise bank is for frames of {noise.frame_values} values, got {rgb.shape}")
-    if light is not None and light.shape != rgb.shape[:2]:
-        raise InvalidArgumentError(f"LED light image {light.shape} does not match the frame {rgb.shape[:2]}")
-    lit = light is not None
+    if glow is not None and glow.depth_m.shape != rgb.shape[:2]:
+        raise InvalidArgumentError(f"LED depth image {glow.depth_m.shape} does not match the frame {rgb.shape[:2]}")
+    lit = glow is not None
     return _expose(
         np.ascontiguousarray(rgb),
-        np.ascontiguousarray(light, dtype=np.float32) if lit else _NO_LIGHT,
+        np.ascontiguousarray(glow.depth_m, dtype=np.float32) if glow is not None else _NO_DEPTH,
         lit,
+        float(glow.skin_z_m) if glow is not None else 0.0,
+        float(glow.gain_counts) if glow is not None else 0.0,
+        float(glow.falloff_m) if glow is not None else 1.0,
+        float(glow.range_m) if glow is not None else 0.0,
         float(gain),
         float(green_blue_fraction),
         noise.bank,

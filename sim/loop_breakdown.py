@@ -93,7 +93,6 @@ def _targets() -> list[tuple[Any, str, str]]:
         (ArmKinematics, "compute", "kinematics"), (CartesianAccelerationController, "compute", "control"),
         (SafetyLayer, "filter", "safety"),
         (CameraRenderer, "update", "rendering"), (CameraRenderer, "render", "rendering"),
-        (mock_camera, "led_light_counts", "rendering"),
         (mock_camera.MockRgbCamera, "_add_noise", "noise"),
         (SensingPipeline, "update", "sensing"),
         (TrialLogWriter, "append", "logging"), (TrialLogWriter, "event", "logging"),

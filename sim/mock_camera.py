@@ -39,7 +39,7 @@ from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, Rgbd
 from pbhw.sim.camera_geometry import T_world_optical, camera_id, camera_intrinsics, skin_plane_z_m
 from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
-from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION, led_light_counts
+from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION, LedGlow
 from pbhw.sim.image_noise import PixelNoise, expose_frame
 from pbhw.sim.mock_board import led_on_fraction
 from pbhw.sim.world import SimWorld
@@ -285,15 +285,11 @@ class MockRgbCamera(RgbCamera):
         led_counts = self._led_counts(now_s, seq)
         # One pass; its depth buffer too when the frame has depth or the LED's light needs it.
         rendered, depth = renderer.render(depth=self._with_depth or led_counts > 0.0)
-        light = None
+        glow = None
         if led_counts > 0.0 and self._skin_z_m is not None and depth is not None:
             c = self._config
-            light = led_light_counts(depth, self._skin_z_m, led_counts, c.led_falloff_m, c.led_range_m)
-            # The LED light scales with the camera's exposure like the rest of the image. (It
-            # is not weighted by each surface's reflectance: the model is the skin's own glow
-            # near a surface, see pbhw.sim.finger_led_light.)
-            light *= np.float32(c.image_gain)
-        rgb = self._add_noise(rendered, light)
+            glow = LedGlow(depth, self._skin_z_m, led_counts, c.led_falloff_m, c.led_range_m)
+        rgb = self._add_noise(rendered, glow)
         rgb.flags.writeable = False
         if depth is not None and self._with_depth:
             depth.flags.writeable = False
@@ -314,12 +310,12 @@ class MockRgbCamera(RgbCamera):
             self._led_log.popitem(last=False)
         return max(0.0, fraction * self._config.led_gain_counts)
 
-    def _add_noise(self, rgb: NDArray[np.uint8], light: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
+    def _add_noise(self, rgb: NDArray[np.uint8], glow: LedGlow | None = None) -> NDArray[np.uint8]:
         """Add the LED light (red, and a little green and blue) and pixel noise; round to uint8."""
-        if self._noise.noise_std <= 0.0 and light is None and self._config.image_gain == 1.0:
+        if self._noise.noise_std <= 0.0 and glow is None and self._config.image_gain == 1.0:
             return rgb
         return expose_frame(
-            rgb, self._noise, gain=self._config.image_gain, light=light, green_blue_fraction=LED_GREEN_BLUE_FRACTION
+            rgb, self._noise, gain=self._config.image_gain, glow=glow, green_blue_fraction=LED_GREEN_BLUE_FRACTION
         )
 
     def _publish(self, frame: _Frame, host_time_s: float) -> None:

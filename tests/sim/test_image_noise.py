@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from pbhw.sim.finger_led_light import LedGlow, led_light_counts
 from pbhw.sim.image_noise import PixelNoise, expose_frame
 
 _SHAPE = (240, 320, 3)
@@ -44,11 +45,15 @@ def test_consecutive_frames_have_independent_noise_at_each_pixel() -> None:
     assert abs(mean.std() - math.sqrt((9.0 + 1 / 12) / 6)) < 0.05
 
 
-def test_gain_light_clipping_and_rounding_match_numpy() -> None:
+def test_gain_led_light_clipping_and_rounding_match_numpy() -> None:
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
-    light = rng.uniform(0, 300, (24, 32)).astype(np.float32)
-    out = expose_frame(rgb, PixelNoise(rng, rgb.size, 0.0), gain=0.5, light=light, green_blue_fraction=0.12)
+    depth = rng.uniform(0.0, 0.03, (24, 32)).astype(np.float32)
+    depth[::5, ::3] = 0.0  # no return
+    glow = LedGlow(depth, 0.01, 300.0, 0.0035, 0.015)
+    out = expose_frame(rgb, PixelNoise(rng, rgb.size, 0.0), gain=0.5, glow=glow, green_blue_fraction=0.12)
+    light = 0.5 * led_light_counts(depth, 0.01, 300.0, 0.0035, 0.015).astype(np.float64)
+    assert light.max() > 100.0 and 0.1 < (light == 0.0).mean() < 0.9  # both lit and unlit pixels
     ref = rgb.astype(np.float64) * 0.5
     ref[..., 0] += light
     ref[..., 1:] += 0.12 * light[..., None]
@@ -61,7 +66,7 @@ def test_bad_frames_and_banks_are_refused() -> None:
     with pytest.raises(ValueError, match="uint8"):
         expose_frame(np.zeros((4, 4, 3), np.float32), noise)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="does not match"):
-        expose_frame(np.zeros((4, 4, 3), np.uint8), noise, light=np.zeros((3, 4), np.float32))
+        expose_frame(np.zeros((4, 4, 3), np.uint8), noise, glow=LedGlow(np.zeros((3, 4), np.float32), 0.01, 1, 1, 1))
     with pytest.raises(ValueError, match="frames of 48 values"):
         expose_frame(np.zeros((5, 4, 3), np.uint8), noise)
     with pytest.raises(ValueError, match="noise_std"):
