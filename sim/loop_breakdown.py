@@ -12,6 +12,7 @@ milliseconds per simulated second, and each component's share of the trial's wal
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -111,11 +112,15 @@ def trial_breakdown(task: str = "open_cap", method: str = "blend-state", seed: i
 
     clock = ComponentClock()
     policy = load_policy(method, task)
-    policy.act = clock.wrap(policy.act, "policy")  # type: ignore[method-assign]
     with tempfile.TemporaryDirectory(prefix="pbhw-breakdown-") as tmp:
         spec = TrialSpec(task=task, method=method, ablation="all", index=0, run_seed=seed, rig="sim",
                          log_path=str(Path(tmp) / "trial.h5"))  # fmt: skip
         config = resolve_config("sim", task=task, seed=spec.trial_seed)
+        # Warm-up, untimed: this process's first trial loads the compiled kernels and imports
+        # modules on first use (once per evaluation worker, not per trial).
+        with open_rig(config=config) as rig:
+            run_trial(rig, dataclasses.replace(spec, log_path=str(Path(tmp) / "warm-up.h5")), policy)
+        policy.act = clock.wrap(policy.act, "policy")  # type: ignore[method-assign]
         with open_rig(config=config) as rig, ExitStack() as patches:
             for owner, name, component in _targets():
                 patches.enter_context(clock.patched(owner, name, component))

@@ -58,8 +58,10 @@ class TrialLogWriter:
 
     def append(self, stream: str, **fields: Any) -> None:
         """Add one sample to ``stream``; every sample of a stream has the same fields."""
-        columns = self._streams.setdefault(stream, {name: [] for name in fields})
-        if columns.keys() != fields.keys():
+        columns = self._streams.get(stream)
+        if columns is None:
+            columns = self._streams[stream] = {name: [] for name in fields}
+        elif columns.keys() != fields.keys():
             raise InvalidArgumentError(f"stream {stream!r} has fields {sorted(columns)}, got {sorted(fields)}")
         for name, value in fields.items():
             columns[name].append(value)
