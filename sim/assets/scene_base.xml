@@ -10,10 +10,9 @@
   <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="5"/>
   <statistic extent="1.0" center="0.45 0 0.2"/>
   <visual>
-    <!-- Cost audit (docs/sim.md): no multisampling, no shadow map; capsules and cylinders
-         tessellated with 24 slices and 12 stacks, a tenth cheaper per frame in the software
-         renderer than MuJoCo's default 28 / 16. Coarser (16 / 8, a quarter cheaper) shades the
-         dial's cylinder in facets that the finger camera's colour detector no longer matches. -->
+    <!-- What each setting costs in the software renderer: docs/sim.md, "Rendering". 24 x 12 is
+         the coarsest tessellation at which the finger camera's colour detector still matches
+         the dial's cylinder. -->
     <quality offsamples="0" shadowsize="0" numslices="24" numstacks="12"/>
     <map znear="0.001" zfar="20"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
@@ -33,9 +32,8 @@
     <light name="ceiling" pos="0.4 0 2.0" dir="0 0 -1" diffuse="0.6 0.6 0.6" castshadow="false"/>
     <geom name="table" type="box" pos="0.45 0 -0.025" size="0.55 0.6 0.025" material="table"
           class="env"/>
-    <!-- The floor after the table: geoms are drawn in this order, and what the table hides of
-         the floor is then rejected by the depth test before it is shaded (identical images, a
-         quarter less per frame in the software renderer). -->
+    <!-- The floor after the table: geoms are drawn in this order, so what the table hides of
+         the floor is rejected by the depth test before it is shaded (the images are the same). -->
     <geom name="floor" type="plane" pos="0 0 -0.75" size="3 3 0.1" material="floor" class="env"/>
     <camera name="fixed_cam" pos="1.05 -0.476 0.59" fovy="59" mode="fixed"
             xyaxes="0.6549 0.7557 0 -0.391 0.3388 0.8558"/>
