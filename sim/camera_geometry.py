@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import math
 import weakref
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
+from numpy.typing import NDArray
 
 from pbhw.errors import ConfigError, InvalidArgumentError
 from pbhw.samples import CameraIntrinsics, FloatArray
@@ -64,6 +66,18 @@ def camera_intrinsics(model: mujoco.MjModel, camera: str, width_px: int, height_
     return intrinsics_from_fovy(float(model.cam_fovy[cid]), width_px, height_px)
 
 
+class SceneState(NamedTuple):
+    """What a render of the world depends on at one instant: its configuration and which
+    lights are on (copies, independent of the world afterwards)."""
+
+    time_s: float
+    qpos: FloatArray
+    qvel: FloatArray
+    mocap_pos: FloatArray
+    mocap_quat: FloatArray
+    light_active: NDArray[np.uint8]
+
+
 class KinematicsSnapshot:
     """A private MjData holding the position-dependent quantities of the world's current
     ``qpos`` (MuJoCo leaves ``xpos``/``cam_xpos`` of the previous physics step in the shared
@@ -73,20 +87,36 @@ class KinematicsSnapshot:
         self.model = model
         self.data = mujoco.MjData(model)
 
-    def update(self, source: mujoco.MjData) -> mujoco.MjData:
-        """Copy the state of ``source`` and compute kinematics, cameras, lights and tendons."""
+    def capture(self, source: mujoco.MjData) -> SceneState:
+        """The scene state of ``source`` (and the model's lights) now."""
+        return SceneState(
+            float(source.time),
+            source.qpos.copy(),
+            source.qvel.copy(),
+            source.mocap_pos.copy(),
+            source.mocap_quat.copy(),
+            self.model.light_active.copy(),
+        )
+
+    def load(self, state: SceneState) -> mujoco.MjData:
+        """Set the private data to ``state`` and compute kinematics, cameras, lights and
+        tendons (the model's lights are not touched)."""
         m, d = self.model, self.data
-        d.time = source.time
-        d.qpos[:] = source.qpos
-        d.qvel[:] = source.qvel
+        d.time = state.time_s
+        d.qpos[:] = state.qpos
+        d.qvel[:] = state.qvel
         if m.nmocap:
-            d.mocap_pos[:] = source.mocap_pos
-            d.mocap_quat[:] = source.mocap_quat
+            d.mocap_pos[:] = state.mocap_pos
+            d.mocap_quat[:] = state.mocap_quat
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         mujoco.mj_camlight(m, d)
         mujoco.mj_tendon(m, d)
         return d
+
+    def update(self, source: mujoco.MjData) -> mujoco.MjData:
+        """Copy the state of ``source`` and compute kinematics, cameras, lights and tendons."""
+        return self.load(self.capture(source))
 
 
 def _T_world_optical_from(data: mujoco.MjData, cid: int) -> FloatArray:

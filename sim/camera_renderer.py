@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from pbhw.errors import DeviceError
 from pbhw.franka_constants import FINGER_LED
-from pbhw.sim.camera_geometry import KinematicsSnapshot, camera_id
+from pbhw.sim.camera_geometry import KinematicsSnapshot, SceneState, camera_id
 from pbhw.sim.world import SimWorld
 
 SKIN_GEOM_GROUP = 3
@@ -150,19 +150,27 @@ class CameraRenderer:
 
     def update(self, data: mujoco.MjData) -> None:
         """Build the scene from ``data``'s current ``qpos`` (kinematics recomputed privately)."""
+        self.update_state(self._snapshot.capture(data))
+
+    def capture(self, data: mujoco.MjData) -> SceneState:
+        """What :meth:`update_state` needs to build the scene of ``data`` as it is now."""
+        return self._snapshot.capture(data)
+
+    def update_state(self, state: SceneState) -> None:
+        """Build the scene of a captured state, with the lights as they were then."""
         self._live()
-        snapshot = self._snapshot.update(data)
-        led = self.led_light_id
-        active = 0 if led is None else int(self._model.light_active[led])
-        if led is not None:
-            self._model.light_active[led] = 0
+        snapshot = self._snapshot.load(state)
+        lights = self._model.light_active
+        now = lights.copy()
+        lights[:] = state.light_active
+        if self.led_light_id is not None:
+            lights[self.led_light_id] = 0
         try:
             mujoco.mjv_updateScene(
                 self._model, snapshot, self.option, None, self.mjv_camera, mujoco.mjtCatBit.mjCAT_ALL.value, self.scene
             )
         finally:
-            if led is not None:
-                self._model.light_active[led] = active
+            lights[:] = now
 
     def render(self, depth: bool = False) -> tuple[NDArray[np.uint8], NDArray[np.float32] | None]:
         """One pass over the scene of the last :meth:`update`: the colour image (H, W, 3) and,

@@ -100,10 +100,12 @@ def expose_frame(
     gain: float = 1.0,
     glow: LedGlow | None = None,
     green_blue_fraction: float = 0.0,
+    offset: int | None = None,
 ) -> NDArray[np.uint8]:
     """``rgb`` (H, W, 3) uint8 with gain, the LED's light (``glow``: red, and
     ``green_blue_fraction`` of it in green and blue, scaled by ``gain`` as the image is) and the
-    next frame of ``noise``; a new uint8 array."""
+    noise window of ``noise`` at ``offset`` (None: the next, :meth:`PixelNoise.next_offset`);
+    a new uint8 array."""
     if rgb.ndim != 3 or rgb.dtype != np.uint8:
         raise InvalidArgumentError(f"expected an (H, W, C) uint8 frame, got {rgb.shape} {rgb.dtype}")
     if rgb.size != noise.frame_values:
@@ -122,5 +124,5 @@ def expose_frame(
         float(gain),
         float(green_blue_fraction),
         noise.bank,
-        noise.next_offset(),
+        noise.next_offset() if offset is None else offset,
     )

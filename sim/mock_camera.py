@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from pbhw.errors import (
     DeviceDisconnectedError,
+    DeviceError,
     InvalidArgumentError,
     InvalidCommandError,
     StaleDataError,
@@ -36,7 +37,7 @@ from pbhw.franka_constants import FINGER_LED
 from pbhw.interfaces import ExposureSettings, RgbCamera, RgbdCamera, requires_connection
 from pbhw.rig_config import CameraConfig
 from pbhw.samples import CameraIntrinsics, FloatArray, Health, ImageSample, RgbdSample
-from pbhw.sim.camera_geometry import T_world_optical, camera_id, camera_intrinsics, skin_plane_z_m
+from pbhw.sim.camera_geometry import SceneState, T_world_optical, camera_id, camera_intrinsics, skin_plane_z_m
 from pbhw.sim.camera_renderer import CameraRenderer
 from pbhw.sim.faults import DelayLine, FaultInjector, device_rng
 from pbhw.sim.finger_led_light import LED_GREEN_BLUE_FRACTION, LedGlow
@@ -54,11 +55,18 @@ _TIME_EPS_S = 1e-9
 
 @dataclasses.dataclass
 class _Frame:
+    """One captured frame: the scene at its tick and its draws (LED light, noise offset); the
+    pixels are rendered when the frame is first read (:meth:`MockRgbCamera._pixels`)."""
+
     time_s: float
     seq: int
-    rgb: NDArray[np.uint8]
-    depth_m: NDArray[np.float32] | None
+    scene: SceneState
+    led_counts: float
+    noise_offset: int
     exposure_s: float
+    host_time_s: float = math.nan
+    rgb: NDArray[np.uint8] | None = None
+    depth_m: NDArray[np.float32] | None = None
 
 
 class MockRgbCamera(RgbCamera):
@@ -197,15 +205,16 @@ class MockRgbCamera(RgbCamera):
         """The newest delivered frame, or None; raises DeviceDisconnectedError while the link
         is down."""
         self._check_link()
-        return self._latest_image
+        return self._image()
 
     @requires_connection
     def read(self, max_age_s: float | None = None) -> ImageSample:
         """The newest frame; StaleDataError if it is older than ``max_age_s`` [s] (default
         three frame periods) on the sim clock, or if there is none yet."""
         self._check_fresh(max_age_s)
-        assert self._latest_image is not None
-        return self._latest_image
+        image = self._image()
+        assert image is not None
+        return image
 
     @requires_connection
     def exposure(self) -> ExposureSettings:
@@ -279,23 +288,42 @@ class MockRgbCamera(RgbCamera):
             self._publish(frame, now)
 
     def _capture(self, now_s: float, seq: int) -> _Frame:
+        """The frame of this tick: the scene state and this frame's draws (LED light from the
+        board's schedule, the noise window), taken now; nothing is rendered yet."""
         renderer = self._renderer
         assert renderer is not None
-        renderer.update(self._world.data)
         led_counts = self._led_counts(now_s, seq)
+        return _Frame(
+            time_s=now_s,
+            seq=seq,
+            scene=renderer.capture(self._world.data),
+            led_counts=led_counts,
+            noise_offset=self._noise.next_offset(),
+            exposure_s=self._exposure.exposure_s,
+        )
+
+    def _pixels(self, frame: _Frame) -> _Frame:
+        """Render ``frame`` if it is not yet: the very image an eager render at its tick gives
+        (the scene, lights, LED light and noise window all as captured then)."""
+        if frame.rgb is not None:
+            return frame
+        renderer = self._renderer
+        if renderer is None:
+            raise DeviceError(f"{self.name}: the camera is closed")
+        renderer.update_state(frame.scene)
         # One pass; its depth buffer too when the frame has depth or the LED's light needs it.
-        rendered, depth = renderer.render(depth=self._with_depth or led_counts > 0.0)
+        rendered, depth = renderer.render(depth=self._with_depth or frame.led_counts > 0.0)
         glow = None
-        if led_counts > 0.0 and self._skin_z_m is not None and depth is not None:
+        if frame.led_counts > 0.0 and self._skin_z_m is not None and depth is not None:
             c = self._config
-            glow = LedGlow(depth, self._skin_z_m, led_counts, c.led_falloff_m, c.led_range_m)
-        rgb = self._add_noise(rendered, glow)
+            glow = LedGlow(depth, self._skin_z_m, frame.led_counts, c.led_falloff_m, c.led_range_m)
+        rgb = self._add_noise(rendered, frame.noise_offset, glow)
         rgb.flags.writeable = False
         if depth is not None and self._with_depth:
             depth.flags.writeable = False
-        else:
-            depth = None
-        return _Frame(time_s=now_s, seq=seq, rgb=rgb, depth_m=depth, exposure_s=self._exposure.exposure_s)
+            frame.depth_m = depth
+        frame.rgb = rgb
+        return frame
 
     def _led_counts(self, now_s: float, seq: int) -> float:
         """The LED's light at the skin in [8-bit counts] for a frame captured at ``now_s``:
@@ -310,32 +338,52 @@ class MockRgbCamera(RgbCamera):
             self._led_log.popitem(last=False)
         return max(0.0, fraction * self._config.led_gain_counts)
 
-    def _add_noise(self, rgb: NDArray[np.uint8], glow: LedGlow | None = None) -> NDArray[np.uint8]:
+    def _add_noise(
+        self, rgb: NDArray[np.uint8], noise_offset: int, glow: LedGlow | None = None
+    ) -> NDArray[np.uint8]:
         """Add the LED light (red, and a little green and blue) and pixel noise; round to uint8."""
         if self._noise.noise_std <= 0.0 and glow is None and self._config.image_gain == 1.0:
             return rgb
         return expose_frame(
-            rgb, self._noise, gain=self._config.image_gain, glow=glow, green_blue_fraction=LED_GREEN_BLUE_FRACTION
-        )
+            rgb, self._noise, gain=self._config.image_gain, glow=glow, green_blue_fraction=LED_GREEN_BLUE_FRACTION,
+            offset=noise_offset,
+        )  # fmt: skip
 
     def _publish(self, frame: _Frame, host_time_s: float) -> None:
         if self._latest_frame is not None and frame.seq <= self._latest_frame.seq:
             return  # an older frame overtaken by a newer one: keep the newest
+        frame.host_time_s = host_time_s
         self._latest_frame = frame
-        exposure_s = frame.exposure_s
-        self._latest_image = ImageSample(
-            time=frame.time_s, host_time=host_time_s, seq=frame.seq, rgb=frame.rgb, exposure_s=exposure_s
-        )
-        if frame.depth_m is not None:
-            self._latest_rgbd = RgbdSample(
-                time=frame.time_s,
-                host_time=host_time_s,
-                seq=frame.seq,
-                rgb=frame.rgb,
-                depth_m=frame.depth_m,
-                exposure_s=exposure_s,
-            )
+        self._latest_image = self._latest_rgbd = None  # built when first read
         self.counters["frames"] += 1
+
+    def _image(self) -> ImageSample | None:
+        """The newest delivered frame as an ImageSample (rendered on first use)."""
+        frame = self._latest_frame
+        if frame is None:
+            return None
+        if self._latest_image is None or self._latest_image.seq != frame.seq:
+            self._pixels(frame)
+            assert frame.rgb is not None
+            self._latest_image = ImageSample(
+                time=frame.time_s, host_time=frame.host_time_s, seq=frame.seq, rgb=frame.rgb,
+                exposure_s=frame.exposure_s,
+            )  # fmt: skip
+        return self._latest_image
+
+    def _rgbd(self) -> RgbdSample | None:
+        """The newest delivered frame with its depth (rendered on first use)."""
+        frame = self._latest_frame
+        if frame is None:
+            return None
+        if self._latest_rgbd is None or self._latest_rgbd.seq != frame.seq:
+            self._pixels(frame)
+            assert frame.rgb is not None and frame.depth_m is not None
+            self._latest_rgbd = RgbdSample(
+                time=frame.time_s, host_time=frame.host_time_s, seq=frame.seq, rgb=frame.rgb, depth_m=frame.depth_m,
+                exposure_s=frame.exposure_s,
+            )  # fmt: skip
+        return self._latest_rgbd
 
 
 class MockRgbdCamera(MockRgbCamera, RgbdCamera):
@@ -350,10 +398,11 @@ class MockRgbdCamera(MockRgbCamera, RgbdCamera):
     @requires_connection
     def latest_rgbd(self) -> RgbdSample | None:
         self._check_link()
-        return self._latest_rgbd
+        return self._rgbd()
 
     @requires_connection
     def read_rgbd(self, max_age_s: float | None = None) -> RgbdSample:
         self._check_fresh(max_age_s)
-        assert self._latest_rgbd is not None
-        return self._latest_rgbd
+        rgbd = self._rgbd()
+        assert rgbd is not None
+        return rgbd

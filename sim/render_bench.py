@@ -70,7 +70,7 @@ def render_benchmark(task: str = "open_cap", frames: int = 200) -> dict[str, flo
     fixed = MockRgbdCamera(world, config.fixed_camera, FIXED_CAMERA, "fixed_camera")
     finger.connect()
     fixed.connect()
-    # Time the capture directly (frames are due at the camera rate, not every tick).
+    # Time a frame's capture and render directly (frames are due at the camera rate).
     world.remove_tick_hook(finger._on_tick)
     world.remove_tick_hook(fixed._on_tick)
     led = int(mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_LIGHT, FINGER_LED))
@@ -82,10 +82,10 @@ def render_benchmark(task: str = "open_cap", frames: int = 200) -> dict[str, flo
 
     runs: tuple[tuple[str, Callable[[], object]], ...] = (
         ("finger_bare_render", bare["finger"]),
-        ("finger_frame", lambda: finger._capture(world.time_s, 0)),
-        ("finger_lit_frame", lambda: finger._capture(world.time_s, 0)),
+        ("finger_frame", lambda: finger._pixels(finger._capture(world.time_s, 0))),
+        ("finger_lit_frame", lambda: finger._pixels(finger._capture(world.time_s, 0))),
         ("fixed_bare_render", bare["fixed"]),
-        ("fixed_frame", lambda: fixed._capture(world.time_s, 0)),
+        ("fixed_frame", lambda: fixed._pixels(fixed._capture(world.time_s, 0))),
     )
     try:
         results: dict[str, float] = {}

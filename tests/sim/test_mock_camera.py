@@ -544,3 +544,48 @@ def test_finger_camera_skin_plane_is_1cm_in_front() -> None:
     cam = finger_camera(world)
     assert cam.models_led and cam._skin_z_m == pytest.approx(0.010)
     assert not fixed_camera(world).models_led
+
+
+def test_a_frame_read_late_is_the_frame_rendered_at_its_tick() -> None:
+    """Frames are rendered when first read, from the scene, lights, LED light and noise window
+    captured at their tick: reading each frame at its tick or 20 ticks later (the arm moving
+    and the board's LED blinking in between) gives the same pixels, bit for bit."""
+    from pbhw.interfaces.sensor_board import LedPattern
+    from pbhw.rig import open_rig
+
+    lit = {"finger": 0, "fixed": 0}
+
+    def frames(delay_ticks: int) -> dict[tuple[str, int], tuple[np.ndarray, np.ndarray | None]]:
+        seen: dict[tuple[str, int], tuple[np.ndarray, np.ndarray | None]] = {}
+        due: dict[str, int] = {}
+        with open_rig("sim", task="open_cap", seed=5) as rig:
+            rig.board.set_led_pattern(LedPattern(period_s=0.1, duty=0.5))
+            cams = {"finger": rig.finger_camera, "fixed": rig.fixed_camera}
+            delivered = dict.fromkeys(cams, 0)
+            tau = rig.arm.read_state().tau_J_d.copy()
+            for tick in range(400):
+                tau[1] = min(2.0, tau[1] + 0.01)  # the arm sags and swings: every frame differs
+                rig.arm.write_torque(tau)
+                rig.arm.read_state()
+                for name, cam in cams.items():
+                    count = cam.health().counters["frames"]  # delivered, not yet rendered
+                    if count != delivered[name]:
+                        delivered[name], due[name] = count, tick + delay_ticks
+                    if due.get(name) != tick:
+                        continue
+                    frame = cam.latest()
+                    depth = rig.fixed_camera.latest_rgbd().depth_m.copy() if name == "fixed" else None
+                    seen[(name, frame.seq)] = (frame.rgb.copy(), depth)
+                    lit[name] += bool(cam.led_on_fraction(frame.seq))
+        return seen
+
+    now, late = frames(0), frames(20)
+    assert len(late) >= 20 and set(late) <= set(now)
+    for key, (rgb, depth) in late.items():
+        np.testing.assert_array_equal(rgb, now[key][0])
+        if depth is not None:
+            np.testing.assert_array_equal(depth, now[key][1])
+    # The LED was on during some frames, and the fixed camera's view changed over the run.
+    assert lit["finger"] >= 4
+    fixed = sorted(k for k in now if k[0] == "fixed")
+    assert not np.array_equal(now[fixed[0]][0], now[fixed[-1]][0])
