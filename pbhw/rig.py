@@ -110,6 +110,11 @@ def _builder(kind: str) -> RigBuilder:
         ) from None
 
 
+def prepare_rig(kind: str) -> None:
+    """Import the builder of a rig kind now (a worker process's warm-up before its first rig)."""
+    _builder(kind)
+
+
 # Checks a rig kind makes of a config before building from it (the same ones its builder makes).
 _LAZY_CHECKS: dict[str, str] = {"sim": "pbhw.sim.sim_rig:check_sim_config"}
 

@@ -41,7 +41,7 @@ from pbhw.evaluation.run_inputs import (
     resolved_rig_config,
     rig_digest,
 )
-from pbhw.evaluation.trial_dispatch import quiet_safety_log, run_trials
+from pbhw.evaluation.trial_dispatch import WorkerPool, quiet_safety_log, run_trials
 from pbhw.policy.interface import PAPER_METHODS, check_method
 from pbhw.provenance import source_digest
 from pbhw.rig_config import FAULT_DEVICES, FAULT_KINDS, FaultConfig
@@ -352,22 +352,46 @@ def run_evaluation(
     Raises:
         EvalInterruptedError: Ctrl-C; the run directory can be resumed.
     """
-    from pbhw.evaluation.report import write_all
-
     if workers is not None and workers < 1:
         raise ConfigError("workers", f"must be >= 1, got {workers}")
     if not logging.getLogger().isEnabledFor(logging.DEBUG):
         quiet_safety_log()
-    created = False
+    run: RunDir | None = None
     if resume is not None:
         run = _reopen(resume, config)
         config = run.config
-    else:
-        if config is None or out_dir is None:
-            raise ConfigError("out", "a new run needs a config and an output directory")
-    check_policies(config)
+    elif config is None or out_dir is None:
+        raise ConfigError("out", "a new run needs a config and an output directory")
     bench, workers = _placement(config, workers, ray_address)
-    if resume is None:
+    planned = len(config.specs(Path(resume if resume is not None else out_dir)))  # type: ignore[arg-type]
+    # Sim workers start now: their start-up (seconds of imports) overlaps the checks below.
+    pool = WorkerPool(min(workers, planned)) if min(workers, planned) > 1 and not bench and not ray_address else None
+    try:
+        return _evaluate(config, out_dir, run, bench, workers, ray_address, pool, quiet, plots, print_fn)
+    finally:
+        if pool is not None:
+            pool.close()
+
+
+def _evaluate(
+    config: EvalConfig,
+    out_dir: str | Path | None,
+    run: RunDir | None,
+    bench: bool,
+    workers: int,
+    ray_address: str | None,
+    pool: WorkerPool | None,
+    quiet: bool,
+    plots: bool,
+    print_fn: Callable[[str], None],
+) -> EvalSummary:
+    """:func:`run_evaluation` once its inputs are resolved (``run``: the reopened run directory
+    when resuming)."""
+    from pbhw.evaluation.report import write_all
+
+    check_policies(config)
+    created = False
+    if run is None:
         assert out_dir is not None
         run = RunDir.create(Path(out_dir), config, rig_config=resolved_rig_config(config.rig, ()))
         created = True
@@ -381,7 +405,9 @@ def run_evaluation(
 
     try:
         with progress:
-            completed = run_trials(todo, config, on_done, bench=bench, workers=workers, ray_address=ray_address)
+            completed = run_trials(
+                todo, config, on_done, bench=bench, workers=workers, ray_address=ray_address, pool=pool
+            )
     except BaseException as exc:
         _close_failed_run(run, created, f"failed: {type(exc).__name__}: {exc}")
         raise

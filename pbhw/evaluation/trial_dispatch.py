@@ -135,17 +135,49 @@ def _run_local(specs: list[TrialSpec], stop: threading.Event, on_done: ProgressF
     return True
 
 
-def _run_pool(specs: list[TrialSpec], workers: int, on_done: ProgressFn) -> bool:
-    ctx = multiprocessing.get_context("spawn")
-    stop = ctx.Event()
+def _worker_warm_up() -> None:
+    """Import what a trial needs (PyTorch, the simulator, sensing): seconds a worker spends once,
+    overlapping the parent's checks when the pool is started early (:class:`WorkerPool`)."""
+    import torch  # noqa: F401
+
+    import pbhw.sensing.pipeline  # noqa: F401
+    from pbhw.rig import prepare_rig
+
+    prepare_rig("sim")
+
+
+class WorkerPool:
+    """Sim trial worker processes (``spawn``), started as soon as the pool is made: their start
+    and imports run while the parent checks the run's inputs. ``close()`` stops them."""
+
+    def __init__(self, workers: int) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.workers = workers
+        self.stop = ctx.Event()
+        self.executor = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                            initargs=(self.stop, os.getpid(), workers))  # fmt: skip
+        for _ in range(workers):
+            self.executor.submit(_worker_warm_up)
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _run_pool(specs: list[TrialSpec], pool: WorkerPool, on_done: ProgressFn) -> bool:
+    stop, workers = pool.stop, pool.workers
     interrupted = False
-    with _sigint_sets(stop), ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                                 initargs=(stop, os.getpid(), workers)) as pool:  # fmt: skip
+    with _sigint_sets(stop):
         pending: set[Future[TrialRecord | None]] = set()
         queue = list(specs)
         while queue or pending:
             while queue and len(pending) < workers and not stop.is_set():
-                pending.add(pool.submit(_worker_trial, queue.pop(0)))
+                pending.add(pool.executor.submit(_worker_trial, queue.pop(0)))
             if not pending:
                 break
             done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
@@ -193,16 +225,21 @@ def run_trials(
     bench: bool,
     workers: int,
     ray_address: str | None,
+    pool: WorkerPool | None = None,
 ) -> bool:
-    """Run ``specs`` on the Ray cluster at ``ray_address``, else in ``workers`` processes (sim),
-    else one after the other in this process (the bench: on the run's one rig); ``on_done``
-    gets each record as it comes. Returns False when interrupted (Ctrl-C, SIGTERM)."""
+    """Run ``specs`` on the Ray cluster at ``ray_address``, else in ``workers`` processes (sim;
+    ``pool`` if it was started already, else a new one), else one after the other in this
+    process (the bench: on the run's one rig); ``on_done`` gets each record as it comes.
+    Returns False when interrupted (Ctrl-C, SIGTERM)."""
     if not specs:
         return True
     if ray_address:
         return _run_ray(specs, ray_address, on_done)
     if workers > 1 and not bench:
-        return _run_pool(specs, min(workers, len(specs)), on_done)
+        if pool is not None:
+            return _run_pool(specs, pool, on_done)
+        with WorkerPool(min(workers, len(specs))) as new_pool:
+            return _run_pool(specs, new_pool, on_done)
     stop = threading.Event()
     with _sigint_sets(stop):
         return _run_local(specs, stop, on_done, bench, config)
