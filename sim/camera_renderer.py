@@ -31,7 +31,6 @@ from pbhw.sim.world import SimWorld
 SKIN_GEOM_GROUP = 3
 """Geom group of the finger's transparent skin, hidden from cameras mounted on the arm."""
 _DEPTH_FAR_FRACTION = 0.999  # depth at or beyond this fraction of zfar is "no return" (0)
-_MAX_GEOM = 10000  # scene capacity (mujoco.Renderer's default)
 
 
 @njit(cache=True)
@@ -47,6 +46,20 @@ def _depth_from_buffer(
         for j in range(w):
             z = np.float32(d_coef / (np.float64(buffer[src, j]) + c_coef))
             out[i, j] = 0.0 if z >= invalid else z
+
+
+_IDLE_GL: dict[tuple[int, int], list[gl_context.GLContext]] = {}
+"""GL contexts of closed renderers, by framebuffer size, for the next renderer of this process:
+a fresh context compiles its shaders again (~85 ms in llvmpipe), a reused one does not."""
+
+
+def _gl_context(width_px: int, height_px: int) -> gl_context.GLContext:
+    idle = _IDLE_GL.get((width_px, height_px))
+    if idle:
+        return idle.pop()
+    if gl_context.GLContext is None:  # pragma: no cover - a MuJoCo build without GL
+        raise DeviceError("this MuJoCo build has no GL context")
+    return gl_context.GLContext(width_px, height_px)
 
 
 @contextlib.contextmanager
@@ -103,7 +116,9 @@ class CameraRenderer:
         self._gl: gl_context.GLContext | None = None
         self._context: mujoco.MjrContext | None = None
         self._open_context(model, camera)
-        self.scene = mujoco.MjvScene(model, maxgeom=_MAX_GEOM)
+        # Room for every geom, site and tendon twice over (allocating mujoco.Renderer's 10,000
+        # costs 14 ms per camera and rig); a scene that outgrows it is refused, never cut.
+        self.scene = mujoco.MjvScene(model, maxgeom=max(1000, 4 * (model.ngeom + model.nsite + model.ntendon)))
         """The scene every render draws (rendering flags: ``scene.flags``)."""
         self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
@@ -123,9 +138,7 @@ class CameraRenderer:
         """The GL context and MjrContext (see :func:`offscreen_settings`)."""
         try:
             with offscreen_settings(model, self.width_px, self.height_px):
-                if gl_context.GLContext is None:  # pragma: no cover - a MuJoCo build without GL
-                    raise DeviceError("this MuJoCo build has no GL context")
-                self._gl = gl_context.GLContext(self.width_px, self.height_px)
+                self._gl = _gl_context(self.width_px, self.height_px)
                 self._gl.make_current()
                 self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
                 mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
@@ -171,6 +184,8 @@ class CameraRenderer:
             )
         finally:
             lights[:] = now
+        if self.scene.ngeom >= self.scene.maxgeom:
+            raise DeviceError(f"the scene needs more than {self.scene.maxgeom} geoms; some would not be drawn")
 
     def render(self, depth: bool = False) -> tuple[NDArray[np.uint8], NDArray[np.float32] | None]:
         """One pass over the scene of the last :meth:`update`: the colour image (H, W, 3) and,
@@ -204,15 +219,19 @@ class CameraRenderer:
         return self._snapshot.data
 
     def close(self) -> None:
-        """Free the GL context. Idempotent."""
+        """Free the MjrContext; the GL context is kept for this process's next renderer of
+        the same size. Idempotent."""
         gl, context = getattr(self, "_gl", None), getattr(self, "_context", None)
-        if context is not None and gl is not None:
-            gl.make_current()
-            context.free()
-        if gl is not None:
-            gl.free()
         self._context = None
         self._gl = None
+        if gl is None:
+            return
+        if context is not None:
+            gl.make_current()
+            context.free()
+            _IDLE_GL.setdefault((self.width_px, self.height_px), []).append(gl)
+        else:
+            gl.free()  # a context whose MjrContext never came up is not reused
 
     def __del__(self) -> None:
         # The MjrContext is freed with its GL context current, before the context itself; at

@@ -5,13 +5,13 @@ near-field light from the frame's depth (red, and a fraction of it in green and 
 :mod:`pbhw.sim.finger_led_light`), zero-mean Gaussian read noise, then clipping to [0, 255]
 and rounding half up to uint8, all in one loop.
 
-The noise comes from a :class:`PixelNoise` bank: Gaussian values drawn once per camera from its
-seeded stream, of which each frame reads a window starting at an offset drawn from the same
-stream. Drawing 230,400 normals per 320x240 frame would cost more than the rest of the frame;
-one offset costs nothing. Each frame's noise is Gaussian with the camera's standard deviation,
-independent across pixels and, at any one pixel, across frames (two frames share a value at a
-pixel only if their offsets coincide, about one frame in a million), and it depends only on the
-camera's seed and frame count.
+The noise comes from a :class:`PixelNoise` bank: Gaussian values drawn once per process and
+frame size from a fixed seed, of which each frame reads a window starting at an offset drawn
+from the camera's own seeded stream. Drawing 230,400 normals per 320x240 frame would cost more
+than the rest of the frame; one offset costs nothing. Each frame's noise is Gaussian with the
+camera's standard deviation, independent across pixels and, at any one pixel, across frames
+(two frames share a value at a pixel only if their offsets coincide, about one frame in a
+million), and it depends only on the camera's seed and frame count.
 """
 
 from __future__ import annotations
@@ -29,10 +29,27 @@ _SPARE_VALUES = 1 << 20
 """Window offsets a bank offers beyond one frame's values."""
 
 
+_BANK_SEED = 20261222
+_BANKS: dict[tuple[int, float], NDArray[np.float32]] = {}
+"""Noise banks by frame size and standard deviation, drawn on first use (the same in every
+process: the seed is fixed)."""
+
+
+def _bank(frame_values: int, noise_std: float) -> NDArray[np.float32]:
+    bank = _BANKS.get((frame_values, noise_std))
+    if bank is None:
+        rng = np.random.default_rng(np.random.SeedSequence([_BANK_SEED, frame_values]))
+        bank = rng.standard_normal(frame_values + _SPARE_VALUES, dtype=np.float32)
+        bank *= np.float32(noise_std)
+        bank.flags.writeable = False
+        _BANKS[(frame_values, noise_std)] = bank
+    return bank
+
+
 class PixelNoise:
     """Zero-mean Gaussian pixel noise of ``noise_std`` [8-bit counts] for frames of
-    ``frame_values`` values (H x W x C), drawn once from ``rng`` (the camera's stream, which
-    also draws each frame's offset)."""
+    ``frame_values`` values (H x W x C): windows of a bank of this frame size at offsets drawn
+    from ``rng`` (the camera's stream)."""
 
     def __init__(self, rng: np.random.Generator, frame_values: int, noise_std: float) -> None:
         if frame_values < 1:
@@ -42,13 +59,10 @@ class PixelNoise:
         self.noise_std = float(noise_std)
         self.frame_values = frame_values
         self._rng = rng
-        if noise_std > 0.0:
-            bank = rng.standard_normal(frame_values + _SPARE_VALUES, dtype=np.float32)
-            bank *= np.float32(noise_std)
-        else:
-            bank = np.zeros(frame_values, dtype=np.float32)
-        self.bank: NDArray[np.float32] = bank
-        """The drawn values; frame noise is ``bank[offset : offset + frame_values]``."""
+        self.bank: NDArray[np.float32] = (
+            _bank(frame_values, self.noise_std) if noise_std > 0.0 else np.zeros(frame_values, dtype=np.float32)
+        )
+        """The noise values [counts]; frame noise is ``bank[offset : offset + frame_values]``."""
 
     def next_offset(self) -> int:
         """The start of the next frame's window (one draw from the stream; 0 without noise)."""
