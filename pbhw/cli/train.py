@@ -42,7 +42,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
     methods = expand(args.method, TRAIN_METHODS, "method")
     import torch
 
+    from pbhw.learning.training_episode import use_ray
+
     torch.set_num_threads(max(1, args.threads))
+    use_ray(args.ray)
     pipeline.train(tasks, methods, options)
     return 0
 
@@ -81,6 +84,8 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true", help="continue from the checkpoints in --work")
     train.add_argument("--workers", type=int, default=None, metavar="N",
                        help="episode processes (default one per CPU; same artifacts for any N)")  # fmt: skip
+    train.add_argument("--ray", default=None, metavar="ADDRESS",
+                       help="run the episodes on this Ray cluster (HOST:PORT) instead; same artifacts")  # fmt: skip
     train.add_argument("--threads", type=int, default=1, metavar="N", help="torch CPU threads (default 1)")
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=_cmd_train)

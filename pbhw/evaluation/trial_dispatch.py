@@ -193,13 +193,32 @@ def _run_pool(specs: list[TrialSpec], pool: WorkerPool, on_done: ProgressFn) -> 
     return not interrupted
 
 
-def _run_ray(specs: list[TrialSpec], address: str, on_done: ProgressFn) -> bool:
+def connect_ray(address: str) -> Any:
+    """The ``ray`` module, connected to the cluster at ``address`` (``HOST:PORT``).
+
+    Raises:
+        PbhwError: Ray is not installed, or the cluster cannot be reached.
+    """
     try:
         import ray
     except ImportError:
-        raise PbhwError("--ray needs Ray, which is not installed: pip install 'ray[default]'") from None
-    ray.init(address=address, ignore_reinit_error=True)
-    remote = ray.remote(_worker_trial)
+        raise PbhwError("--ray needs Ray, which is not installed: pip install 'pbhw[ray]'") from None
+    try:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise PbhwError(f"--ray {address}: cannot connect to the Ray cluster ({exc})") from exc
+    return ray
+
+
+def _ray_trial(spec: TrialSpec) -> TrialRecord | None:
+    """The trial function on a Ray worker (its safety log quiet, as in a local worker)."""
+    quiet_safety_log()
+    return _worker_trial(spec)
+
+
+def _run_ray(specs: list[TrialSpec], address: str, on_done: ProgressFn) -> bool:
+    ray = connect_ray(address)
+    remote = ray.remote(_ray_trial)
     refs = [remote.remote(spec) for spec in specs]
     interrupted = False
     try:

@@ -226,6 +226,8 @@ class EpisodeRunner:
         return it. An arm error that escapes the trial protocol is a failed episode
         (:func:`run_training_episode`)."""
         runs = [(int(index), copy.deepcopy(policy_for(sample))) for index, sample in jobs]
+        if _RAY_ADDRESS is not None and runs:
+            return _ray_batch(self, runs, _RAY_ADDRESS)
         if self.workers == 1 or len(runs) < 2:
             return ((run_training_episode(self, policy, index), policy) for index, policy in runs)
         pool = _episode_pool(self.workers)
@@ -251,6 +253,42 @@ def run_training_episode(runner: EpisodeRunner, policy: Policy, index: int) -> E
     except ArmError as exc:
         print(f"[pbhw train] episode {index}: unrecovered arm error, scored as a failure ({exc})", file=sys.stderr)
         return EpisodeResult(index, False, 0.0, 0.0, (0.0, 0.0, 0.0), "arm_error", -1.0, 0.0)
+
+
+_RAY_ADDRESS: str | None = None
+
+
+def use_ray(address: str | None) -> None:
+    """Run the episodes of every :meth:`EpisodeRunner.run_batch` of this process on the Ray
+    cluster at ``address`` (``HOST:PORT``; ``pbhw train --ray``), None: in local processes. The
+    results are the same either way (each episode is seeded by its index)."""
+    global _RAY_ADDRESS
+    _RAY_ADDRESS = address
+
+
+def _ray_episode(runner: EpisodeRunner, policy: Policy, index: int) -> tuple[EpisodeResult, Policy]:
+    """A batch's episode on a Ray worker (its safety log quiet, as in a local worker)."""
+    from pbhw.evaluation.trial_dispatch import quiet_safety_log
+
+    quiet_safety_log()
+    return run_training_episode(runner, policy, index), policy
+
+
+def _ray_batch(
+    runner: EpisodeRunner, runs: list[tuple[int, Policy]], address: str
+) -> Iterator[tuple[EpisodeResult, Policy]]:
+    from pbhw.evaluation.trial_dispatch import connect_ray
+
+    ray = connect_ray(address)
+    remote = ray.remote(_ray_episode)
+    refs = [remote.remote(runner, policy, index) for index, policy in runs]
+    try:
+        for ref in refs:
+            yield ray.get(ref)
+    except BaseException:
+        for ref in refs:
+            ray.cancel(ref)
+        raise
 
 
 _POOLS: dict[int, ProcessPoolExecutor] = {}

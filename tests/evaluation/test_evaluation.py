@@ -91,6 +91,12 @@ def test_two_workers_give_the_same_results(run_one_worker: EvalSummary, tmp_path
     _same_run(summary.run_dir, run_one_worker.run_dir)
 
 
+def test_a_ray_cluster_gives_the_same_results(run_one_worker: EvalSummary, ray_cluster: str, tmp_path: Path) -> None:
+    """``pbhw eval --ray``: the trials on a local Ray cluster, the same results as one worker."""
+    assert main(["eval", *FAST_ARGS, "--ray", ray_cluster, "--out", str(tmp_path / "ray"), "--quiet"]) == 0
+    _same_run(run_one_worker.run_dir, tmp_path / "ray")
+
+
 def test_sigkill_then_resume_gives_the_same_results(run_one_worker: EvalSummary, tmp_path: Path) -> None:
     out = tmp_path / "killed"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}

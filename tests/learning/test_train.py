@@ -188,6 +188,23 @@ def test_time_blending_in_two_worker_processes_is_the_same_training(tmp_path: Pa
         EpisodeRunner(TASK, workers=0)
 
 
+def test_time_blending_on_a_ray_cluster_is_the_same_training(ray_cluster: str) -> None:
+    """``pbhw train --ray``: a REPS batch's episodes on a local Ray cluster, the same returns
+    and search mean as one process."""
+    from pbhw.learning.training_episode import use_ray
+
+    durations = dict(zip(task_skills(TASK), [1.0, 0.8, 0.6, 1.2], strict=True))
+    cfg = TimeBlendConfig(n_bases=4, iterations=1, samples=3)
+    local = train_time_blending(TASK, _dmps(), durations, EpisodeRunner(TASK, seed=0, protocol=SHORT), cfg, seed=1)
+    use_ray(ray_cluster)
+    try:
+        on_ray = train_time_blending(TASK, _dmps(), durations, EpisodeRunner(TASK, seed=0, protocol=SHORT), cfg, seed=1)
+    finally:
+        use_ray(None)
+    assert on_ray.curve.rows == local.curve.rows and len({r["return"] for r in local.curve.rows}) == 3
+    np.testing.assert_array_equal(on_ray.policy.strategy.theta, local.policy.strategy.theta)  # type: ignore[attr-defined]
+
+
 class _RecordingTeacher(BlendingStrategy):
     """A time strategy that records every call (time, ratios) and every reset."""
 
