@@ -112,17 +112,24 @@ def bench_control(ticks: int = 20000, task: str = "open_cap") -> dict[str, float
 
 
 def bench_sim(seconds: float = 10.0, task: str = "open_cap") -> dict[str, float]:
-    """Closed-loop simulation throughput (arm mock + OSC + safety, lockstep) against bare
-    ``mj_step`` on the same scene."""
+    """Closed-loop simulation throughput (arm mock + OSC + safety, lockstep), with both cameras
+    at their sim rates (every frame read) and without them, against bare ``mj_step`` on the
+    same scene."""
     with open_rig("sim", task=task, seed=0) as rig:
         assert rig.world is not None
         tick = _hold_loop(rig)
         n = round(seconds / rig.arm.control_period_s)
+        finger, fixed = rig.finger_camera, rig.fixed_camera
         with realtime_loop():
             t0 = time.perf_counter()
             for _ in range(n):
                 tick()
+                # Every frame read, as the sensing pipeline reads them (a mock renders a frame
+                # when it is first read).
+                finger.latest()
+                fixed.latest_rgbd()
             with_cameras_s = time.perf_counter() - t0
+        frames = finger.health().counters["frames"] + fixed.health().counters["frames"]
         # The same loop without rendering (what control and learning runs without images pay).
         rig.finger_camera.close()
         rig.fixed_camera.close()
@@ -144,6 +151,7 @@ def bench_sim(seconds: float = 10.0, task: str = "open_cap") -> dict[str, float]
         "bare_mj_step_real_time_factor": sim_s / bare_s,
         "closed_loop_to_bare_ratio": bare_s / loop_s,
         "closed_loop_with_cameras_real_time_factor": sim_s / with_cameras_s,
+        "camera_frames_per_simulated_s": frames / sim_s,
         "simulated_s": sim_s,
     }
 
