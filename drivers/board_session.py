@@ -134,6 +134,9 @@ class BoardSession(SensorBoard):
         self._stop = threading.Event()
         self._connected = False
         self._session_up = False
+        # LED edges are taken from the moment LED_CONFIG is sent during a session's set-up: the
+        # board's first edge follows 2 ms after it, before the set-up may be done.
+        self._edges_live = False
         self._info: bp.Info | None = None
         self._handshake_info: bp.Info | None = None
         self._acks: dict[int, int] = {}
@@ -246,6 +249,8 @@ class BoardSession(SensorBoard):
                 self._seq_base = self._next_seq
                 self._led_applied = False
         if not self._led_applied:
+            with self._lock:
+                self._edges_live = True
             self._command(bp.MsgType.LED_CONFIG, led_config_payload(self._pattern), pump=True)
             self._led_applied = True
         if reset:
@@ -277,6 +282,7 @@ class BoardSession(SensorBoard):
 
     def _lose_session(self, reason: str) -> None:
         with self._lock:
+            self._edges_live = False
             if self._session_up:
                 self._session_up = False
                 self.counters["disconnects"] += 1
@@ -342,7 +348,7 @@ class BoardSession(SensorBoard):
             if self._session_up:
                 self._on_sample(msg, now)
         elif isinstance(msg, bp.LedEdgeMsg):
-            if self._session_up:
+            if self._session_up or self._edges_live:
                 t = self._unwrap(msg.board_us) * 1e-6
                 self._edges.append(LedEdge(time=t, host_time=now, on=msg.on, seq=msg.counter))
                 self.counters["edges"] += 1
@@ -370,6 +376,7 @@ class BoardSession(SensorBoard):
     def _board_reset_detected(self, why: str) -> None:
         # Re-run the session set-up from the reader thread; its INFO shows the reset.
         self._session_up = False
+        self._edges_live = False
         self.counters["disconnects"] += 1
         self._outages.append(Outage(self._outage_start(), None, f"board reset ({why})"))
         self._last_error = f"board reset ({why})"

@@ -15,6 +15,7 @@ view) are not in the depth buffer: a pixel through them has the depth of what li
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 
 import mujoco
@@ -48,13 +49,19 @@ def _depth_from_buffer(
             out[i, j] = 0.0 if z >= invalid else z
 
 
-_IDLE_GL: dict[tuple[int, int], list[gl_context.GLContext]] = {}
-"""GL contexts of closed renderers, by framebuffer size, for the next renderer of this process:
-a fresh context compiles its shaders again (~85 ms in llvmpipe), a reused one does not."""
+_IDLE_GL: dict[tuple[int, int, int], list[gl_context.GLContext]] = {}
+"""GL contexts of closed renderers, by thread and framebuffer size, for the next renderer of
+that thread (a context stays current in the thread that last made it current, so another
+thread cannot take it): a fresh context compiles its shaders again (~85 ms in llvmpipe), a
+reused one does not."""
+
+
+def _idle_key(width_px: int, height_px: int) -> tuple[int, int, int]:
+    return threading.get_ident(), width_px, height_px
 
 
 def _gl_context(width_px: int, height_px: int) -> gl_context.GLContext:
-    idle = _IDLE_GL.get((width_px, height_px))
+    idle = _IDLE_GL.get(_idle_key(width_px, height_px))
     if idle:
         return idle.pop()
     if gl_context.GLContext is None:  # pragma: no cover - a MuJoCo build without GL
@@ -229,7 +236,7 @@ class CameraRenderer:
         if context is not None:
             gl.make_current()
             context.free()
-            _IDLE_GL.setdefault((self.width_px, self.height_px), []).append(gl)
+            _IDLE_GL.setdefault(_idle_key(self.width_px, self.height_px), []).append(gl)
         else:
             gl.free()  # a context whose MjrContext never came up is not reused
 
