@@ -52,8 +52,8 @@ def _depth_from_buffer(
 _IDLE_GL: dict[tuple[int, int, int], list[gl_context.GLContext]] = {}
 """GL contexts of closed renderers, by thread and framebuffer size, for the next renderer of
 that thread (a context stays current in the thread that last made it current, so another
-thread cannot take it): a fresh context compiles its shaders again (~85 ms in llvmpipe), a
-reused one does not."""
+thread cannot take it): a fresh context compiles llvmpipe's shaders again, a reused one does
+not (docs/sim.md, "Rendering")."""
 
 
 def _idle_key(width_px: int, height_px: int) -> tuple[int, int, int]:
@@ -123,8 +123,8 @@ class CameraRenderer:
         self._gl: gl_context.GLContext | None = None
         self._context: mujoco.MjrContext | None = None
         self._open_context(model, camera)
-        # Room for every geom, site and tendon twice over (allocating mujoco.Renderer's 10,000
-        # costs 14 ms per camera and rig); a scene that outgrows it is refused, never cut.
+        # Room for every geom, site and tendon twice over (mujoco.Renderer's 10,000 is costly to
+        # allocate for every rig); a scene that outgrows it is refused, never cut.
         self.scene = mujoco.MjvScene(model, maxgeom=max(1000, 4 * (model.ngeom + model.nsite + model.ntendon)))
         """The scene every render draws (rendering flags: ``scene.flags``)."""
         self.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0

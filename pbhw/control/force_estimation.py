@@ -43,8 +43,8 @@ class ContactForceEstimator:
         if period_s <= 0:
             raise InvalidArgumentError(f"period_s must be > 0, got {period_s}")
         self.damping = damping
-        # Imported here: filterpy pulls in scipy.stats (~1.5 s), which the safety layer, a
-        # user of wrench_from_joint_torques above, does not need.
+        # Imported here: filterpy pulls in scipy.stats, slow to import, which the safety layer,
+        # a user of wrench_from_joint_torques above, does not need.
         from filterpy.kalman import KalmanFilter
 
         kf = KalmanFilter(dim_x=3, dim_z=3)
