@@ -172,7 +172,7 @@ class CameraRenderer:
         """Build the scene from ``data``'s current ``qpos`` (kinematics recomputed privately)."""
         self.update_state(self._snapshot.capture(data))
 
-    def capture(self, data: mujoco.MjData) -> SceneState:
+    def capture_scene(self, data: mujoco.MjData) -> SceneState:
         """What :meth:`update_state` needs to build the scene of ``data`` as it is now."""
         return self._snapshot.capture(data)
 

@@ -296,7 +296,7 @@ class MockRgbCamera(RgbCamera):
         return _Frame(
             time_s=now_s,
             seq=seq,
-            scene=renderer.capture(self._world.data),
+            scene=renderer.capture_scene(self._world.data),
             led_counts=led_counts,
             noise_offset=self._noise.next_offset(),
             exposure_s=self._exposure.exposure_s,
