@@ -12,10 +12,9 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 from numba import njit
 
-from pbhw.control.osc_kernel import STATE_NOMINAL, state_check
+from pbhw.control.osc_kernel import STATE_NOMINAL, consistent_force, state_check
 from pbhw.samples import FloatArray
 
 
@@ -55,26 +54,11 @@ def nominal_tick(
             return False
         if t > tau_J_d[i] + rate_Nm_per_tick or t < tau_J_d[i] - rate_Nm_per_tick:
             return False
-    # F = Lambda (J (M^-1 tau_ext)), force rows only.
-    x = np.empty(n)
-    for i in range(n):
-        s = 0.0
-        for k in range(n):
-            s += Minv[i, k] * tau_ext[k]
-        x[i] = s
-    m = J.shape[0]
-    y = np.empty(m)
-    for i in range(m):
-        s = 0.0
-        for k in range(n):
-            s += J[i, k] * x[k]
-        y[i] = s
+    # The full path's own estimate (the same arithmetic, so the same force).
+    f = consistent_force(Lambda, J, Minv, tau_ext)
     f2 = 0.0
     for i in range(3):
-        s = 0.0
-        for k in range(m):
-            s += Lambda[i, k] * y[k]
-        force_out[i] = s
-        f2 += s * s
+        force_out[i] = f[i]
+        f2 += f[i] * f[i]
     margin = force_limit_N * (1.0 - 1e-9)
     return f2 <= margin * margin
