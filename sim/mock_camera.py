@@ -9,8 +9,9 @@ tick (mid-exposure), ``host_time`` when it was delivered. The finger LED's near-
 photometric model on a depth render (``led_gain_counts``, e-folding ``led_falloff_m``, nothing
 beyond ``led_range_m``; :mod:`pbhw.sim.finger_led_light`), weighted by the fraction of the
 exposure the LED was lit. Faults: ``drop``, ``late``, ``freeze``, ``disconnect``. One offscreen
-renderer per camera, one render pass per frame; Gaussian pixel noise from a bank drawn from
-the device's own stream (:mod:`pbhw.sim.image_noise`).
+renderer per camera, one render pass per frame, rendered when the frame is first read; Gaussian
+pixel noise from a shared bank at offsets drawn from the device's own stream
+(:mod:`pbhw.sim.image_noise`).
 
 The model in full (frames, timing, the LED's light, faults, rendering): docs/sim.md.
 """
